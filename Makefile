@@ -7,7 +7,7 @@ APT_PACKAGES := libusb-1.0-0 libopenni2-0
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 DEMO   := recordings/step-320x240.npz
 
-.PHONY: setup demo test bench clean
+.PHONY: setup demo test test-fast bench clean
 setup: $(VENV)/.installed
 
 $(VENV)/.installed: pyproject.toml
@@ -27,6 +27,10 @@ demo: setup
 
 test: setup
 	$(BIN)/python -m pytest -q
+
+# The edit loop: everything but the tests marked slow (real-time processes, long renders).
+test-fast: setup
+	$(BIN)/python -m pytest -q -m 'not slow'
 
 bench: setup
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
