@@ -11,7 +11,7 @@ from tracker.errors import InputError
 from tracker.transport.messages import (UDP_FORMAT, UDP_SIZE, MessageError, Reading, decode_json,
                                         decode_udp, encode_json, encode_udp)
 
-OK = Reading(412, 1765591234.125, 249.87, "ok", 705.13)
+OK = Reading(412, 1765591234.125, 263.41, "ok", 446.59, 251.02)
 
 
 def _datagram(magic=b"HHT1", seq=7, t=12.5, h=250.25, status=0, pad=b"\0\0\0"):
@@ -22,8 +22,8 @@ def _datagram(magic=b"HHT1", seq=7, t=12.5, h=250.25, status=0, pad=b"\0\0\0"):
 # --- JSON -----------------------------------------------------------------------------------
 
 def test_json_matches_the_spec_example_byte_for_byte():
-    assert encode_json(OK) == (b'{"v": 1, "seq": 412, "t": 1765591234.125, "height_mm": 249.87, '
-                               b'"status": "ok", "z_mm": 705.13}')
+    assert encode_json(OK) == (b'{"v": 1, "seq": 412, "t": 1765591234.125, "height_mm": 263.41, '
+                               b'"status": "ok", "z_mm": 446.59, "region_height_mm": 251.02}')
 
 
 def test_json_round_trip_keeps_full_time_precision():
@@ -37,6 +37,7 @@ def test_json_round_trip_keeps_full_time_precision():
 def test_json_lost_goes_out_as_null_even_with_a_stale_height():
     obj = json.loads(encode_json(Reading(5, 1.0, 249.0, "lost", None)))
     assert obj["height_mm"] is None and obj["z_mm"] is None and obj["status"] == "lost"
+    assert obj["region_height_mm"] is None
     assert decode_json(encode_json(Reading(5, 1.0, math.nan, "lost", math.nan))).height_mm is None
 
 
@@ -117,3 +118,63 @@ def test_udp_bad_datagrams_name_their_kind(data, kind):
     with pytest.raises(MessageError) as info:
         decode_udp(data)
     assert info.value.kind == kind
+
+
+# --- head pose --------------------------------------------------------------------------------
+
+from tracker.transport.messages import (POSE_UDP_SIZE, Pose, decode_pose_json,  # noqa: E402
+                                        decode_pose_udp, encode_pose_json, encode_pose_udp)
+
+POSE_OK = Pose(412, 1765591234.125, "ok", 0.12, -0.40, 8.05, 0.10, -1.52, 0.03, 0.61)
+
+
+def test_pose_json_matches_the_spec_example_byte_for_byte():
+    assert encode_pose_json(POSE_OK) == (
+        b'{"v": 1, "seq": 412, "t": 1765591234.125, "status": "ok", "tx_mm": 0.12, '
+        b'"ty_mm": -0.4, "tz_mm": 8.05, "roll_deg": 0.1, "pitch_deg": -1.52, "yaw_deg": 0.03, '
+        b'"rms_mm": 0.61}')
+    assert decode_pose_json(encode_pose_json(POSE_OK)) == POSE_OK
+
+
+def test_pose_lost_has_every_number_null_on_both_transports():
+    lost = Pose(9, 2.0, "lost", 1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 0.5)  # stale numbers never leave
+    obj = json.loads(encode_pose_json(lost))
+    assert obj["status"] == "lost"
+    assert all(obj[k] is None for k in ("tx_mm", "ty_mm", "tz_mm", "roll_deg", "pitch_deg",
+                                        "yaw_deg", "rms_mm"))
+    d = encode_pose_udp(lost)
+    assert all(math.isnan(x) for x in struct.unpack("!6f", d[16:40]))
+    assert decode_pose_udp(d) == Pose(9, 2.0, "lost")
+
+
+def test_pose_udp_layout_is_the_spec_struct():
+    d = encode_pose_udp(POSE_OK)
+    assert len(d) == POSE_UDP_SIZE == 48
+    magic, seq, t, *vals, status, crc = struct.unpack("!4sId6fB3xI", d)
+    assert (magic, seq, t, status) == (b"HHP1", 412, 1765591234.125, 0)
+    assert vals == pytest.approx([0.12, -0.40, 8.05, 0.10, -1.52, 0.03], abs=1e-6)
+    assert d[41:44] == b"\0\0\0" and crc == zlib.crc32(d[:44])
+    back = decode_pose_udp(d)
+    assert back.rms_mm is None and back.tz_mm == pytest.approx(8.05, abs=1e-6)
+
+
+@pytest.mark.parametrize("mutate,kind", [
+    (lambda d: d[:47], "length"),
+    (lambda d: b"HHT1" + d[4:], "magic"),
+    (lambda d: d[:20] + bytes([d[20] ^ 1]) + d[21:], "crc"),
+])
+def test_pose_udp_bad_datagrams_name_their_kind(mutate, kind):
+    with pytest.raises(MessageError) as info:
+        decode_pose_udp(mutate(encode_pose_udp(POSE_OK)))
+    assert info.value.kind == kind
+
+
+@pytest.mark.parametrize("payload", [
+    b'{"v": 1, "seq": 0, "t": 1.0, "status": "ok", "tx_mm": 1.0}',
+    b'{"v": 1, "seq": 0, "t": 1.0, "status": "wobbly"}',
+    b'{"v": 2, "seq": 0, "t": 1.0, "status": "lost"}',
+    b'not json',
+])
+def test_pose_json_bad_messages_are_refused(payload):
+    with pytest.raises(MessageError):
+        decode_pose_json(payload)

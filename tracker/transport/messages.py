@@ -1,4 +1,4 @@
-"""Head-height messages of spec/messages.md: the reading and its JSON and 28-byte UDP codecs (pure)."""
+"""Messages of spec/messages.md: the height reading and the head pose, JSON and UDP codecs (pure)."""
 
 from __future__ import annotations
 
@@ -34,14 +34,17 @@ class Reading:
     t_s: float
     height_mm: float | None
     status: str
-    z_mm: float | None
+    z_mm: float | None                       # the nose tip's depth from the camera
+    region_height_mm: float | None = None    # the paper's nose-region mean height (optional)
 
     def to_dict(self) -> dict:
         # A lost reading carries no height on the wire, whatever the object holds (the spec).
-        height_mm = None if self.status == "lost" else self.height_mm
-        return {"v": VERSION, "seq": self.seq, "t": self.t_s,
-                "height_mm": _round(height_mm), "status": self.status,
-                "z_mm": _round(self.z_mm)}
+        lost = self.status == "lost"
+        d = {"v": VERSION, "seq": self.seq, "t": self.t_s,
+             "height_mm": None if lost else _round(self.height_mm), "status": self.status,
+             "z_mm": None if lost else _round(self.z_mm),
+             "region_height_mm": None if lost else _round(self.region_height_mm)}
+        return d
 
 
 def _round(v: float | None) -> float | None:
@@ -74,11 +77,12 @@ def decode_json(payload: bytes | str) -> Reading:
     if status not in STATUSES:
         raise MessageError("field", f"bad status {status!r}")
     h, z = _num(obj.get("height_mm"), "height_mm"), _num(obj.get("z_mm"), "z_mm")
+    region = _num(obj.get("region_height_mm"), "region_height_mm")
     if status != "lost" and h is None:
         raise MessageError("field", f"status {status!r} needs a height_mm")
     if status == "lost":
-        h = None
-    return Reading(seq, float(t), h, status, z)
+        h = z = region = None
+    return Reading(seq, float(t), h, status, z, region)
 
 
 def _num(v, name: str) -> float | None:
@@ -119,3 +123,108 @@ def decode_udp(datagram: bytes) -> Reading:
             raise MessageError("field", f"status {name!r} needs a height_mm, got NaN")
         return Reading(seq, t, None, name, None)
     return Reading(seq, t, float(h), name, None)
+
+
+# -- head pose (spec/messages.md, "Head pose") ------------------------------------------------
+
+POSE_FIELDS = ("tx_mm", "ty_mm", "tz_mm", "roll_deg", "pitch_deg", "yaw_deg")
+POSE_UDP_FORMAT = "!4sId6fB3xI"
+POSE_UDP_MAGIC = b"HHP1"
+POSE_UDP_SIZE = struct.calcsize(POSE_UDP_FORMAT)  # 48
+_POSE_UDP_BODY = struct.Struct("!4sId6fB3x")
+
+
+@dataclass(frozen=True)
+class Pose:
+    """The head's rigid motion from the reference, in the table frame; numbers None when lost.
+
+    `tx_mm, ty_mm, tz_mm`: displacement of the reference nose tip; `roll_deg, pitch_deg,
+    yaw_deg`: R = Rz(yaw) Ry(pitch) Rx(roll) about that tip; `rms_mm`: the fit's residual.
+    """
+
+    seq: int
+    t_s: float
+    status: str
+    tx_mm: float | None = None
+    ty_mm: float | None = None
+    tz_mm: float | None = None
+    roll_deg: float | None = None
+    pitch_deg: float | None = None
+    yaw_deg: float | None = None
+    rms_mm: float | None = None
+
+    def values(self) -> tuple[float | None, ...]:
+        """(tx, ty, tz, roll, pitch, yaw), None when lost."""
+        if self.status == "lost":
+            return (None,) * 6
+        return tuple(getattr(self, f) for f in POSE_FIELDS)
+
+    def to_dict(self) -> dict:
+        lost = self.status == "lost"
+        d = {"v": VERSION, "seq": self.seq, "t": self.t_s, "status": self.status}
+        for name, v in zip(POSE_FIELDS, self.values()):
+            d[name] = _round(v)
+        d["rms_mm"] = None if lost else _round(self.rms_mm)
+        return d
+
+
+def encode_pose_json(p: Pose) -> bytes:
+    return json.dumps(p.to_dict(), separators=(", ", ": ")).encode("utf-8")
+
+
+def decode_pose_json(payload: bytes | str) -> Pose:
+    """Parse one `rt/head/pose` sample; raises MessageError naming what is wrong."""
+    try:
+        obj = json.loads(payload)
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        raise MessageError("json", f"not JSON ({exc})") from None
+    if not isinstance(obj, dict):
+        raise MessageError("json", "not a JSON object")
+    v = obj.get("v")
+    if not isinstance(v, int) or isinstance(v, bool) or v != VERSION:
+        raise MessageError("field", f"unsupported message version {obj.get('v')!r}")
+    seq, t, status = obj.get("seq"), obj.get("t"), obj.get("status")
+    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
+        raise MessageError("field", f"bad seq {seq!r}")
+    if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
+        raise MessageError("field", f"bad t {t!r}")
+    if status not in STATUSES:
+        raise MessageError("field", f"bad status {status!r}")
+    if status == "lost":
+        return Pose(seq, float(t), status)
+    vals = [_num(obj.get(name), name) for name in POSE_FIELDS]
+    if any(x is None for x in vals):
+        raise MessageError("field", f"status {status!r} needs all of {', '.join(POSE_FIELDS)}")
+    return Pose(seq, float(t), status, *vals, _num(obj.get("rms_mm"), "rms_mm"))
+
+
+def encode_pose_udp(p: Pose) -> bytes:
+    vals = [math.nan if x is None else float(x) for x in p.values()]
+    body = _POSE_UDP_BODY.pack(POSE_UDP_MAGIC, p.seq & 0xFFFFFFFF, p.t_s, *vals,
+                               STATUSES.index(p.status))
+    return body + struct.pack("!I", zlib.crc32(body))
+
+
+def decode_pose_udp(datagram: bytes) -> Pose:
+    """Parse one 48-byte HHP1 datagram; raises MessageError (length, magic, crc, field).
+
+    The datagram carries no `rms_mm`: it decodes as None.
+    """
+    if len(datagram) != POSE_UDP_SIZE:
+        raise MessageError("length", f"datagram of {len(datagram)} bytes, expected {POSE_UDP_SIZE}")
+    magic, seq, t, *rest = struct.unpack(POSE_UDP_FORMAT, datagram)
+    vals, status, crc = rest[:6], rest[6], rest[7]
+    if magic != POSE_UDP_MAGIC:
+        raise MessageError("magic", f"bad magic {magic!r}")
+    if zlib.crc32(datagram[:44]) != crc:
+        raise MessageError("crc", "CRC mismatch")
+    if status >= len(STATUSES):
+        raise MessageError("field", f"bad status code {status}")
+    if not math.isfinite(t):
+        raise MessageError("field", f"bad t {t!r}")
+    name = STATUSES[status]
+    if name == "lost":
+        return Pose(seq, t, name)
+    if not all(math.isfinite(x) for x in vals):
+        raise MessageError("field", f"status {name!r} needs six finite pose values")
+    return Pose(seq, t, name, *(float(x) for x in vals))
