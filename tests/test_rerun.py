@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from .util import run_cli
 
@@ -91,6 +92,7 @@ def listening_addresses(port: int) -> list[str]:
     return out
 
 
+@pytest.mark.timeout(120)
 def test_served_viewer_listens_on_loopback_only_and_stops_with_the_tracker(tmp_path, step_recording):
     import socket
     import subprocess
@@ -99,10 +101,10 @@ def test_served_viewer_listens_on_loopback_only_and_stops_with_the_tracker(tmp_p
 
     from .test_publish import free_port
     from .util import REPO
-    port = free_port()
+    port, web_port = free_port(), free_port()
     proc = subprocess.Popen(
         [sys.executable, "-m", "tracker", "--source", str(step_recording), "--no-zenoh",
-         "--rerun-serve", "--rerun-port", str(port)],
+         "--rerun-serve", str(web_port), "--rerun-port", str(port)],
         cwd=tmp_path, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin", "CI": "true"},
         stderr=subprocess.PIPE, text=True)
     try:
@@ -122,10 +124,12 @@ def test_served_viewer_listens_on_loopback_only_and_stops_with_the_tracker(tmp_p
         if proc.poll() is None:
             proc.kill()
     assert proc.returncode == 0, err
-    assert "Rerun web viewer on http://127.0.0.1:9090" in err
-    time.sleep(0.5)
-    with socket.socket() as s:
-        assert s.connect_ex(("127.0.0.1", port)) != 0, "the viewer server outlived the tracker"
+    assert f"Rerun web viewer on http://127.0.0.1:{web_port}" in err
+    # The tracker stops the viewer on its way out; the kernel may take a moment to close it.
+    end = time.monotonic() + 10
+    while listening_addresses(port) and time.monotonic() < end:
+        time.sleep(0.05)
+    assert not listening_addresses(port), "the viewer server outlived the tracker"
 
 
 def test_controller_logs_on_the_trackers_capture_clock(tmp_path):

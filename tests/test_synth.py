@@ -334,6 +334,7 @@ def test_same_seed_same_frames():
     assert np.array_equal(da, db) and not np.array_equal(da, dc)
 
 
+@pytest.mark.timeout(120)
 def test_cli_ctrl_c_keeps_the_frames_so_far(tmp_path):
     import signal
     env = dict(os.environ, PYTHONPATH=str(REPO))
@@ -341,8 +342,15 @@ def test_cli_ctrl_c_keeps_the_frames_so_far(tmp_path):
                              "--seconds", "600", "--size", "160x120", "--no-rgb"], cwd=tmp_path,
                             env=env, stderr=subprocess.PIPE)
     try:
+        import select
+        import time
         seen = b""
+        end = time.monotonic() + 60
         while b"frames" not in seen:  # the first progress report comes after the first frame
+            left = end - time.monotonic()
+            assert left > 0, f"no progress report within 60 s: {seen!r}"
+            if not select.select([proc.stderr], [], [], left)[0]:
+                continue
             chunk = os.read(proc.stderr.fileno(), 256)
             assert chunk, "tracker synth ended before reporting progress"
             seen += chunk

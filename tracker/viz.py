@@ -28,11 +28,13 @@ def add_rerun_arguments(parser: argparse.ArgumentParser, *, spec_save: bool = Tr
     g.add_argument("--rerun-spawn", action="store_true", help="start a Rerun viewer and stream to it")
     g.add_argument("--rerun-connect", metavar="URL",
                    help="stream to a running viewer, e.g. rerun+http://127.0.0.1:9876/proxy")
-    g.add_argument("--rerun-serve", action="store_true",
-                   help="serve a web viewer on 127.0.0.1 (URL printed on stderr)")
+    g.add_argument("--rerun-serve", nargs="?", type=int, const=9090, default=None,
+                   metavar="WEB_PORT",
+                   help="serve a web viewer on 127.0.0.1, its page on WEB_PORT (default 9090; "
+                        "URL printed on stderr)")
     g.add_argument("--rerun-port", type=int, default=9876, metavar="PORT",
                    help="port of the viewer / server that --rerun-spawn / --rerun-serve start "
-                        "(default 9876; the web page is on 9090)")
+                        "(default 9876)")
     g.add_argument("--rerun-memory-limit", default="1GB", metavar="SIZE",
                    help="memory the viewer / server may hold; older data is dropped (default 1GB)")
     g.add_argument("--rerun-images-every", type=int, default=1, metavar="N",
@@ -44,16 +46,22 @@ def add_rerun_arguments(parser: argparse.ArgumentParser, *, spec_save: bool = Tr
 
 def wanted(args: argparse.Namespace) -> bool:
     return bool(getattr(args, "rerun_save", None) or getattr(args, "rerun_spawn", False)
-                or getattr(args, "rerun_connect", None) or getattr(args, "rerun_serve", False))
+                or getattr(args, "rerun_connect", None) or getattr(args, "rerun_serve", None) is not None)
 
 
 def check_args(args: argparse.Namespace) -> None:
     if getattr(args, "rerun_images_every", 1) < 1:
         raise InputError(f"--rerun-images-every must be >= 1, got {args.rerun_images_every}")
-    if getattr(args, "rerun_spawn", False) and getattr(args, "rerun_serve", False):
+    serve = getattr(args, "rerun_serve", None)
+    if getattr(args, "rerun_spawn", False) and serve is not None:
         raise InputError("--rerun-spawn and --rerun-serve both start a viewer: pick one")
     if not 1 <= getattr(args, "rerun_port", 9876) <= 65535:
         raise InputError(f"--rerun-port {args.rerun_port} is outside 1..65535")
+    if serve is not None and not 1 <= serve <= 65535:
+        raise InputError(f"--rerun-serve {serve}: the web port is outside 1..65535")
+    if serve is not None and serve == getattr(args, "rerun_port", 9876):
+        raise InputError(f"--rerun-serve {serve} and --rerun-port {args.rerun_port}: "
+                         f"the web page and the data server need two ports")
     save = getattr(args, "rerun_save", None)
     if save and not save.endswith(".rrd"):
         raise InputError(f"--rerun-save {save}: a Rerun file's name must end in .rrd")
@@ -89,7 +97,7 @@ class _Sinks:
     save: str | None
     spawn: bool
     connect: str | None
-    serve: bool
+    serve: int | None      # the web viewer's port, None: no web viewer
     memory_limit: str
     port: int = 9876
 
@@ -148,7 +156,7 @@ class RerunLog:
         self.images_every = images_every
         self.rec = rr.RecordingStream(APP_ID, recording_id=recording_id, send_properties=False)
         self.viewer = None
-        self._serve = sinks.serve  # a served viewer is ours to stop; a spawned window is the user's
+        self._serve = sinks.serve is not None  # a served viewer is ours to stop; a spawned window is the user's
         targets = []
         if sinks.save:
             targets.append(rr.FileSink(sinks.save))
@@ -159,11 +167,11 @@ class RerunLog:
         if sinks.spawn:
             self.viewer = start_viewer(["--memory-limit", sinks.memory_limit], sinks.port)
             targets.append(rr.GrpcSink(local))
-        elif sinks.serve:
-            self.viewer = start_viewer(["--serve-web", "--web-viewer-port", "9090",
+        elif sinks.serve is not None:
+            self.viewer = start_viewer(["--serve-web", "--web-viewer-port", str(sinks.serve),
                                         "--server-memory-limit", sinks.memory_limit], sinks.port)
             targets.append(rr.GrpcSink(local))
-            print(f"{application}: Rerun web viewer on http://127.0.0.1:9090 "
+            print(f"{application}: Rerun web viewer on http://127.0.0.1:{sinks.serve} "
                   f"(data at {local})", file=sys.stderr, flush=True)
         if targets:
             self.rec.set_sinks(*targets, default_blueprint=blueprint())
@@ -174,7 +182,7 @@ class RerunLog:
     def from_args(cls, args: argparse.Namespace, application: str = "tracker") -> "RerunLog":
         check_args(args)
         return cls(_Sinks(getattr(args, "rerun_save", None), getattr(args, "rerun_spawn", False),
-                          getattr(args, "rerun_connect", None), getattr(args, "rerun_serve", False),
+                          getattr(args, "rerun_connect", None), getattr(args, "rerun_serve", None),
                           getattr(args, "rerun_memory_limit", "1GB"),
                           getattr(args, "rerun_port", 9876)),
                    getattr(args, "rerun_images_every", 1), application,
