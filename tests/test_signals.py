@@ -22,18 +22,36 @@ def start_live(args, cwd, ready, timeout_s=60):
     proc = subprocess.Popen([sys.executable, "-m", "tracker", *args], cwd=cwd, env=ENV,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     end = time.monotonic() + timeout_s
-    while time.monotonic() < end and proc.poll() is None and not ready():
+    while proc.poll() is None and not ready():
+        if time.monotonic() > end:
+            proc.kill()
+            raise AssertionError(f"not ready within {timeout_s} s: {proc.communicate()[1]}")
         time.sleep(0.1)
     return proc
 
 
+def frames_on_disk(folder) -> int:
+    """Frames whose pixels a live `tracker record` has written to its partial folder so far."""
+    import json
+
+    from tracker.recording import PARTIAL_HEADER
+    for part in folder.glob(".live.npz.*.partial"):
+        try:
+            head = json.loads((part / PARTIAL_HEADER).read_text())
+            return (part / "depth.raw").stat().st_size // (2 * head["width"] * head["height"])
+        except (OSError, ValueError, KeyError):
+            return 0
+    return 0
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
 @pytest.mark.parametrize("sig", [signal.SIGTERM, signal.SIGINT])
 def test_record_keeps_every_frame_on_a_signal(tmp_path, sig):
     sim = f"sim:tcp/127.0.0.1:{free_port()}"
-    t0 = time.monotonic()
-    # The sim source waits 2 s for a twin, then renders at 30 Hz: 7 s give it frames.
+    # Ready once six frames' pixels are on disk: five of them have their records too.
     proc = start_live(["record", "--source", sim, "--out", "live.npz"], tmp_path,
-                      lambda: time.monotonic() - t0 > 7)
+                      lambda: frames_on_disk(tmp_path) >= 6)
     proc.send_signal(sig)
     _, err = proc.communicate(timeout=30)
     assert proc.returncode == 0, err
@@ -46,6 +64,7 @@ def test_record_keeps_every_frame_on_a_signal(tmp_path, sig):
     assert [p.name for p in tmp_path.iterdir()] == ["live.npz"]
 
 
+@pytest.mark.timeout(120)
 def test_service_closes_its_csv_on_sigterm(tmp_path):
     sim = f"sim:tcp/127.0.0.1:{free_port()}"
     csv = tmp_path / "h.csv"
@@ -61,12 +80,13 @@ def test_service_closes_its_csv_on_sigterm(tmp_path):
     assert [int(r.split(",")[0]) for r in rows] == list(range(len(rows)))
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(120)
 def test_a_hard_kill_leaves_a_folder_that_recover_turns_into_the_recording(tmp_path):
     from .util import run_cli
     sim = f"sim:tcp/127.0.0.1:{free_port()}"
-    t0 = time.monotonic()
     proc = start_live(["record", "--source", sim, "--out", "live.npz"], tmp_path,
-                      lambda: time.monotonic() - t0 > 7)
+                      lambda: frames_on_disk(tmp_path) >= 6)
     proc.send_signal(signal.SIGKILL)
     proc.wait(10)
     assert not (tmp_path / "live.npz").exists()
