@@ -13,7 +13,7 @@ from typing import Iterator
 from .calibration import fit_table_plane, resolve
 from .errors import InputError
 from .recording import Frame
-from .sources import open_source
+from .sources import add_camera_arguments, camera_options, open_source
 from .sources.base import Source
 from . import viz
 from .transport import zenoh_io
@@ -28,7 +28,8 @@ CALIB_FIT_FRAMES = 10
 def add_source_arguments(parser: argparse.ArgumentParser, calib: bool = True) -> None:
     """The options every command that reads a source shares."""
     parser.add_argument("--source", required=True, metavar="SRC",
-                        help="kinect | openni:URI | FILE.npz | FILE.oni | sim")
+                        help="kinect | openni:URI | freenect[:INDEX] | realsense[:SERIAL] | FILE.npz | "
+                             "FILE.oni | DUMP/INDEX.txt | FILE.db3 | FILE.bag | sim")
     if calib:
         parser.add_argument("--calib", metavar="PATH",
                             help="calibration file (calib/*.toml); outranks what a recording carries")
@@ -36,13 +37,14 @@ def add_source_arguments(parser: argparse.ArgumentParser, calib: bool = True) ->
                         help="camera video mode for OpenNI2 devices (default 640x480@30)")
     parser.add_argument("--frame-timeout", type=float, default=None, metavar="S",
                         help="OpenNI2: stop with exit 2 when no frame comes for S seconds (default 2)")
+    add_camera_arguments(parser)
 
 
 def source_options(args: argparse.Namespace) -> dict:
     """The options of add_source_arguments, as open_source takes them."""
     if args.frame_timeout is not None and not args.frame_timeout > 0:
         raise InputError(f"--frame-timeout must be positive, got {args.frame_timeout}")
-    return {"mode": args.mode, "frame_timeout_s": args.frame_timeout}
+    return {"mode": args.mode, "frame_timeout_s": args.frame_timeout, **camera_options(args)}
 
 
 def add_tracking_arguments(parser: argparse.ArgumentParser) -> None:

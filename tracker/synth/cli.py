@@ -52,6 +52,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",
                         help="image size: 640x480 or e.g. 320x240 (intrinsics scale) (default 640x480)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    parser.add_argument("--fakenect", metavar="DIR",
+                        help="also write the depth as a fakenect dump (raw 11-bit disparity) into DIR")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,6 +64,9 @@ def run(args: argparse.Namespace) -> int:
     if args.seconds > 24 * 3600:
         raise InputError(f"--seconds {args.seconds} is longer than a day")
     width, height = args.size
+    if args.fakenect:
+        from .fakenect import check_target
+        check_target(args.fakenect, width, height)
     started = time.monotonic()
     last = [0.0]
 
@@ -85,4 +90,9 @@ def run(args: argparse.Namespace) -> int:
                       compress=args.compress, width=width, height=height, progress=progress)
     if not args.quiet:
         sys.stderr.write(f"tracker synth: wrote {path}\n")
+    if args.fakenect:
+        from .fakenect import write_dump
+        n = write_dump(path, args.fakenect)
+        if not args.quiet:
+            sys.stderr.write(f"tracker synth: wrote {n} frames as a fakenect dump in {args.fakenect}\n")
     return 0
