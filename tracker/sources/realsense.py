@@ -1,0 +1,415 @@
+"""`--source realsense[:SERIAL]`, `FILE.db3` and `FILE.bag`: Intel RealSense cameras and recordings through pyrealsense2.
+
+Depth is z16 scaled by the device's own depth scale to uint16 mm (a copy when the scale is
+1 mm, rounded otherwise); intrinsics are the depth stream's (or, with `align_colour`, the
+colour stream's, depth aligned to it by the SDK's `rs.align`); timestamps are the frames'
+own (ms -> s; their clock domain is in `meta`). The SDK's spatial, temporal and
+hole-filling filters run on request, in that order (`benchmarks/bench_sources.py` measures
+what each costs and changes).
+
+Recordings are played sensor by sensor, not through `rs.pipeline`: the pipeline's syncer
+dropped the first frame of every software-device recording here (9 of 10), the sensors
+deliver all of them. Playback is not real-time and lossless: the SDK's reader waits for the
+callback, which waits for room in the read-ahead queue; the caller paces by the recorded
+stamps. Live cameras run a pipeline (colour and depth in framesets) and drop the oldest
+frame when the consumer is slow.
+"""
+
+from __future__ import annotations
+
+import queue
+import threading
+import time
+from pathlib import Path
+from typing import Any, Iterator, Sequence
+
+import numpy as np
+
+from ..errors import DeviceError, InputError
+from ..recording import Frame, Intrinsics
+from .assembly import END, FrameAssembler, FrameQueue, StampClock
+from .base import Source
+
+INSTALL_TEXT = "install it with: pip install pyrealsense2"
+FILTER_NAMES = ("spatial", "temporal", "hole-filling")
+QUEUE_FRAMES = 4
+NO_DEVICE_CHECKS = ("check that the camera is on a USB 3 port and that lsusb lists it "
+                    "(Intel 8086:0b07 D435, 0b3a D435i, 0b5c D455, ...), and that the udev "
+                    "rules of librealsense (99-realsense-libusb.rules) let you open it")
+
+
+def bindings():
+    """The pyrealsense2 module; DeviceError when it is not installed."""
+    try:
+        import pyrealsense2 as rs
+    except ImportError:
+        raise DeviceError("the RealSense SDK's Python bindings are not installed (no module "
+                          "'pyrealsense2'); " + INSTALL_TEXT) from None
+    return rs
+
+
+def _one_line(exc: BaseException) -> str:
+    return " ".join(str(exc).split()) or type(exc).__name__
+
+
+def intrinsics_of(rs_intr) -> Intrinsics:
+    """pyrealsense2 intrinsics -> ours (pixels)."""
+    return Intrinsics(float(rs_intr.fx), float(rs_intr.fy), float(rs_intr.ppx),
+                      float(rs_intr.ppy), int(rs_intr.width), int(rs_intr.height))
+
+
+def z16_to_mm(z16: np.ndarray, depth_scale_m: float) -> np.ndarray:
+    """(H, W) uint16 depth units -> (H, W) uint16 mm (a new array), 0 = no reading."""
+    mm_per_unit = depth_scale_m * 1000.0
+    if abs(mm_per_unit - 1.0) < 1e-6:
+        return np.array(z16, dtype=np.uint16, copy=True)
+    return np.clip(np.rint(z16 * mm_per_unit), 0, 65535).astype(np.uint16)
+
+
+def make_filters(rs, names: Sequence[str]) -> list:
+    """The SDK's filters by name, in the canonical order spatial, temporal, hole filling."""
+    unknown = [n for n in names if n not in FILTER_NAMES]
+    if unknown:
+        raise InputError(f"unknown RealSense filter {unknown[0]!r}: expected "
+                         + ", ".join(FILTER_NAMES))
+    made = {"spatial": rs.spatial_filter, "temporal": rs.temporal_filter,
+            "hole-filling": rs.hole_filling_filter}
+    return [made[n]() for n in FILTER_NAMES if n in names]
+
+
+class RealSenseSource(Source):
+    """A RealSense camera or recording; see the module docstring."""
+
+    def __init__(self, target: str, *, is_file: bool, align_colour: bool = False,
+                 filters: Sequence[str] = (), colour: bool = True, frame_timeout_s: float = 2.0,
+                 first_frame_timeout_s: float = 5.0):
+        self.rs = rs = bindings()
+        self.is_file = is_file
+        self.live = not is_file
+        self._label = target if is_file else (f"realsense:{target}" if target else "realsense")
+        self.frame_timeout_s = float(frame_timeout_s)
+        self.first_frame_timeout_s = max(float(first_frame_timeout_s), self.frame_timeout_s)
+        self.align_colour = bool(align_colour)
+        self.filter_names = [n for n in FILTER_NAMES if n in filters]
+        self._filters = make_filters(rs, filters)
+        self._want_colour = bool(colour) or self.align_colour
+        self._stop = threading.Event()
+        self._started = self._closed = False
+        self._device = self._pipeline = None
+        self._sensors: list = []
+        self._queue = FrameQueue(QUEUE_FRAMES, lossless=is_file)
+        self.table_plane = None
+        self.camera_height_mm = None
+        self.dropped_frames = 0
+        self.meta: dict = {"source": self._label}
+        try:
+            if is_file:
+                self._open_file(target)
+            else:
+                self._open_live(target)
+        except RuntimeError as exc:
+            self.close()
+            raise DeviceError(f"{self._label}: the RealSense SDK refused ({_one_line(exc)})") from None
+        except BaseException:
+            self.close()
+            raise
+
+    # -- opening ----------------------------------------------------------------------------
+    def _open_file(self, path: str) -> None:
+        rs = self.rs
+        p = Path(path)
+        if not p.is_file():
+            raise InputError(f"{path}: no such file")
+        try:
+            self._device = rs.context().load_device(str(p.resolve()))
+        except RuntimeError as exc:
+            raise InputError(f"{path}: not a RealSense recording this SDK ({rs.__version__}) "
+                             f"can play ({_one_line(exc)})") from None
+        playback = self._device.as_playback()
+        playback.set_real_time(False)
+        self._playback = playback
+        depth_sensor = colour_sensor = None
+        depth_profile = colour_profile = None
+        for sensor in self._device.query_sensors():
+            for prof in sensor.get_stream_profiles():
+                st = prof.stream_type()
+                if st == rs.stream.depth and depth_profile is None:
+                    depth_sensor, depth_profile = sensor, prof
+                elif st == rs.stream.color and colour_profile is None and self._want_colour:
+                    colour_sensor, colour_profile = sensor, prof
+        if depth_profile is None:
+            raise InputError(f"{path}: the recording holds no depth stream")
+        if self.align_colour and colour_profile is None:
+            raise InputError(f"{path}: --align-colour needs a colour stream; the recording has none")
+        if self.align_colour:
+            raise InputError(f"{path}: --align-colour plays live cameras only in this version "
+                             "(a recording's streams are played sensor by sensor, unsynchronised)")
+        self._depth_sensor, self._depth_profile = depth_sensor, depth_profile
+        self._colour_sensor, self._colour_profile = colour_sensor, colour_profile
+        self._depth_scale_m = self._scale_of(depth_sensor)
+        vsp = depth_profile.as_video_stream_profile()
+        self.intrinsics = intrinsics_of(vsp.get_intrinsics())
+        self.nominal_fps = float(depth_profile.fps() or 30)
+        self.n_frames = None
+        self._describe(vsp, colour_profile)
+
+    def _open_live(self, serial: str) -> None:
+        rs = self.rs
+        devices = list(rs.context().query_devices())
+        if not devices:
+            raise DeviceError("no RealSense camera found: " + NO_DEVICE_CHECKS)
+        serials = [d.get_info(rs.camera_info.serial_number) for d in devices]
+        if serial and serial not in serials:
+            raise DeviceError(f"no RealSense camera with serial {serial}; present: "
+                              + ", ".join(f"realsense:{s}" for s in serials))
+        cfg = rs.config()
+        cfg.enable_device(serial or serials[0])
+        cfg.enable_stream(rs.stream.depth, rs.format.z16, 30)
+        if self._want_colour:
+            cfg.enable_stream(rs.stream.color, rs.format.rgb8, 30)
+        self._pipeline = rs.pipeline()
+        profile = self._pipeline.start(cfg, self._on_frameset)
+        self._device = profile.get_device()
+        self._depth_scale_m = self._scale_of(self._device.first_depth_sensor())
+        depth_profile = profile.get_stream(rs.stream.depth)
+        colour_profile = profile.get_stream(rs.stream.color) if self._want_colour else None
+        self._align = rs.align(rs.stream.color) if self.align_colour else None
+        grid = colour_profile if self.align_colour else depth_profile
+        self.intrinsics = intrinsics_of(grid.as_video_stream_profile().get_intrinsics())
+        self.nominal_fps = float(depth_profile.fps() or 30)
+        self.n_frames = None
+        self._describe(depth_profile.as_video_stream_profile(), colour_profile)
+
+    def _scale_of(self, sensor) -> float:
+        try:
+            scale = float(sensor.as_depth_sensor().get_depth_scale())
+        except RuntimeError:
+            scale = 0.0
+        if not scale > 0:
+            raise InputError(f"{self._label}: the depth sensor reports no depth scale")
+        return scale
+
+    def _describe(self, depth_vsp, colour_profile) -> None:
+        rs = self.rs
+        k = self.intrinsics
+        try:
+            name = self._device.get_info(rs.camera_info.name)
+            serial = self._device.get_info(rs.camera_info.serial_number)
+        except RuntimeError:
+            name, serial = "unknown", ""
+        self.meta.update({
+            "device": {"name": name, "serial": serial},
+            "realsense_sdk": rs.__version__,
+            "depth_scale_m": self._depth_scale_m,
+            "depth_mode": f"{depth_vsp.width()}x{depth_vsp.height()}@{depth_vsp.fps()} z16",
+            "intrinsics_source": "the aligned colour stream's" if self.align_colour
+            else "the depth stream's",
+            "filters": self.filter_names,
+            "align": "depth to colour" if self.align_colour else "none",
+        })
+        parts = [f"{self._label}: {name}, depth {self.meta['depth_mode']} "
+                 f"(scale {self._depth_scale_m * 1000:g} mm), f {k.fx:.1f} px"]
+        if self.align_colour:
+            parts.append("aligned to colour")
+        elif colour_profile is not None:
+            parts.append("colour not registered to depth (use --align-colour): left out")
+        if self.filter_names:
+            parts.append("filters " + "+".join(self.filter_names))
+        self.description = ", ".join(parts)
+
+    # -- frame assembly from SDK frames ------------------------------------------------------
+    def _depth_mm(self, depth_frame) -> np.ndarray:
+        for f in self._filters:
+            depth_frame = f.process(depth_frame)
+        return z16_to_mm(np.asanyarray(depth_frame.get_data()), self._depth_scale_m)
+
+    def _stamp_ticks(self, frame) -> int:
+        # RealSense stamps are float ms; nanosecond ticks keep them to 1 ns.
+        if "timestamp_domain" not in self.meta:
+            self.meta["timestamp_domain"] = str(frame.get_frame_timestamp_domain()).split(".")[-1]
+        return int(round(frame.get_timestamp() * 1e6))
+
+    def _on_depth(self, frame) -> None:
+        """Playback: one depth frame from the SDK's reader thread (waits for queue room)."""
+        if self._stop.is_set():
+            return
+        try:
+            depth = self._depth_mm(frame.as_depth_frame())
+            out = self._assembler.depth(depth, self._stamp_ticks(frame), time.monotonic())
+            if out is not None:
+                self._queue.post(out, stop=self._stop)
+        except Exception as exc:        # a callback must not raise into the SDK; ends the stream
+            self._queue.post(DeviceError(f"{self._label}: a frame did not convert "
+                                         f"({_one_line(exc)})"), urgent=True, stop=self._stop)
+
+    def _on_status(self, status) -> None:
+        if status == self.rs.playback_status.stopped and self._started:
+            self._queue.post(END, urgent=True, stop=self._stop)
+
+    def _on_frameset(self, frame) -> None:
+        """Live: a frameset from the pipeline's thread (drops the oldest when the consumer lags)."""
+        if self._stop.is_set():
+            return
+        try:
+            fs = frame.as_frameset()
+            if self._align is not None:
+                fs = self._align.process(fs)
+                colour = fs.get_color_frame()
+                if colour:
+                    self._assembler.colour(np.asanyarray(colour.get_data()).copy())
+            depth = fs.get_depth_frame()
+            if not depth:
+                return
+            out = self._assembler.depth(self._depth_mm(depth), self._stamp_ticks(depth),
+                                        time.monotonic())
+            if out is not None:
+                self._queue.post(out)
+        except Exception as exc:
+            self._queue.post(DeviceError(f"{self._label}: a frame did not convert "
+                                         f"({_one_line(exc)})"), urgent=True)
+
+    # -- streaming --------------------------------------------------------------------------
+    def frames(self) -> Iterator[Frame]:
+        if self._closed:
+            raise DeviceError(f"{self._label} is closed")
+        if self._started:
+            raise InputError(f"{self._label}: frames() can be iterated once")
+        k = self.intrinsics
+        clock = StampClock(1e9, 1.0 / self.nominal_fps)
+        self._assembler = FrameAssembler(k.width, k.height, clock, colour=self.align_colour,
+                                         is_file=self.is_file, label=self._label)
+        self._started = True
+        if self.is_file:
+            self._playback.set_status_changed_callback(self._on_status)
+            try:
+                self._depth_sensor.open(self._depth_profile)
+                self._sensors.append(self._depth_sensor)
+                self._depth_sensor.start(self._on_depth)
+            except RuntimeError as exc:
+                raise InputError(f"{self._label}: the recording does not play "
+                                 f"({_one_line(exc)})") from None
+        return self._read()
+
+    def _read(self) -> Iterator[Frame]:
+        index = 0
+        timeout = self.first_frame_timeout_s
+        while True:
+            try:
+                item = self._queue.get(timeout)
+            except queue.Empty:
+                raise DeviceError(self._silence_text(index, timeout)) from None
+            if item is END:
+                self.meta.update(self._assembler.stats.notes)
+                return
+            if isinstance(item, BaseException):
+                raise item
+            item.index = index
+            index += 1
+            timeout = self.frame_timeout_s
+            self.dropped_frames = self._queue.dropped
+            yield item
+
+    def _silence_text(self, delivered: int, waited_s: float) -> str:
+        if self.is_file:
+            return (f"{self._label}: the recording delivered no frame for {waited_s:g} s after "
+                    f"{delivered} frames (cut or damaged?)")
+        if delivered == 0:
+            return f"{self._label} opened but sent no frame within {waited_s:g} s: " + NO_DEVICE_CHECKS
+        return (f"{self._label} stopped sending frames (none for {waited_s:g} s after "
+                f"{delivered} frames): unplugged, or its USB link failed")
+
+    # -- closing ----------------------------------------------------------------------------
+    def close(self) -> None:
+        if self._closed:
+            return
+        self._closed = True
+        self._stop.set()
+        errors = []
+        if self._pipeline is not None:
+            try:
+                self._pipeline.stop()
+            except RuntimeError as exc:     # never started, or the camera is already gone
+                errors.append(_one_line(exc))
+            self._pipeline = None
+        for sensor in self._sensors:
+            for step in (sensor.stop, sensor.close):
+                try:
+                    step()
+                except RuntimeError as exc:
+                    errors.append(_one_line(exc))
+        self._sensors = []
+        self._device = None
+        if errors:
+            self.meta["close_errors"] = errors
+
+
+# -- recordings from frames (tests, benchmarks, conversions) ---------------------------------
+def write_recording(path: str | Path, frames: Sequence[tuple[float, np.ndarray]], k: Intrinsics,
+                    *, depth_scale_m: float = 0.001, name: str = "tracker synthetic",
+                    serial: str = "0000", settle_s: float = 0.5) -> int:
+    """Record (t_s, depth (H, W) uint16 in depth units) frames into a `.db3` with the SDK's
+    own `software_device` and `recorder`; returns the frames handed over."""
+    rs = bindings()
+    dev = rs.software_device()
+    sensor = dev.add_sensor("Depth")
+    intr = rs.intrinsics()
+    intr.width, intr.height = k.width, k.height
+    intr.fx, intr.fy, intr.ppx, intr.ppy = k.fx, k.fy, k.cx, k.cy
+    intr.model = rs.distortion.none
+    intr.coeffs = [0.0] * 5
+    vs = rs.video_stream()
+    vs.type, vs.index, vs.uid = rs.stream.depth, 0, 0
+    vs.width, vs.height, vs.fps, vs.bpp = k.width, k.height, 30, 2
+    vs.fmt = rs.format.z16
+    vs.intrinsics = intr
+    profile = sensor.add_video_stream(vs)
+    sensor.add_read_only_option(rs.option.depth_units, float(depth_scale_m))
+    dev.register_info(rs.camera_info.name, name)
+    dev.register_info(rs.camera_info.serial_number, serial)
+    recorder = rs.recorder(str(path), dev)
+    seen = [0]
+    done = threading.Event()
+
+    def count(_frame) -> None:
+        seen[0] += 1
+        if seen[0] >= len(frames):
+            done.set()
+    sensor.open(profile)
+    sensor.start(count)
+    vsp = profile.as_video_stream_profile()
+    keep = []               # the SDK reads the pixels after on_video_frame returns
+    for i, (t_s, depth) in enumerate(frames):
+        f = rs.software_video_frame()
+        keep.append(np.ascontiguousarray(depth, dtype=np.uint16))
+        f.pixels = keep[-1]
+        f.bpp, f.stride = 2, k.width * 2
+        f.timestamp = float(t_s) * 1000.0
+        f.domain = rs.timestamp_domain.hardware_clock
+        f.frame_number = i
+        f.profile = vsp
+        sensor.on_video_frame(f)
+    # The recorder writes from the sensor's thread: wait until every frame has passed it.
+    done.wait(settle_s + 0.01 * len(frames))
+    sensor.stop()
+    sensor.close()
+    del recorder
+    return len(frames)
+
+
+# -- factories named by the sources registry ------------------------------------------------
+def _options(options: dict[str, Any]) -> dict[str, Any]:
+    out = {k: options[k] for k in ("frame_timeout_s", "first_frame_timeout_s")
+           if options.get(k) is not None}
+    out["align_colour"] = bool(options.get("align_colour") or options.get("registered"))
+    out["filters"] = tuple(options.get("rs_filters") or ())
+    return out
+
+
+def open_device(serial: str, **options: Any) -> RealSenseSource:
+    """`--source realsense` / `realsense:SERIAL`."""
+    return RealSenseSource(serial, is_file=False, **_options(options))
+
+
+def open_file(path: str, **options: Any) -> RealSenseSource:
+    """`--source FILE.db3` / `FILE.bag`: a RealSense SDK recording."""
+    return RealSenseSource(path, is_file=True, **_options(options))
