@@ -37,7 +37,6 @@ def _runtime_missing() -> str | None:
 
 MISSING = _runtime_missing()
 needs_runtime = pytest.mark.skipif(MISSING is not None, reason=f"OpenNI2 runtime: {MISSING}")
-has_record_cli = importlib.util.find_spec("tracker.record") is not None
 
 
 def run_py(tmp_path: Path, code: str, *args: str, env_extra: dict | None = None,
@@ -336,7 +335,9 @@ def test_kinect_without_a_device_says_what_to_check(tmp_path):
     proc = run_py(tmp_path, GUARDED_OPEN, "kinect")
     assert proc.returncode == 2
     line = one_error_line(proc)
-    assert line.startswith("tracker: error: no OpenNI2 device found")
+    # `kinect` tries OpenNI2, then libfreenect: the line gives both reasons.
+    assert line.startswith("tracker: error: no Kinect: OpenNI2: no OpenNI2 device found")
+    assert "; libfreenect: " in line
     for what in ("lsusb", "udev", "libFreenectDriver.so", "libPS1080.so"):
         assert what in line
 
@@ -357,7 +358,6 @@ def test_bad_redist_folder_is_named(tmp_path):
 
 
 @needs_runtime
-@pytest.mark.skipif(not has_record_cli, reason="`tracker record` (tracker/record.py) is not in the tree yet")
 def test_record_cli_from_dummy(tmp_path):
     proc = run_tracker(tmp_path, "record", "--source", "openni:Dummy", "--out", "x.npz",
                        "--max-frames", "10")
