@@ -22,6 +22,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "controller": ("tracker.control.service", "the controller subscriber process"),
     "twin": ("tracker.control.twin_service", "the soft-robot digital twin process"),
     "sysid": ("tracker.sysid.cli", "system identification and control design"),
+    "devices": ("tracker.devices", "every camera backend, what it sees, and why one cannot be used"),
 }
 
 
