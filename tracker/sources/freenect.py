@@ -178,10 +178,10 @@ def intrinsics_nominal() -> Intrinsics:
     return Intrinsics(f, f, raw.WIDTH / 2.0, raw.HEIGHT / 2.0, raw.WIDTH, raw.HEIGHT)
 
 
-def _frame_array(buf: int, count: int, dtype) -> np.ndarray:
-    """A copy of `count` items at address `buf` (the library reuses its buffer)."""
+def _frame_view(buf: int, count: int, dtype) -> np.ndarray:
+    """`count` items at address `buf`: valid only inside the callback (the library reuses it)."""
     ctype = ctypes.c_uint16 if dtype == np.uint16 else ctypes.c_uint8
-    return np.ctypeslib.as_array((ctype * count).from_address(buf)).copy()
+    return np.ctypeslib.as_array((ctype * count).from_address(buf))
 
 
 class _Session:
@@ -377,8 +377,8 @@ class FreenectSource(Source):
 
         def on_depth(_dev, buf, ticks):
             try:
-                img = _frame_array(buf, raw.WIDTH * raw.HEIGHT, np.uint16).reshape(raw.HEIGHT, raw.WIDTH)
-                depth_mm = convert(img) if convert is not None else img
+                img = _frame_view(buf, raw.WIDTH * raw.HEIGHT, np.uint16).reshape(raw.HEIGHT, raw.WIDTH)
+                depth_mm = convert(img) if convert is not None else img.copy()   # both new arrays
                 frame = assembler.depth(depth_mm, int(ticks), time.monotonic())
                 if frame is not None:
                     deliver(frame)
@@ -388,7 +388,7 @@ class FreenectSource(Source):
         def on_video(_dev, buf, _ticks):
             try:
                 n = raw.WIDTH * raw.HEIGHT * 3
-                assembler.colour(_frame_array(buf, n, np.uint8).reshape(raw.HEIGHT, raw.WIDTH, 3))
+                assembler.colour(_frame_view(buf, n, np.uint8).reshape(raw.HEIGHT, raw.WIDTH, 3).copy())
             except BaseException as exc:
                 errors.append(exc)
         return on_depth, on_video, errors
