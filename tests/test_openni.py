@@ -22,6 +22,8 @@ from tracker.sources import openni_oni
 
 REPO = Path(__file__).resolve().parents[1]
 TIMEOUT_S = 60      # every runtime call runs in a child process under this limit
+# Every test here may start a child process: each is bounded (two child runs at most).
+pytestmark = pytest.mark.timeout(2 * TIMEOUT_S + 30)
 
 
 def _runtime_missing() -> str | None:
@@ -358,6 +360,7 @@ def test_bad_redist_folder_is_named(tmp_path):
 
 
 @needs_runtime
+@pytest.mark.slow
 def test_record_cli_from_dummy(tmp_path):
     proc = run_tracker(tmp_path, "record", "--source", "openni:Dummy", "--out", "x.npz",
                        "--max-frames", "10")
@@ -474,3 +477,88 @@ def test_oni_with_cropping_plays_without_a_copy(dummy_oni, tmp_path):
     data = np.load(tmp_path / "q.npz")
     assert data["depth"].shape == (10, 240, 320)
     check_dummy_depth(data["depth"])
+
+
+# -- the pure frame assembly the pump feeds ------------------------------------------------------
+from tracker.sources.assembly import FrameAssembler, FrameQueue, StampClock  # noqa: E402
+
+
+def test_timestamps_are_rebased_after_a_reset_and_duplicates_dropped():
+    clock = StampClock(1e6, 1 / 30, rebase_after_s=1.0)
+    a = FrameAssembler(2, 2, clock)
+    d = np.zeros((2, 2), np.uint16)
+    t = [a.depth(d, us, 0.0) for us in (5_000_000, 5_033_000)]
+    assert [f.t_s for f in t] == [5.0, 5.033]
+    assert a.depth(d, 5_033_000, 0.0) is None and a.stats.duplicates == 1      # repeated stamp
+    assert a.depth(d, 5_000_000, 0.0) is None                                  # 33 ms back: a duplicate
+    after_reset = a.depth(d, 0, 0.0)                                           # the clock restarted
+    assert after_reset.t_s == pytest.approx(5.033 + 1 / 30, abs=1e-6)
+    assert a.depth(d, 33_000, 0.0).t_s == pytest.approx(after_reset.t_s + 0.033)
+    assert a.stats.notes["timestamp_rebases"] == 1
+
+
+def test_mirrored_streams_are_flipped_and_colour_resized_onto_the_depth_grid():
+    a = FrameAssembler(4, 2, StampClock(1e6, 1 / 30), colour=True, mirror_depth=True,
+                       mirror_colour=True)
+    rgb = np.zeros((4, 8, 3), np.uint8)
+    rgb[:, :4] = 200                                   # left half bright, as the device sends it
+    a.colour(rgb)
+    depth = np.array([[1, 2, 3, 4], [5, 6, 7, 8]], np.uint16)
+    f = a.depth(depth, 0, 0.0)
+    np.testing.assert_array_equal(f.depth_mm, depth[:, ::-1])
+    assert f.rgb.shape == (2, 4, 3)
+    assert np.all(f.rgb[:, 2:] >= 150) and np.all(f.rgb[:, :2] <= 50)       # bright half now right
+
+
+def test_colour_that_never_starts_is_given_up_live_but_waited_for_in_a_file():
+    d = np.ones((2, 2), np.uint16)
+    live = FrameAssembler(2, 2, StampClock(1e6, 1 / 30), colour=True, colour_grace_s=1.0)
+    assert live.depth(d, 0, now_s=10.0) is None               # colour in every frame or none
+    assert live.depth(d, 33_000, now_s=10.9) is None
+    f = live.depth(d, 66_000, now_s=11.1)
+    assert f is not None and f.rgb is None and live.colour_given_up
+    assert "sent no frame" in live.stats.notes["colour"]
+    file = FrameAssembler(2, 2, StampClock(1e6, 1 / 30), colour=True, is_file=True)
+    assert file.depth(d, 0, now_s=0.0) is None and file.depth(d, 33_000, now_s=100.0) is None
+    file.colour(np.zeros((2, 2, 3), np.uint8))
+    assert file.depth(d, 66_000, now_s=100.1).rgb is not None
+
+
+def test_a_slow_consumer_of_a_live_camera_loses_the_oldest_frames_a_file_none():
+    import threading
+    live = FrameQueue(2, lossless=False)
+    for i in range(5):
+        live.post(i)
+    assert live.dropped == 3 and [live.get(0.1), live.get(0.1)] == [3, 4]
+    file = FrameQueue(1, lossless=True)
+    file.post("a")
+    stop = threading.Event()
+    threading.Timer(0.2, stop.set).start()
+    assert file.post("b", stop=stop, poll_s=0.05) is False     # waited for room, never dropped "a"
+    assert file.get(0.1) == "a" and file.dropped == 0
+
+
+def test_the_unplug_listener_ends_only_its_own_device():
+    err = oni_src.disconnect_error(b"usb://1/2", "usb://1/2", "kinect (openni:usb://1/2)")
+    assert isinstance(err, DeviceError) and str(err) == "kinect (openni:usb://1/2) was unplugged"
+    assert oni_src.disconnect_error(b"usb://9/9", "usb://1/2", "x") is None
+
+
+def test_jpeg_and_uyvy_colour():
+    import cv2
+    img = np.zeros((16, 32, 3), np.uint8)
+    img[:, :16] = (250, 10, 10)                        # RGB red left, blue right
+    img[:, 16:] = (10, 10, 250)
+    ok, jpeg = cv2.imencode(".jpg", cv2.cvtColor(img, cv2.COLOR_RGB2BGR), [cv2.IMWRITE_JPEG_QUALITY, 95])
+    assert ok
+    rgb = oni_src.colour_to_rgb(jpeg.reshape(-1), 32, 16, 32 * 3, oni_src.PF_JPEG)
+    away_from_edge = np.r_[0:12, 20:32]                # JPEG's chroma blurs the colour edge
+    assert np.abs(rgb.astype(int) - img)[:, away_from_edge].max() < 40
+    with pytest.raises(DeviceError, match="does not decode"):
+        oni_src.colour_to_rgb(np.frombuffer(b"\xff\xd8 not a jpeg", np.uint8), 32, 16, 96, oni_src.PF_JPEG)
+    # UYVY (OpenNI2's YUV422): U Y0 V Y1; grey where U = V = 128, and the luma order kept.
+    uyvy = np.array([[128, 60, 128, 200]], np.uint8)
+    grey = oni_src.colour_to_rgb(uyvy.reshape(-1), 2, 1, 4, oni_src.PF_YUV422)
+    assert grey.shape == (1, 2, 3)
+    assert np.all(np.abs(grey[0, 0].astype(int) - 60) <= 12) and np.all(grey[0, 1] > 190)
+    assert np.ptp(grey[0, 0].astype(int)) <= 2         # no colour cast: U and V were read right

@@ -46,6 +46,7 @@ import numpy as np
 from ..errors import DeviceError, InputError
 from ..recording import Frame, Intrinsics
 from . import openni_oni, openni_runtime
+from .assembly import END, FrameAssembler, FrameQueue, StampClock
 from .base import Source
 
 DEFAULT_MODE = "640x480@30"
@@ -184,12 +185,18 @@ def _one_line(exc: BaseException) -> str:
     return " ".join(" ".join(parts).split())
 
 
+def disconnect_error(event_uri: Any, watched_uri: str, label: str) -> DeviceError | None:
+    """What an OpenNI2 disconnect event means for the source watching `watched_uri`: its end
+    (a DeviceError to deliver) when it is that device, nothing otherwise."""
+    if _text(event_uri) == watched_uri:
+        return DeviceError(f"{label} was unplugged")
+    return None
+
+
 # -- the sources ----------------------------------------------------------------------------
-class _EndOfFile:
-    pass
-
-
-_EOF = _EndOfFile()
+# Open sources, closed at interpreter exit before the bindings' own exit hook unloads the
+# runtime: unloading under running streams crashed (a loop broken out of without close()).
+# The only module state here; the runtime itself is process-wide.
 _open_sources: "weakref.WeakSet[OpenNISource]" = weakref.WeakSet()
 _exit_hook_registered = False
 
@@ -223,7 +230,7 @@ class OpenNISource(Source):
         self._label = label or (uri if is_file else f"openni:{uri}")
         self._temp_dir = temp_dir
         # Bounded either way: a file's pump waits for the consumer, a live one drops the oldest.
-        self._queue: queue.Queue = queue.Queue(maxsize=QUEUE_FRAMES)
+        self._queue = FrameQueue(QUEUE_FRAMES, lossless=is_file)
         self._stop = threading.Event()
         self._pump: threading.Thread | None = None
         self._listener = None
@@ -231,7 +238,6 @@ class OpenNISource(Source):
         self._closed = False
         self._depth = self._colour = None
         self._device = None
-        self.dropped_frames = 0             # live frames a slow consumer did not take
         self.meta: dict = {}
         wanted = parse_mode(mode)
         self._openni2 = openni_runtime.acquire()
@@ -301,13 +307,19 @@ class OpenNISource(Source):
             parts.append(f"{self.n_frames} depth frames")
         self.description = ", ".join(parts)
 
+    @property
+    def dropped_frames(self) -> int:
+        """Live frames a slow consumer did not take."""
+        return self._queue.dropped
+
     def _open_error(self, exc: BaseException) -> DeviceError:
+        from openni.utils import OpenNIError
         text = _one_line(exc)
         if self.is_file:
             return DeviceError(f"{self._label}: OpenNI2 cannot open this recording ({text})")
         try:
             uris = [_text(u) for u in self._openni2.Device.enumerate_uris()]
-        except Exception:
+        except OpenNIError:
             uris = []
         present = ", ".join(f"openni:{u}" for u in uris) if uris else "none"
         return DeviceError(f"cannot open OpenNI2 device {self._label} ({text}); devices "
@@ -450,12 +462,12 @@ class OpenNISource(Source):
         timeout = self.first_frame_timeout_s
         while True:
             try:
-                item = self._queue.get(timeout=timeout)
+                item = self._queue.get(timeout)
             except queue.Empty:
                 if self._pump is not None and self._pump.is_alive() and self._pump_in_call():
                     openni_runtime.mark_wedged()
                 raise DeviceError(self._silence_text(index, timeout)) from None
-            if item is _EOF:
+            if item is END:
                 return
             if isinstance(item, BaseException):
                 raise item
@@ -490,44 +502,29 @@ class OpenNISource(Source):
         self._pump.start()
 
     def _listen_for_unplug(self) -> None:
+        from openni.utils import OpenNIError
         openni2 = self._openni2
         uri = self.meta["device"]["uri"]
-        source = self
+        label, post = self._label, self._post
 
         class Listener(openni2.DeviceListener):
             def on_disconnected(self, devinfo):
-                if _text(devinfo.uri) == uri:
-                    source._post(DeviceError(f"{source._label} was unplugged"), urgent=True)
+                error = disconnect_error(devinfo.uri, uri, label)
+                if error is not None:
+                    post(error, urgent=True)
         try:
             self._listener = Listener()
-        except Exception:       # no unplug events: the frame timeout still catches it
+        except OpenNIError as exc:      # no unplug events: the frame timeout still catches it
             self._listener = None
+            self.meta["unplug_events"] = f"unavailable ({_one_line(exc)})"
 
     def _pump_in_call(self) -> bool:
         since = self._in_call_since
         return since is not None and time.monotonic() - since > 2 * POLL_S + 1.0
 
     def _post(self, item, urgent: bool = False) -> None:
-        """Queue a frame, the end of the file or an error for `frames()`."""
-        if self.is_file:
-            while not self._stop.is_set():
-                try:
-                    self._queue.put(item, timeout=POLL_S)
-                    return
-                except queue.Full:
-                    continue
-            return
-        while True:
-            try:
-                self._queue.put_nowait(item)
-                return
-            except queue.Full:
-                try:
-                    self._queue.get_nowait()        # live: the oldest frame is the one to lose
-                    if not urgent:
-                        self.dropped_frames += 1
-                except queue.Empty:
-                    pass
+        """Queue a frame, the end of the file or an error for `frames()` (see FrameQueue)."""
+        self._queue.post(item, urgent=urgent, stop=self._stop, poll_s=POLL_S)
 
     def _run_pump(self) -> None:
         try:
@@ -539,15 +536,16 @@ class OpenNISource(Source):
                        urgent=True)
 
     def _pump_loop(self) -> None:
+        """The runtime-bound loop: wait, read, convert the bytes, hand over to the assembler."""
         openni2 = self._openni2
         depth, colour = self._depth, self._colour
         streams = [depth] + ([colour] if colour is not None else [])
-        depth_mode = self._depth_mode
-        latest_rgb: np.ndarray | None = None
-        first_depth_at: float | None = None
-        last_us: int | None = None
-        offset_us = 0
-        dt_us = int(round(1e6 / (depth_mode.fps or 30)))
+        mode = self._depth_mode
+        assembler = FrameAssembler(
+            mode.width, mode.height, StampClock(1e6, 1.0 / (mode.fps or 30), rebase_after_s=1.0),
+            colour=colour is not None, is_file=self.is_file, colour_grace_s=COLOUR_GRACE_S,
+            mirror_depth=self._mirror_flip.get("depth", False),
+            mirror_colour=self._mirror_flip.get("colour", False), label=self._label)
         while not self._stop.is_set():
             self._in_call_since = time.monotonic()
             ready = openni2.wait_for_any_stream(streams, POLL_S)
@@ -559,55 +557,23 @@ class OpenNISource(Source):
             try:
                 f = frame._frame
                 buf = _frame_bytes(f)
+                fmt = int(f.videoMode.pixelFormat)
                 if ready is colour:
-                    rgb = colour_to_rgb(buf, int(f.width), int(f.height), int(f.stride),
-                                        int(f.videoMode.pixelFormat))
-                    if self._mirror_flip.get("colour"):
-                        rgb = rgb[:, ::-1].copy()
-                    if rgb.shape[:2] != (depth_mode.height, depth_mode.width):
-                        import cv2
-                        rgb = cv2.resize(rgb, (depth_mode.width, depth_mode.height),
-                                         interpolation=cv2.INTER_LINEAR)
-                    latest_rgb = rgb
+                    assembler.colour(colour_to_rgb(buf, int(f.width), int(f.height), int(f.stride), fmt))
                     continue
-                depth_mm = depth_to_mm(buf, int(f.width), int(f.height), int(f.stride),
-                                       int(f.videoMode.pixelFormat))
-                ts_us = int(f.timestamp)
-                frame_index = int(f.frameIndex)
+                depth_mm = depth_to_mm(buf, int(f.width), int(f.height), int(f.stride), fmt)
+                ts_us, frame_index = int(f.timestamp), int(f.frameIndex)
             finally:
                 frame.close()
-            if self._mirror_flip.get("depth"):
-                depth_mm = depth_mm[:, ::-1].copy()
-            if depth_mm.shape != (depth_mode.height, depth_mode.width):
-                raise DeviceError(f"{self._label}: a depth frame of {depth_mm.shape[1]}x"
-                                  f"{depth_mm.shape[0]} in a {depth_mode} stream (cropping?)")
-            if first_depth_at is None:
-                first_depth_at = time.monotonic()
-            emit = True
-            if colour is not None and latest_rgb is None:
-                if self.is_file or time.monotonic() - first_depth_at <= COLOUR_GRACE_S:
-                    emit = False    # colour in every frame or in none: wait for the first
-                else:
-                    # A live colour stream that never starts must not hold depth back.
-                    colour.stop()
-                    streams, colour = [depth], None
-                    self.meta["colour"] = "the colour stream sent no frame; depth only"
-            # Device timestamps must rise: a reset or wraparound is re-based onto the
-            # running clock, a repeated stamp is a duplicate frame and is dropped.
-            stamp = ts_us + offset_us
-            if emit and last_us is not None and stamp <= last_us:
-                if last_us - stamp > 1_000_000:
-                    offset_us = last_us + dt_us - ts_us
-                    stamp = ts_us + offset_us
-                    self.meta["timestamp_rebases"] = self.meta.get("timestamp_rebases", 0) + 1
-                else:
-                    emit = False
-            if emit:
-                last_us = stamp
-                self._post(Frame(0, stamp / 1_000_000, depth_mm,
-                                 None if colour is None else latest_rgb))
+            out = assembler.depth(depth_mm, ts_us, time.monotonic())
+            if assembler.colour_given_up and colour is not None:
+                colour.stop()
+                streams, colour = [depth], None
+            self.meta.update(assembler.stats.notes)
+            if out is not None:
+                self._post(out)
             if self.is_file and self.n_frames and frame_index >= self.n_frames:
-                self._post(_EOF)
+                self._post(END)
                 return
 
     # -- closing ----------------------------------------------------------------------------
@@ -635,10 +601,12 @@ class OpenNISource(Source):
             self._temp_dir = None
 
     def _teardown_quietly(self) -> None:
+        from openni.utils import OpenNIError
         try:
             self._teardown()
-        except Exception:       # the frames are delivered; a failed release must not add a traceback
-            pass
+        except (OpenNIError, DeviceError, OSError) as exc:
+            # The frames are delivered; a failed release is noted, not raised.
+            self.meta["teardown_error"] = _one_line(exc)
 
     def _teardown(self) -> None:
         from openni.utils import OpenNIError
