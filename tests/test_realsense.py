@@ -30,10 +30,11 @@ RECORD = """
     from tracker.recording import RecordingReader
     from tracker.sources.realsense import write_recording
     src, out = sys.argv[1], sys.argv[2]
-    slow = len(sys.argv) > 3
+    slow = len(sys.argv) > 3 and sys.argv[3] == "slow"
+    colour = len(sys.argv) > 3 and sys.argv[3] == "colour"
     with RecordingReader(src) as r:
         k = r.header.intrinsics
-        frames = [(f.t_s, f.depth_mm) for f in r.frames()]
+        frames = [(f.t_s, f.depth_mm) + ((f.rgb,) if colour else ()) for f in r.frames()]
     if slow:        # hand frames over at 20 Hz, saying so, so the test can kill it mid-run
         import pyrealsense2 as rs
         handover = rs.software_sensor.on_video_frame
@@ -51,13 +52,15 @@ CAPTURE = """
     import numpy as np
     from tracker.sources import open_source
     spec, out = sys.argv[1], sys.argv[2]
-    filters = sys.argv[3:]
-    with open_source(spec, rs_filters=tuple(filters)) as src:
-        got = [(f.index, f.t_s, f.depth_mm) for f in src.frames()]
+    align = "align" in sys.argv[3:]
+    filters = [a for a in sys.argv[3:] if a != "align"]
+    with open_source(spec, rs_filters=tuple(filters), align_colour=align) as src:
+        got = [(f.index, f.t_s, f.depth_mm, f.rgb) for f in src.frames()]
         info = {"description": src.description, "meta": src.meta,
                 "k": list(src.intrinsics.as_array()), "live": src.live}
+    rgb = [g[3] for g in got if g[3] is not None]
     np.savez(out, index=np.array([g[0] for g in got]), t=np.array([g[1] for g in got]),
-             depth=np.stack([g[2] for g in got]))
+             depth=np.stack([g[2] for g in got]), rgb=np.stack(rgb) if rgb else np.zeros(0))
     print(json.dumps(info))
 """
 
@@ -225,6 +228,35 @@ def test_bad_recordings_are_one_line_exit_2(db3, tmp_path, name, damage, message
     assert proc.returncode == 2
     assert message in one_error_line(proc)
     assert not (tmp_path / "x.npz").exists()
+
+
+@needs_sdk
+@pytest.mark.timeout(2 * TIMEOUT_S)
+def test_align_colour_on_a_recording_with_colour(step_recording, tmp_path):
+    out = tmp_path / "colour.db3"
+    proc = run_py(tmp_path, RECORD, str(step_recording), str(out), "colour")
+    assert proc.returncode == 0, proc.stderr
+    plain = run_py(tmp_path, CAPTURE, str(out), str(tmp_path / "plain.npz"))
+    aligned = run_py(tmp_path, CAPTURE, str(out), str(tmp_path / "aligned.npz"), "align")
+    assert plain.returncode == 0 and aligned.returncode == 0, plain.stderr + aligned.stderr
+    assert "colour not registered to depth (use --align-colour): left out" in json.loads(
+        plain.stdout.splitlines()[-1])["description"]
+    info = json.loads(aligned.stdout.splitlines()[-1])
+    assert info["meta"]["align"] == "depth to colour"
+    assert info["meta"]["intrinsics_source"] == "the aligned colour stream's"
+    got = np.load(tmp_path / "aligned.npz")
+    with RecordingReader(step_recording) as rec:
+        hd = rec.header
+        frames = list(rec.frames())
+    assert np.load(tmp_path / "plain.npz")["rgb"].size == 0          # colour only when aligned
+    np.testing.assert_array_equal(got["index"], np.arange(hd.n_frames))
+    np.testing.assert_allclose(got["t"], hd.timestamps_s, atol=1e-9)
+    np.testing.assert_array_equal(got["rgb"], np.stack([f.rgb for f in frames]))
+    # Colour camera = depth camera here (same intrinsics, no offset): rs.align moves at most
+    # the pixels at depth edges, where its one-pixel footprints overlap.
+    for d, f in zip(got["depth"], frames):
+        if f.depth_mm.any():
+            assert np.mean(d == f.depth_mm) > 0.9
 
 
 @needs_sdk

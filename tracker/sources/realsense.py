@@ -95,7 +95,7 @@ class RealSenseSource(Source):
         self._want_colour = bool(colour) or self.align_colour
         self._stop = threading.Event()
         self._started = self._closed = False
-        self._device = self._pipeline = None
+        self._device = self._pipeline = self._align = None
         self._sensors: list = []
         self._queue = FrameQueue(QUEUE_FRAMES, lossless=is_file)
         self.table_plane = None
@@ -141,14 +141,21 @@ class RealSenseSource(Source):
             raise InputError(f"{path}: the recording holds no depth stream")
         if self.align_colour and colour_profile is None:
             raise InputError(f"{path}: --align-colour needs a colour stream; the recording has none")
-        if self.align_colour:
-            raise InputError(f"{path}: --align-colour plays live cameras only in this version "
-                             "(a recording's streams are played sensor by sensor, unsynchronised)")
+        if colour_profile is not None and colour_profile.format() != rs.format.rgb8:
+            raise InputError(f"{path}: colour is {colour_profile.format()}, only rgb8 is converted")
         self._depth_sensor, self._depth_profile = depth_sensor, depth_profile
         self._colour_sensor, self._colour_profile = colour_sensor, colour_profile
         self._depth_scale_m = self._scale_of(depth_sensor)
         vsp = depth_profile.as_video_stream_profile()
-        self.intrinsics = intrinsics_of(vsp.get_intrinsics())
+        grid = colour_profile if self.align_colour else depth_profile
+        self.intrinsics = intrinsics_of(grid.as_video_stream_profile().get_intrinsics())
+        if self.align_colour:
+            self._align = rs.align(rs.stream.color)
+            # The reader hands depth and colour over one by one; a processing block makes the
+            # frameset rs.align wants from a depth frame and the colour frame before it.
+            self._latest_colour = None
+            self._pair = rs.processing_block(self._make_pair)
+            self._pair.start(self._on_frameset)
         self.nominal_fps = float(depth_profile.fps() or 30)
         self.n_frames = None
         self._describe(vsp, colour_profile)
@@ -229,9 +236,27 @@ class RealSenseSource(Source):
             self.meta["timestamp_domain"] = str(frame.get_frame_timestamp_domain()).split(".")[-1]
         return int(round(frame.get_timestamp() * 1e6))
 
+    def _make_pair(self, depth, source) -> None:
+        colour = self._latest_colour
+        if colour is not None:
+            source.frame_ready(source.allocate_composite_frame([depth, colour]))
+
+    def _on_colour(self, frame) -> None:
+        """Playback: a colour frame, kept for the depth frames after it."""
+        frame.keep()
+        self._latest_colour = frame
+
     def _on_depth(self, frame) -> None:
         """Playback: one depth frame from the SDK's reader thread (waits for queue room)."""
         if self._stop.is_set():
+            return
+        if self.align_colour:
+            if self._latest_colour is None:
+                self._assembler.stats.waiting_for_colour += 1   # colour in every frame or none
+                return
+            for f in self._filters:         # filters on depth before alignment (the SDK's order)
+                frame = f.process(frame)
+            self._pair.invoke(frame)        # -> _on_frameset, on this thread
             return
         try:
             depth = self._depth_mm(frame.as_depth_frame())
@@ -247,7 +272,8 @@ class RealSenseSource(Source):
             self._queue.post(END, urgent=True, stop=self._stop)
 
     def _on_frameset(self, frame) -> None:
-        """Live: a frameset from the pipeline's thread (drops the oldest when the consumer lags)."""
+        """A frameset: live from the pipeline's thread (the oldest dropped when the consumer
+        lags), or a recording's depth + colour pair (waits for queue room)."""
         if self._stop.is_set():
             return
         try:
@@ -260,13 +286,17 @@ class RealSenseSource(Source):
             depth = fs.get_depth_frame()
             if not depth:
                 return
-            out = self._assembler.depth(self._depth_mm(depth), self._stamp_ticks(depth),
-                                        time.monotonic())
+            filters = self._filters if not (self.is_file and self.align_colour) else ()
+            for f in filters:
+                depth = f.process(depth)
+            out = self._assembler.depth(
+                z16_to_mm(np.asanyarray(depth.get_data()), self._depth_scale_m),
+                self._stamp_ticks(depth), time.monotonic())
             if out is not None:
-                self._queue.post(out)
-        except Exception as exc:
+                self._queue.post(out, stop=self._stop)
+        except Exception as exc:        # a callback must not raise into the SDK; ends the stream
             self._queue.post(DeviceError(f"{self._label}: a frame did not convert "
-                                         f"({_one_line(exc)})"), urgent=True)
+                                         f"({_one_line(exc)})"), urgent=True, stop=self._stop)
 
     # -- streaming --------------------------------------------------------------------------
     def frames(self) -> Iterator[Frame]:
@@ -282,6 +312,10 @@ class RealSenseSource(Source):
         if self.is_file:
             self._playback.set_status_changed_callback(self._on_status)
             try:
+                if self.align_colour:
+                    self._colour_sensor.open(self._colour_profile)
+                    self._sensors.append(self._colour_sensor)
+                    self._colour_sensor.start(self._on_colour)
                 self._depth_sensor.open(self._depth_profile)
                 self._sensors.append(self._depth_sensor)
                 self._depth_sensor.start(self._on_depth)
@@ -344,26 +378,45 @@ class RealSenseSource(Source):
 
 
 # -- recordings from frames (tests, benchmarks, conversions) ---------------------------------
-def write_recording(path: str | Path, frames: Sequence[tuple[float, np.ndarray]], k: Intrinsics,
-                    *, depth_scale_m: float = 0.001, name: str = "tracker synthetic",
-                    serial: str = "0000", settle_s: float = 0.5) -> int:
-    """Record (t_s, depth (H, W) uint16 in depth units) frames into a `.db3` with the SDK's
-    own `software_device` and `recorder`; returns the frames handed over."""
+def write_recording(path: str | Path, frames: Sequence[tuple], k: Intrinsics, *,
+                    depth_scale_m: float = 0.001, name: str = "tracker synthetic",
+                    serial: str = "0000", settle_s: float = 0.5,
+                    colour_from_depth_m: Sequence[float] = (0.0, 0.0, 0.0)) -> int:
+    """Record frames (t_s, depth (H, W) uint16 in depth units[, rgb (H, W, 3) uint8]) into a
+    `.db3` with the SDK's own `software_device` and `recorder`; returns the frames handed over.
+
+    With colour, the colour camera has the same intrinsics `k`, sits `colour_from_depth_m`
+    (m) from the depth camera, unrotated, and each colour frame is handed over just before
+    its depth frame, with the same stamp.
+    """
     rs = bindings()
     dev = rs.software_device()
-    sensor = dev.add_sensor("Depth")
-    intr = rs.intrinsics()
-    intr.width, intr.height = k.width, k.height
-    intr.fx, intr.fy, intr.ppx, intr.ppy = k.fx, k.fy, k.cx, k.cy
-    intr.model = rs.distortion.none
-    intr.coeffs = [0.0] * 5
-    vs = rs.video_stream()
-    vs.type, vs.index, vs.uid = rs.stream.depth, 0, 0
-    vs.width, vs.height, vs.fps, vs.bpp = k.width, k.height, 30, 2
-    vs.fmt = rs.format.z16
-    vs.intrinsics = intr
-    profile = sensor.add_video_stream(vs)
-    sensor.add_read_only_option(rs.option.depth_units, float(depth_scale_m))
+    with_colour = any(len(f) > 2 and f[2] is not None for f in frames)
+
+    def stream(sensor, kind, fmt, bpp, uid):
+        intr = rs.intrinsics()
+        intr.width, intr.height = k.width, k.height
+        intr.fx, intr.fy, intr.ppx, intr.ppy = k.fx, k.fy, k.cx, k.cy
+        intr.model = rs.distortion.none
+        intr.coeffs = [0.0] * 5
+        vs = rs.video_stream()
+        vs.type, vs.index, vs.uid = kind, 0, uid
+        vs.width, vs.height, vs.fps, vs.bpp = k.width, k.height, 30, bpp
+        vs.fmt = fmt
+        vs.intrinsics = intr
+        return sensor.add_video_stream(vs)
+    depth_sensor = dev.add_sensor("Depth")
+    depth_profile = stream(depth_sensor, rs.stream.depth, rs.format.z16, 2, 0)
+    depth_sensor.add_read_only_option(rs.option.depth_units, float(depth_scale_m))
+    sensors = [(depth_sensor, depth_profile)]
+    if with_colour:
+        colour_sensor = dev.add_sensor("Color")
+        colour_profile = stream(colour_sensor, rs.stream.color, rs.format.rgb8, 3, 1)
+        ex = rs.extrinsics()
+        ex.rotation = [1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+        ex.translation = [float(v) for v in colour_from_depth_m]
+        depth_profile.register_extrinsics_to(colour_profile, ex)
+        sensors.append((colour_sensor, colour_profile))
     dev.register_info(rs.camera_info.name, name)
     dev.register_info(rs.camera_info.serial_number, serial)
     recorder = rs.recorder(str(path), dev)
@@ -374,24 +427,31 @@ def write_recording(path: str | Path, frames: Sequence[tuple[float, np.ndarray]]
         seen[0] += 1
         if seen[0] >= len(frames):
             done.set()
-    sensor.open(profile)
-    sensor.start(count)
-    vsp = profile.as_video_stream_profile()
+    for sensor, profile in sensors:
+        sensor.open(profile)
+        sensor.start(count if sensor is depth_sensor else (lambda _f: None))
     keep = []               # the SDK reads the pixels after on_video_frame returns
-    for i, (t_s, depth) in enumerate(frames):
-        f = rs.software_video_frame()
-        keep.append(np.ascontiguousarray(depth, dtype=np.uint16))
-        f.pixels = keep[-1]
-        f.bpp, f.stride = 2, k.width * 2
-        f.timestamp = float(t_s) * 1000.0
-        f.domain = rs.timestamp_domain.hardware_clock
-        f.frame_number = i
-        f.profile = vsp
-        sensor.on_video_frame(f)
-    # The recorder writes from the sensor's thread: wait until every frame has passed it.
+    for i, frame in enumerate(frames):
+        t_s, depth = frame[0], frame[1]
+        rgb = frame[2] if len(frame) > 2 else None
+        parts = [(depth_sensor, depth_profile, np.ascontiguousarray(depth, dtype=np.uint16), 2)]
+        if with_colour and rgb is not None:
+            parts.insert(0, (colour_sensor, colour_profile, np.ascontiguousarray(rgb, dtype=np.uint8), 3))
+        for sensor, profile, pixels, bpp in parts:
+            f = rs.software_video_frame()
+            keep.append(pixels)
+            f.pixels = pixels
+            f.bpp, f.stride = bpp, k.width * bpp
+            f.timestamp = float(t_s) * 1000.0
+            f.domain = rs.timestamp_domain.hardware_clock
+            f.frame_number = i
+            f.profile = profile.as_video_stream_profile()
+            sensor.on_video_frame(f)
+    # The recorder writes from the sensors' threads: wait until every frame has passed it.
     done.wait(settle_s + 0.01 * len(frames))
-    sensor.stop()
-    sensor.close()
+    for sensor, _ in sensors:
+        sensor.stop()
+        sensor.close()
     del recorder
     return len(frames)
 
