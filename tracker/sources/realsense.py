@@ -95,7 +95,8 @@ class RealSenseSource(Source):
         self._want_colour = bool(colour) or self.align_colour
         self._stop = threading.Event()
         self._started = self._closed = False
-        self._device = self._pipeline = self._align = None
+        self._device = self._pipeline = self._align = self._assembler = None
+        self._depth_scale_m = 0.0
         self._sensors: list = []
         self._queue = FrameQueue(QUEUE_FRAMES, lossless=is_file)
         self.table_plane = None
@@ -174,13 +175,14 @@ class RealSenseSource(Source):
         cfg.enable_stream(rs.stream.depth, rs.format.z16, 30)
         if self._want_colour:
             cfg.enable_stream(rs.stream.color, rs.format.rgb8, 30)
+        self._align = rs.align(rs.stream.color) if self.align_colour else None
         self._pipeline = rs.pipeline()
+        # Framesets arriving before frames() is iterated are dropped (no assembler yet).
         profile = self._pipeline.start(cfg, self._on_frameset)
         self._device = profile.get_device()
         self._depth_scale_m = self._scale_of(self._device.first_depth_sensor())
         depth_profile = profile.get_stream(rs.stream.depth)
         colour_profile = profile.get_stream(rs.stream.color) if self._want_colour else None
-        self._align = rs.align(rs.stream.color) if self.align_colour else None
         grid = colour_profile if self.align_colour else depth_profile
         self.intrinsics = intrinsics_of(grid.as_video_stream_profile().get_intrinsics())
         self.nominal_fps = float(depth_profile.fps() or 30)
@@ -274,7 +276,7 @@ class RealSenseSource(Source):
     def _on_frameset(self, frame) -> None:
         """A frameset: live from the pipeline's thread (the oldest dropped when the consumer
         lags), or a recording's depth + colour pair (waits for queue room)."""
-        if self._stop.is_set():
+        if self._stop.is_set() or self._assembler is None:
             return
         try:
             fs = frame.as_frameset()
