@@ -205,6 +205,6 @@ def _hard_exit() -> None:
     for stream in (sys.stdout, sys.stderr):
         try:
             stream.flush()
-        except Exception:       # a closed stream must not stop the exit
-            pass
+        except (OSError, ValueError):   # a closed or broken stream must not stop the exit
+            continue
     os._exit(2)
