@@ -71,11 +71,11 @@ def layer_cost_ms(depth: np.ndarray, n: int = 200) -> dict[str, float]:
         src = disparity if name.startswith("fakenect") else depth
         a = FrameAssembler(depth.shape[1], depth.shape[0], StampClock(60e6, 1 / 30))
         q = FrameQueue(4, lossless=False)
-        t0 = time.perf_counter()
+        t0 = time.process_time()            # CPU time: the shared machine's load does not count
         for i in range(n):
             f = a.depth(convert(src), i * 2_000_000, 0.0)      # convert() copies out of the buffer
             q.post(f)
-        out[name] = (time.perf_counter() - t0) / n * 1e3
+        out[name] = (time.process_time() - t0) / n * 1e3
     return out
 
 
@@ -132,18 +132,17 @@ def main() -> int:
             n, wall, cpu = play(spec)
             assert n == n_frames, (label, n, n_frames)
             print(f"{label:<34}{n:>7}{n / wall:>10.0f}{wall / n * 1e3:>10.2f}{cpu / n * 1e3:>14.2f}")
-        print("source layer alone (copy, conversion, assembly, queue), ms/frame:")
+        print("source layer alone (copy, conversion, assembly, queue), CPU ms/frame:")
         for name, ms in layer_cost_ms(frames[len(frames) // 2][1]).items():
             print(f"  {name:<32}{ms:>8.3f}")
         print("RealSense SDK filters on the .db3:")
-        print(f"  {'filters':<28}{'ms/frame':>10}{'|h - truth| median':>20}{'p95 mm':>9}")
-        print(f"  {'(the .npz itself)':<28}{'':>10}{ref_med:>20.3f}{ref_p95:>9.3f}")
+        print(f"  {'filters':<28}{'CPU ms/frame':>13}{'|h - truth| median':>20}{'p95 mm':>9}")
+        print(f"  {'(the .npz itself)':<28}{'':>13}{ref_med:>20.3f}{ref_p95:>9.3f}")
         for filters in ((), ("spatial",), ("temporal",), ("hole-filling",),
                         ("spatial", "temporal", "hole-filling")):
-            n, wall, _ = play(str(tmp / "s.db3"), *filters, repeats=1)
+            n, _, cpu = play(str(tmp / "s.db3"), *filters, repeats=2)
             med, p95 = heights_vs_truth(str(tmp / "s.db3"), tmp / "rig.toml", truth, *filters)
-            ms = wall / n * 1e3
-            print(f"  {'+'.join(filters) or 'none':<28}{ms:>10.2f}{med:>20.3f}{p95:>9.3f}")
+            print(f"  {'+'.join(filters) or 'none':<28}{cpu / n * 1e3:>13.2f}{med:>20.3f}{p95:>9.3f}")
     return 0
 
 
