@@ -1,9 +1,8 @@
-"""Camera frame assembly with no device in it: clocks, mirroring, colour pairing and the read-ahead queue.
+"""Camera frame assembly with no device in it: clocks, mirroring, colour pairing and the read-ahead queue."""
 
-Every camera source (OpenNI2, libfreenect, RealSense) feeds what its runtime hands over
-into these pure parts, so their behaviour is tested on arrays; the device-bound loops stay
-a few lines that read, convert and call `FrameAssembler.depth` / `.colour`.
-"""
+# Every camera source (OpenNI2, libfreenect, RealSense) feeds what its runtime hands over
+# into these pure parts, so their behaviour is tested on arrays; the device-bound loops stay
+# a few lines that read, convert and call FrameAssembler.depth / .colour.
 
 from __future__ import annotations
 

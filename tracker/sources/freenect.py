@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import ctypes
 import os
+import queue
 import re
 import shutil
 import subprocess
@@ -422,11 +423,10 @@ class FreenectSource(Source):
         self._pump.start()
         index = 0
         timeout = self.first_frame_timeout_s
-        import queue as _queue
         while True:
             try:
                 item = q.get(timeout)
-            except _queue.Empty:
+            except queue.Empty:
                 raise DeviceError(self._silence_text(index, timeout)) from None
             if item is END:
                 return
