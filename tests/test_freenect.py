@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import csv
+import importlib.util
 import os
 import subprocess
 import sys
@@ -316,6 +317,7 @@ def test_kinect_with_no_device_names_both_backends(tmp_path):
     assert "no Kinect: OpenNI2:" in line and "; libfreenect:" in line
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(TIMEOUT_S)
 def test_synth_refuses_a_dump_it_cannot_write_before_rendering(tmp_path):
     proc = run("synth", "--out", "x.npz", "--size", "320x240", "--fakenect", "d", cwd=tmp_path)
@@ -325,3 +327,37 @@ def test_synth_refuses_a_dump_it_cannot_write_before_rendering(tmp_path):
     proc = run("synth", "--out", "x.npz", "--fakenect", "full", cwd=tmp_path)
     assert proc.returncode == 2 and "not an empty folder" in one_error_line(proc)
     assert not (tmp_path / "x.npz").exists()
+
+
+@needs_fakenect
+@pytest.mark.slow
+@pytest.mark.timeout(3 * TIMEOUT_S)
+@pytest.mark.skipif(importlib.util.find_spec("pyrealsense2") is None, reason="pyrealsense2 is not installed")
+def test_one_scene_agrees_across_npz_fakenect_and_realsense(scene):
+    """The issue's target: the same heights from the .npz, the fakenect dump (within the raw
+    quantisation) and a RealSense recording of it (within 0.05 mm, lossless)."""
+    folder = scene["folder"]
+    rec = subprocess.run([sys.executable, "-c", (
+        "import sys\n"
+        "from tracker.recording import RecordingReader\n"
+        "from tracker.sources.realsense import write_recording\n"
+        "with RecordingReader(sys.argv[1]) as r:\n"
+        "    k = r.header.intrinsics; frames = [(f.t_s, f.depth_mm) for f in r.frames()]\n"
+        "print(write_recording(sys.argv[2], frames, k))\n"), str(scene["npz"]), "scene.db3"],
+        cwd=folder, capture_output=True, text=True, timeout=TIMEOUT_S,
+        env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert rec.returncode == 0, rec.stderr
+    rows = {}
+    for name, spec in (("fakenect", "dump/INDEX.txt"), ("realsense", "scene.db3")):
+        proc = run("--source", spec, "--fast", "--no-zenoh", "--quiet", "--csv", f"{name}.csv",
+                   "--calib", str(scene["calib"]), cwd=folder)
+        assert proc.returncode == 0, proc.stderr
+        rows[name] = read_csv(folder / f"{name}.csv")
+    ref = scene["npz_rows"]
+    bound = height_bound_mm(scene["depth"])
+    for name, tol in (("fakenect", bound), ("realsense", 0.05)):
+        assert len(rows[name]) == len(ref), name
+        for r, n in zip(rows[name], ref):
+            assert r["status"] == n["status"] and abs(float(r["t"]) - float(n["t"])) < 1e-6
+            if n["height_mm"]:
+                assert abs(float(r["height_mm"]) - float(n["height_mm"])) <= tol, name

@@ -119,6 +119,7 @@ def test_filters_by_name_in_canonical_order():
         rs_src.make_filters(rs, ["median"])
 
 
+@pytest.mark.slow
 # -- playback ----------------------------------------------------------------------------------
 @needs_sdk
 @pytest.mark.timeout(2 * TIMEOUT_S)
@@ -230,6 +231,7 @@ def test_bad_recordings_are_one_line_exit_2(db3, tmp_path, name, damage, message
     assert not (tmp_path / "x.npz").exists()
 
 
+@pytest.mark.slow
 @needs_sdk
 @pytest.mark.timeout(2 * TIMEOUT_S)
 def test_align_colour_on_a_recording_with_colour(step_recording, tmp_path):
