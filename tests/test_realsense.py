@@ -119,8 +119,8 @@ def test_filters_by_name_in_canonical_order():
         rs_src.make_filters(rs, ["median"])
 
 
-@pytest.mark.slow
 # -- playback ----------------------------------------------------------------------------------
+@pytest.mark.slow
 @needs_sdk
 @pytest.mark.timeout(2 * TIMEOUT_S)
 def test_db3_plays_every_frame_in_order_with_recorded_stamps(db3, step_recording, tmp_path):
