@@ -81,7 +81,7 @@ class RealSenseSource(Source):
     """A RealSense camera or recording; see the module docstring."""
 
     def __init__(self, target: str, *, is_file: bool, align_colour: bool = False,
-                 filters: Sequence[str] = (), colour: bool = True, frame_timeout_s: float = 2.0,
+                 filters: Sequence[str] = (), frame_timeout_s: float = 2.0,
                  first_frame_timeout_s: float = 5.0):
         self.rs = rs = bindings()
         self.is_file = is_file
@@ -92,7 +92,8 @@ class RealSenseSource(Source):
         self.align_colour = bool(align_colour)
         self.filter_names = [n for n in FILTER_NAMES if n in filters]
         self._filters = make_filters(rs, filters)
-        self._want_colour = bool(colour) or self.align_colour
+        # Colour is not on the depth grid unless aligned: without alignment it is left out.
+        self._want_colour = self.align_colour
         self._stop = threading.Event()
         self._started = self._closed = False
         self._device = self._pipeline = self._align = self._assembler = None
@@ -136,13 +137,13 @@ class RealSenseSource(Source):
                 st = prof.stream_type()
                 if st == rs.stream.depth and depth_profile is None:
                     depth_sensor, depth_profile = sensor, prof
-                elif st == rs.stream.color and colour_profile is None and self._want_colour:
+                elif st == rs.stream.color and colour_profile is None:
                     colour_sensor, colour_profile = sensor, prof
         if depth_profile is None:
             raise InputError(f"{path}: the recording holds no depth stream")
         if self.align_colour and colour_profile is None:
             raise InputError(f"{path}: --align-colour needs a colour stream; the recording has none")
-        if colour_profile is not None and colour_profile.format() != rs.format.rgb8:
+        if self.align_colour and colour_profile.format() != rs.format.rgb8:
             raise InputError(f"{path}: colour is {colour_profile.format()}, only rgb8 is converted")
         self._depth_sensor, self._depth_profile = depth_sensor, depth_profile
         self._colour_sensor, self._colour_profile = colour_sensor, colour_profile
