@@ -347,6 +347,10 @@ class FreenectSource(Source):
         self.meta["registration"] = "depth to colour" if registered else "none"
         self.meta["intrinsics_source"] = ("libfreenect's nominal Kinect v1 depth pinhole "
                                           f"(f = {raw.FOCAL_PX:.1f} px)")
+        if registered:
+            # libfreenect reports no colour intrinsics; a --calib file with measured ones wins.
+            self.meta["intrinsics_source"] += (": registered depth sits on the colour camera's "
+                                               "grid (f ~525 px), so calibrate with --calib")
         self._depth_format = depth_format
         self._colour = bool(registered)
         parts = [f"{self._label}: libfreenect{' (fakenect)' if lib.is_fakenect else ''}, "
