@@ -309,9 +309,10 @@ def test_no_kinect_is_exit_2_within_5_s_saying_what_to_check(tmp_path):
             assert what in line
 
 
-@pytest.mark.timeout(TIMEOUT_S)
-def test_kinect_with_no_device_names_both_backends(tmp_path):
-    proc = run("--source", "kinect", "--no-zenoh", env_extra={"LD_LIBRARY_PATH": ""}, cwd=tmp_path)
+@pytest.mark.timeout(10)
+def test_kinect_with_no_device_names_both_backends_within_5_s(tmp_path):
+    proc = run("--source", "kinect", "--no-zenoh", env_extra={"LD_LIBRARY_PATH": ""}, cwd=tmp_path,
+               timeout=5)
     assert proc.returncode == 2, proc.stderr
     line = one_error_line(proc)
     assert "no Kinect: OpenNI2:" in line and "; libfreenect:" in line
