@@ -140,6 +140,10 @@ class Library:
         return out
 
 
+# fakenect keeps its place in INDEX.txt in C statics: one dump per process, as the library allows.
+_fakenect_played: list[str] = []
+
+
 def fakenect_library_path() -> Path | None:
     """Debian's fakenect libfreenect.so.0.5 (libfreenect0.5 ships it), if installed."""
     try:
@@ -287,6 +291,7 @@ class FreenectSource(Source):
         self.first_frame_timeout_s = max(float(first_frame_timeout_s), self.frame_timeout_s)
         self._label = label or (dump if self.is_file else f"freenect:{arg or 0}")
         self._temp_dir: Path | None = None
+        self._saved_fakenect_path: str | None = None
         self._session: _Session | None = None
         self._pump: threading.Thread | None = None
         self._stop = threading.Event()
@@ -311,10 +316,16 @@ class FreenectSource(Source):
             if path is None:
                 raise DeviceError(f"{dump}: fakenect (Debian's libfreenect0.5) is not installed; "
                                   + INSTALL_TEXT)
+            if _fakenect_played:
+                raise InputError(f"{dump}: this process already played {_fakenect_played[0]} "
+                                 "through fakenect, which plays one dump per process")
+            _fakenect_played.append(dump)
             lib = Library(str(path))
             self._temp_dir = Path(tempfile.mkdtemp(prefix="tracker-fakenect-"))
             _unpaced_links(self._dump, self._temp_dir)
-            # fakenect reads FAKENECT_PATH when it first opens INDEX.txt, in this process.
+            # fakenect reads FAKENECT_PATH when it first opens INDEX.txt (first process_events);
+            # the user's value comes back on close.
+            self._saved_fakenect_path = os.environ.get("FAKENECT_PATH")
             os.environ["FAKENECT_PATH"] = str(self._temp_dir)
         else:
             lib = Library()
@@ -484,6 +495,10 @@ class FreenectSource(Source):
         if self._temp_dir is not None:
             shutil.rmtree(self._temp_dir, ignore_errors=True)
             self._temp_dir = None
+            if self._saved_fakenect_path is None:
+                os.environ.pop("FAKENECT_PATH", None)
+            else:
+                os.environ["FAKENECT_PATH"] = self._saved_fakenect_path
 
 
 def _unpaced_links(dump: raw.Dump, folder: Path) -> None:
