@@ -248,6 +248,8 @@ def test_calib_modes_choose_what_the_file_carries(tmp_path, calib, plane, height
 
 def test_every_motion_stays_in_the_papers_ranges():
     for name, motion in MOTIONS.items():
+        if name == "six":
+            continue  # the 6-DoF motion has its own ranges (tests/test_synth_pose.py)
         poses = [motion(t, 20.0) for t in np.arange(0.0, 20.0, 0.1)]
         lift = np.array([p.lift_mm for p in poses])
         assert lift.min() >= 0.0 and lift.max() <= 8.1 + 1e-9, name

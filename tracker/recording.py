@@ -51,6 +51,8 @@ class Frame:
     depth_mm: np.ndarray
     rgb: np.ndarray | None = None
     truth_height_mm: float = float("nan")
+    # Synthetic truth: (4, 4) float64 camera_from_head (head-model mm -> camera mm), or None.
+    truth_camera_from_head: np.ndarray | None = None
 
 
 @dataclass
@@ -65,6 +67,7 @@ class Header:
     table_plane: np.ndarray | None = None
     camera_height_mm: float | None = None
     truth_height_mm: np.ndarray | None = None
+    truth_camera_from_head: np.ndarray | None = None  # (N, 4, 4) float64
     has_rgb: bool = False
     meta: dict = field(default_factory=dict)
 
@@ -158,7 +161,7 @@ class RecordingReader:
         if missing:
             raise _fail(self.path, f"missing required member(s): {', '.join(missing)}")
         known = ("format_version", "depth", "timestamps", "intrinsics", "rgb", "table_plane",
-                 "camera_height_mm", "truth_height_mm", "meta")
+                 "camera_height_mm", "truth_height_mm", "truth_camera_from_head", "meta")
         return {k: _Member(self._zf, members[k], self.path) for k in known if k in members}
 
     def _check(self, name: str, kinds: str, shape: tuple | None, dtype_text: str) -> _Member:
@@ -220,6 +223,9 @@ class RecordingReader:
             header.camera_height_mm = ch
         if "truth_height_mm" in self._members:
             header.truth_height_mm = self._check("truth_height_mm", "f", (n,), "float64").load()
+        if "truth_camera_from_head" in self._members:
+            poses = self._check("truth_camera_from_head", "f", (n, 4, 4), "float64").load()
+            header.truth_camera_from_head = check_rigid(poses, f"{p}: truth_camera_from_head")
         if "meta" in self._members:
             m = self._members["meta"]
             if m.dtype.kind not in "US" or m.shape != ():
@@ -251,6 +257,7 @@ class RecordingReader:
         c_bytes = hd.height * hd.width * 3
         d_dtype = depth_m.dtype
         truth = hd.truth_height_mm
+        poses = hd.truth_camera_from_head
         try:
             with depth_m.open_data() as dfp, (rgb_m.open_data() if rgb_m else nullcontext()) as cfp:
                 for i in range(hd.n_frames):
@@ -267,7 +274,8 @@ class RecordingReader:
                             raise _fail(self.path, f"truncated archive: rgb ends at frame {i}")
                         rgb = np.frombuffer(cbuf, dtype=np.uint8).reshape(hd.height, hd.width, 3)
                     t = float(hd.timestamps_s[i])
-                    yield Frame(i, t, depth, rgb, float(truth[i]) if truth is not None else float("nan"))
+                    yield Frame(i, t, depth, rgb, float(truth[i]) if truth is not None else float("nan"),
+                                None if poses is None else poses[i])
         except (zipfile.BadZipFile, EOFError, OSError) as exc:
             raise _fail(self.path, f"corrupt archive while playing ({exc})") from None
 
@@ -278,10 +286,12 @@ class RecordingReader:
         depth = np.ascontiguousarray(self._members["depth"].load(), dtype=np.uint16)
         rgb = self._members["rgb"].load() if hd.has_rgb else None
         truth = hd.truth_height_mm
+        poses = hd.truth_camera_from_head
         for i in range(hd.n_frames):
             yield Frame(i, float(hd.timestamps_s[i]), depth[i],
                         None if rgb is None else np.ascontiguousarray(rgb[i]),
-                        float(truth[i]) if truth is not None else float("nan"))
+                        float(truth[i]) if truth is not None else float("nan"),
+                        None if poses is None else poses[i])
 
     def close(self) -> None:
         self._zf.close()
@@ -311,6 +321,25 @@ def check_plane(plane: np.ndarray, where: str) -> np.ndarray:
         raise RecordingError(f"{where}: table_plane puts the camera at {plane[3]:.1f} mm, below "
                              "the table: (a, b, c) must point from the table toward the camera")
     return plane
+
+
+def check_rigid(poses: np.ndarray, where: str, tol: float = 1e-6) -> np.ndarray:
+    """Check rigid motions (..., 4, 4) float64: finite, rotation orthonormal with det +1
+    (within `tol`), last row 0 0 0 1; returns them as float64."""
+    poses = np.asarray(poses, dtype=np.float64)
+    if poses.shape[-2:] != (4, 4):
+        raise RecordingError(f"{where}: must be 4x4 matrices, got shape {poses.shape}")
+    if not np.all(np.isfinite(poses)):
+        raise RecordingError(f"{where}: holds NaN or infinite values")
+    r = poses[..., :3, :3]
+    ortho = np.abs(np.swapaxes(r, -1, -2) @ r - np.eye(3)).max(axis=(-2, -1), initial=0.0)
+    det = np.linalg.det(r) if r.size else np.ones(poses.shape[:-2])
+    last = np.abs(poses[..., 3, :] - np.array([0.0, 0.0, 0.0, 1.0])).max(axis=-1, initial=0.0)
+    bad = np.flatnonzero(((ortho > tol) | (np.abs(det - 1.0) > tol) | (last > 0)).reshape(-1))
+    if bad.size:
+        raise RecordingError(f"{where}: matrix {int(bad[0])} is not a rigid motion "
+                             "(rotation not orthonormal with det +1, or last row not 0 0 0 1)")
+    return poses
 
 
 PARTIAL_HEADER = "header.json"
@@ -352,13 +381,17 @@ class RecordingWriter:
         self._depth = open(self._tmp / "depth.raw", "wb")
         self._rgb: IO[bytes] | None = None
         self._has_rgb: bool | None = None
+        self._pose: IO[bytes] | None = None
+        self._has_pose: bool | None = None
         # Unbuffered: a frame counts once its record is on disk, after its pixels are.
         self._frames = open(self._tmp / "frames.raw", "wb", buffering=0)
         self._last_t: float | None = None
         self._closed = False
 
     def append(self, depth_mm: np.ndarray, t_s: float, rgb: np.ndarray | None = None,
-               truth_height_mm: float | None = None) -> None:
+               truth_height_mm: float | None = None,
+               truth_camera_from_head: np.ndarray | None = None) -> None:
+        """Add one frame; `truth_camera_from_head` (4, 4) is in every frame or in none."""
         k = self.intrinsics
         if depth_mm.shape != (k.height, k.width):
             raise RecordingError(f"frame {self.n_frames}: depth is {depth_mm.shape}, the "
@@ -371,12 +404,28 @@ class RecordingWriter:
                 self._rgb = open(self._tmp / "rgb.raw", "wb")
         if (rgb is not None) != self._has_rgb:
             raise RecordingError(f"frame {self.n_frames}: colour must be in every frame or in none")
+        if self._has_pose is None:
+            self._has_pose = truth_camera_from_head is not None
+            if self._has_pose:
+                self._pose = open(self._tmp / "camera_from_head.raw", "wb")
+        if (truth_camera_from_head is not None) != self._has_pose:
+            raise RecordingError(f"frame {self.n_frames}: truth_camera_from_head must be in every "
+                                 "frame or in none")
+        if truth_camera_from_head is not None:
+            pose = check_rigid(truth_camera_from_head, f"frame {self.n_frames}: truth_camera_from_head")
+            if pose.shape != (4, 4):
+                raise RecordingError(f"frame {self.n_frames}: truth_camera_from_head is "
+                                     f"{pose.shape}, expected (4, 4)")
         self._depth.write(np.ascontiguousarray(depth_mm, dtype="<u2").tobytes())
         self._depth.flush()
         if rgb is not None:
             assert self._rgb is not None
             self._rgb.write(np.ascontiguousarray(rgb, dtype=np.uint8).tobytes())
             self._rgb.flush()
+        if truth_camera_from_head is not None:
+            assert self._pose is not None
+            self._pose.write(np.ascontiguousarray(pose, dtype="<f8").tobytes())
+            self._pose.flush()
         truth = float("nan") if truth_height_mm is None else float(truth_height_mm)
         self._frames.write(_FRAME_RECORD.pack(float(t_s), truth))
         self._last_t = float(t_s)
@@ -387,7 +436,7 @@ class RecordingWriter:
         if self._closed:
             return self.path if self.n_frames else None
         self._closed = True
-        for fp in (self._depth, self._rgb, self._frames):
+        for fp in (self._depth, self._rgb, self._pose, self._frames):
             if fp is not None:
                 fp.close()
         try:
@@ -401,7 +450,7 @@ class RecordingWriter:
     def abort(self) -> None:
         """Throw the partial recording away."""
         self._closed = True
-        for fp in (self._depth, self._rgb, self._frames):
+        for fp in (self._depth, self._rgb, self._pose, self._frames):
             if fp is not None:
                 fp.close()
         shutil.rmtree(self._tmp, ignore_errors=True)
@@ -433,6 +482,10 @@ def _assemble(tmp: Path, out: Path, n_frames: int | None = None) -> int:
     has_rgb = rgb_raw.exists()
     if has_rgb:
         n = min(n, rgb_raw.stat().st_size // (3 * frame_px))
+    pose_raw = tmp / "camera_from_head.raw"
+    has_pose = pose_raw.exists()
+    if has_pose:
+        n = min(n, pose_raw.stat().st_size // (16 * 8))
     if n_frames is not None:
         n = min(n, n_frames)
     if n == 0:
@@ -471,6 +524,10 @@ def _assemble(tmp: Path, out: Path, n_frames: int | None = None) -> int:
             small("camera_height_mm", np.array(float(hd["camera_height_mm"])))
         if not np.all(np.isnan(truth)):
             small("truth_height_mm", truth)
+        if has_pose:
+            with open(pose_raw, "rb") as fp:
+                small("truth_camera_from_head",
+                      np.frombuffer(fp.read(n * 16 * 8), dtype="<f8").reshape(n, 4, 4).astype(np.float64))
         small("meta", np.array(json.dumps(hd.get("meta") or {})))
     os.replace(part, out)
     return n

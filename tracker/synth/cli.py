@@ -25,7 +25,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="length, s (default 10)")
     parser.add_argument("--motion", default="step", choices=list(MOTIONS),
                         help="head motion: step 245.1->253.2 mm at 30%% of the recording, sine "
-                             "lift, flexion +-4 deg, slide +-12 mm, still, or mix (default step)")
+                             "lift, flexion +-4 deg, slide +-12 mm, still, mix, or six (+-12 mm and "
+                             "+-5 deg on every axis) (default step)")
     parser.add_argument("--camera-height-mm", type=float, default=710.0,
                         help="optical centre above the table, mm (default 710)")
     parser.add_argument("--tilt-deg", type=float, default=0.0, help="camera tilt, deg (default 0)")

@@ -1,4 +1,4 @@
-"""Head motions over time: the paper's step, sines, flexion, sliding, still, and a mix."""
+"""Head motions over time: the paper's step, sines, flexion, sliding, still, a mix, and 6-DoF."""
 
 from __future__ import annotations
 
@@ -54,8 +54,24 @@ def mix(t_s: float, duration_s: float) -> HeadPose:
                     slide_mm=8.0 * math.sin(2.0 * math.pi * t_s / 7.0 + 1.0))
 
 
+SIX_TRANSLATION_MM = 12.0
+SIX_ROTATION_DEG = 5.0
+# Periods, s, with no small common multiple, so the six axes never move in lock-step and a
+# recording visits many combinations of signs.
+SIX_PERIODS_S = {"tx_mm": 7.7, "slide_mm": 10.3, "lift_mm": 6.1,
+                 "roll_deg": 5.3, "pitch_deg": 16.1, "yaw_deg": 4.3}
+
+
+def six(t_s: float, duration_s: float) -> HeadPose:
+    """All six degrees of freedom at once: +-12 mm on x, y (slide) and z (lift), +-5 deg of
+    roll, pitch and yaw about the rest nose tip; sines of incommensurate periods 4.3-16.1 s,
+    at rest at t = 0."""
+    amp = {k: SIX_TRANSLATION_MM if k.endswith("_mm") else SIX_ROTATION_DEG for k in SIX_PERIODS_S}
+    return HeadPose(**{k: amp[k] * math.sin(2.0 * math.pi * t_s / p) for k, p in SIX_PERIODS_S.items()})
+
+
 MOTIONS: dict[str, Motion] = {"step": step, "sine": sine, "flexion": flexion, "slide": slide,
-                              "still": still, "mix": mix}
+                              "still": still, "mix": mix, "six": six}
 
 
 def get_motion(name: str) -> Motion:

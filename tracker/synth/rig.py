@@ -37,16 +37,44 @@ ALBEDO = np.array([
 
 @dataclass(frozen=True)
 class HeadPose:
-    """Pose of the head relative to its rest pose on the pillow.
+    """Pose of the head relative to its rest pose, in the rig's world (table) frame.
 
-    `lift_mm` raises the head vertically (the air bladder), `flexion_deg` rotates it about
-    the lateral neck axis (positive: chin toward the chest), `slide_mm` moves it along the
-    body axis, along the pillow (positive: toward the crown).
+    World frame (see KinectRig): x lateral (image right), y along the body toward the
+    crown, z the table's normal toward the camera. For an untilted camera it is the
+    table frame of spec/messages.md.
+
+    - `lift_mm` moves the head along z (the air bladder), `slide_mm` along y (along the
+      pillow, positive toward the crown), `tx_mm` along x.
+    - `flexion_deg` rotates it about the lateral neck axis (positive: chin toward the chest).
+    - `roll_deg`, `pitch_deg`, `yaw_deg` rotate it about the rest nose tip, about the world
+      x, y and z axes, right-handed, as R = Rz(yaw) Ry(pitch) Rx(roll) (spec/messages.md's
+      head pose). Supine: roll nods, pitch turns the face to a side, yaw turns it in the
+      image plane.
+
+    Applied in this order: flexion, then the rotation about the rest tip, then the
+    translation (tx_mm, slide_mm, lift_mm). So with no flexion, (tx_mm, slide_mm, lift_mm)
+    is exactly the nose tip's displacement and (roll, pitch, yaw) the head's rotation.
     """
 
     lift_mm: float = 0.0
     flexion_deg: float = 0.0
     slide_mm: float = 0.0
+    tx_mm: float = 0.0
+    roll_deg: float = 0.0
+    pitch_deg: float = 0.0
+    yaw_deg: float = 0.0
+
+    def values(self) -> tuple[float, ...]:
+        return (self.lift_mm, self.flexion_deg, self.slide_mm, self.tx_mm, self.roll_deg,
+                self.pitch_deg, self.yaw_deg)
+
+
+def rotation_rpy(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll), (3, 3), angles in degrees, right-handed."""
+    rx = _rot_axis([1.0, 0.0, 0.0], np.radians(roll_deg))
+    ry = _rot_axis([0.0, 1.0, 0.0], np.radians(pitch_deg))
+    rz = _rot_axis([0.0, 0.0, 1.0], np.radians(yaw_deg))
+    return rz @ ry @ rx
 
 
 def _rot_axis(axis: np.ndarray, angle_rad: float) -> np.ndarray:
@@ -256,13 +284,34 @@ class KinectRig:
     # -- the head ---------------------------------------------------------------------------------
     def head_transform(self, pose: HeadPose) -> tuple[np.ndarray, np.ndarray]:
         """World-from-head rotation (3, 3) and translation (3,) mm for `pose`."""
-        if not all(np.isfinite([pose.lift_mm, pose.flexion_deg, pose.slide_mm])):
+        if not all(np.isfinite(pose.values())):
             raise InputError(f"head pose must be finite numbers, got {pose}")
         r = _rot_axis([1.0, 0.0, 0.0], np.radians(pose.flexion_deg))
         a = self.head.neck_axis_mm
-        # Rotate about the neck axis point a, then place at rest and apply lift and slide.
-        t = a - r @ a + self._head_rest_t + np.array([0.0, pose.slide_mm, pose.lift_mm])
-        return r, t
+        # Rotate about the neck axis point a, then place at rest.
+        t = a - r @ a + self._head_rest_t
+        if pose.roll_deg or pose.pitch_deg or pose.yaw_deg:
+            # Then about the rest nose tip c (world): p -> R6 (p - c) + c.
+            c = self.head.nose_tip_mm + self._head_rest_t
+            r6 = rotation_rpy(pose.roll_deg, pose.pitch_deg, pose.yaw_deg)
+            r, t = r6 @ r, r6 @ (t - c) + c
+        return r, t + np.array([pose.tx_mm, pose.slide_mm, pose.lift_mm])
+
+    @property
+    def camera_from_world(self) -> np.ndarray:
+        """(4, 4) rigid motion: world (table) frame mm -> camera frame mm (OpenCV axes)."""
+        m = np.eye(4)
+        m[:3, :3] = self.world_from_camera_rot.T
+        m[:3, 3] = -self.world_from_camera_rot.T @ self.camera_centre_w
+        return m
+
+    def camera_from_head(self, pose: HeadPose) -> np.ndarray:
+        """(4, 4) float64 rigid motion for `pose`: head-model points (`self.head`, mm) -> camera
+        frame mm, so a model point p is seen at R p + t (spec truth_camera_from_head)."""
+        r, t = self.head_transform(pose)
+        world_from_head = np.eye(4)
+        world_from_head[:3, :3], world_from_head[:3, 3] = r, t
+        return self.camera_from_world @ world_from_head
 
     def truth_height_mm(self, pose: HeadPose) -> float:
         """Height of the anatomical nose-tip point above the table for `pose`, mm."""

@@ -79,7 +79,10 @@ def synthesize(out_path: str | os.PathLike, seconds: float = 10.0, motion: str =
         "disparity_noise_px": rig.disparity_noise_px, "dropout_rate": rig.dropout_rate,
         "rig_options": {k: v for k, v in rig_options.items() if isinstance(v, (bool, int, float, str))},
         "nose_tip_pixel_at_rest": [round(c, 2) for c in rig.nose_tip_pixel(HeadPose())],
-        "notes": "truth_height_mm is the nose-tip point's plane distance above the table",
+        "notes": "truth_height_mm is the nose-tip point's plane distance above the table; "
+                 "truth_camera_from_head maps head-model points (head_nose_tip_mm is the tip) "
+                 "to the camera frame",
+        "head_nose_tip_mm": [float(c) for c in rig.head.nose_tip_mm],
     }
     writer = RecordingWriter(
         out_path, rig.intrinsics,
@@ -91,7 +94,8 @@ def synthesize(out_path: str | os.PathLike, seconds: float = 10.0, motion: str =
         for i, t_s in enumerate(times_s):
             pose = move(float(t_s), float(seconds))
             depth, colour, truth = rig.render(pose, colour=rgb)
-            writer.append(blank if zero[i] else depth, float(t_s), colour if rgb else None, truth)
+            writer.append(blank if zero[i] else depth, float(t_s), colour if rgb else None, truth,
+                          rig.camera_from_head(pose))
             if progress is not None:
                 progress(i + 1, len(times_s))
     except KeyboardInterrupt:
