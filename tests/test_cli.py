@@ -14,7 +14,7 @@ from .util import run_cli
 
 def read_csv(path):
     lines = path.read_text().splitlines()
-    assert lines[0] == "seq,t,height_mm,status,z_mm"
+    assert lines[0] == "seq,t,height_mm,status,z_mm,region_height_mm"
     rows = [line.split(",") for line in lines[1:]]
     return rows
 
@@ -36,21 +36,55 @@ def test_playback_writes_one_row_per_frame_with_seq_equal_to_frame_index(tmp_pat
     h = np.array([float(row[2]) for row in rows])
     err = h - truth
     ok = np.array(status) == "ok"
-    assert np.std(err[ok]) < 0.3 and abs(np.mean(err[ok])) < 20
-    # height = y_h - z for a straight-down camera, in every row.
+    # height_mm is the nose tip's height: no offset behind the tip, and it follows the step.
+    assert np.std(err[ok]) < 0.2 and abs(np.mean(err[ok])) < 1.5, (np.mean(err[ok]), np.std(err[ok]))
+    # The paper's region mean lies behind the tip: the sixth column.
+    region = np.array([float(row[5]) for row in rows])
+    assert np.all((h - region)[ok] > 3.0)
+    # height = y_h - z for a straight-down camera: z_mm is the tip's depth.
     np.testing.assert_allclose(h + np.array([float(row[4]) for row in rows]), 710.0, atol=1e-3)
 
 
-def test_max_frames_and_recorded_rate(tmp_path, step_recording):
-    import time
-    t0 = time.monotonic()
-    proc = run_cli("--source", str(step_recording), "--no-zenoh", "--max-frames", "16",
+def test_max_frames_stops_after_n_frames(tmp_path, step_recording):
+    proc = run_cli("--source", str(step_recording), "--no-zenoh", "--max-frames", "4",
                    "--csv", "h.csv", cwd=tmp_path)
-    elapsed = time.monotonic() - t0
     assert proc.returncode == 0, proc.stderr
-    assert len(read_csv(tmp_path / "h.csv")) == 16
-    # Played at the recorded 30 Hz, 16 frames take at least the 0.5 s they span.
-    assert elapsed >= 0.5
+    assert len(read_csv(tmp_path / "h.csv")) == 4
+
+
+def test_paced_plays_at_the_recorded_rate_on_a_fake_clock():
+    """paced() sleeps until each frame's time since the first has passed on the wall clock."""
+    from tracker.recording import Frame
+    from tracker.service import paced
+
+    now = [100.0]
+    slept = []
+
+    def sleep(dt):
+        slept.append(dt)
+        now[0] += dt
+
+    frames = [Frame(i, 5.0 + i / 30, np.zeros((2, 2), np.uint16)) for i in range(16)]
+    seen = []
+    for f in paced(iter(frames), live=False, fast=False, clock=lambda: now[0], sleep=sleep):
+        seen.append((f.index, now[0]))
+        now[0] += 0.01          # processing takes 10 ms of each 33 ms frame
+    assert [i for i, _ in seen] == list(range(16))
+    # Frame i is handed over 1/30 s after frame i-1, whatever the processing took.
+    np.testing.assert_allclose([t - seen[0][1] for _, t in seen], np.arange(16) / 30, atol=1e-9)
+    assert len(slept) == 15 and all(abs(d - (1 / 30 - 0.01)) < 1e-9 for d in slept)
+    # Processing slower than the frames: no sleeping, no frame dropped.
+    slept.clear()
+    out = []
+    for f in paced(iter(frames), live=False, fast=False, clock=lambda: now[0], sleep=sleep):
+        out.append(f.index)
+        now[0] += 0.05
+    assert out == list(range(16)) and slept == []
+    # Live sources and --fast are never paced.
+    assert len(list(paced(iter(frames), live=True, fast=False, clock=lambda: now[0],
+                          sleep=sleep))) == 16 and slept == []
+    assert len(list(paced(iter(frames), live=False, fast=True, clock=lambda: now[0],
+                          sleep=sleep))) == 16 and slept == []
 
 
 def test_calib_file_outranks_the_recording(tmp_path, step_recording):
@@ -96,7 +130,7 @@ def test_no_calibration_at_all_fits_the_table(tmp_path, uncalibrated_recording):
     assert proc.returncode == 0, proc.stderr
     ev = json.loads((tmp_path / "e.json").read_text())
     assert ev["calibration"] == "table plane fitted from the frames"
-    assert ev["ok_share"] > 0.97 and ev["sigma_mm"] < 0.3 and abs(ev["bias_mm"]) < 20
+    assert ev["ok_share"] == 1.0 and ev["sigma_mm"] < 0.2 and abs(ev["bias_mm"]) < 1.5
     assert (tmp_path / "e.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

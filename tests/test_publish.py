@@ -24,8 +24,9 @@ def free_port() -> int:
 def csv_rows(path):
     out = {}
     for line in path.read_text().splitlines()[1:]:
-        seq, t, h, status, z = line.split(",")
-        out[int(seq)] = (float(t), float(h) if h else None, status, float(z) if z else None)
+        seq, t, h, status, z, region = line.split(",")
+        out[int(seq)] = (float(t), float(h) if h else None, status, float(z) if z else None,
+                         float(region) if region else None)
     return out
 
 
@@ -43,7 +44,7 @@ def test_udp_datagrams_match_the_csv(tmp_path, step_recording):
     rows = csv_rows(tmp_path / "h.csv")
     assert [r.seq for r in got] == list(range(40))
     for r in got:
-        t, h, status, _ = rows[r.seq]
+        t, h, status, _, _ = rows[r.seq]
         assert r.status == status and r.t_s == t
         assert abs(r.height_mm - h) < 1e-3       # float32 on the wire
 
@@ -71,9 +72,10 @@ def test_zenoh_subscriber_receives_the_published_readings(tmp_path, step_recordi
     assert seqs == list(range(seqs[0], 40))
     rows = csv_rows(tmp_path / "h.csv")
     for r in got:
-        t, h, status, z = rows[r.seq]
+        t, h, status, z, region = rows[r.seq]
         assert (r.t_s, r.status) == (t, status)
-        np.testing.assert_allclose([r.height_mm, r.z_mm], [h, z], atol=1e-9)
+        np.testing.assert_allclose([r.height_mm, r.z_mm, r.region_height_mm], [h, z, region],
+                                   atol=1e-9)
 
 
 def test_a_bad_udp_target_or_busy_endpoint_is_refused(tmp_path, step_recording):

@@ -20,7 +20,7 @@ from .transport import zenoh_io
 from .transport.fanout import FanOut
 from .transport.messages import Reading
 from .vision.face import FaceConfig, Roi
-from .vision.pipeline import HeightTracker, TrackerConfig
+from .vision.pipeline import HeightTracker, Measurement, TrackerConfig
 
 CALIB_FIT_FRAMES = 10
 
@@ -63,6 +63,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="play a file as fast as it can be processed (default: recorded rate)")
     parser.add_argument("--max-frames", type=int, metavar="N", help="stop after N processed frames")
     parser.add_argument("--csv", metavar="PATH", help="one row per processed frame")
+    parser.add_argument("--debug-csv", metavar="PATH",
+                        help="one row per frame of what the detector saw: tip pixel and depth, "
+                             "face score, whether a whole-frame search ran")
     parser.add_argument("--no-zenoh", action="store_true", help="publish nothing on Zenoh")
     parser.add_argument("--key", default="rt/head/height", help="Zenoh key expression")
     parser.add_argument("--udp", action="append", default=[], metavar="HOST:PORT",
@@ -97,7 +100,7 @@ def check_common(args: argparse.Namespace) -> None:
         from .transport.udp_io import parse_hostport
         for target in args.udp:
             parse_hostport(target)
-    for name in ("csv", "rerun_save"):
+    for name in ("csv", "debug_csv", "rerun_save"):
         path = getattr(args, name, None)
         if path and not Path(path).resolve().parent.is_dir():
             raise InputError(f"--{name.replace('_', '-')} {path}: folder does not exist")
@@ -136,39 +139,83 @@ def open_tracker(args: argparse.Namespace, source: Source,
     return tracker, chained()
 
 
-def paced(frames: Iterator[Frame], live: bool, fast: bool) -> Iterator[Frame]:
-    """Play a file at its recorded rate (timestamps against the wall clock) unless fast."""
+def to_reading(m: Measurement) -> Reading:
+    """The wire message (spec/messages.md) of one measurement."""
+    return Reading(m.seq, m.t_s, m.height_mm, m.status, m.z_mm, m.region_height_mm)
+
+
+def paced(frames: Iterator[Frame], live: bool, fast: bool, *, clock=time.monotonic,
+          sleep=time.sleep) -> Iterator[Frame]:
+    """Play a file at its recorded rate (timestamps against the wall clock) unless fast.
+
+    `clock` and `sleep` are the wall clock's (seconds); tests pass a fake one."""
     if live or fast:
         yield from frames
         return
     t0_wall = t0_frame = None
     for f in frames:
         if t0_wall is None:
-            t0_wall, t0_frame = time.monotonic(), f.t_s
+            t0_wall, t0_frame = clock(), f.t_s
         else:
-            delay = (f.t_s - t0_frame) - (time.monotonic() - t0_wall)
+            delay = (f.t_s - t0_frame) - (clock() - t0_wall)
             if delay > 0:
-                time.sleep(delay)
+                sleep(delay)
         yield f
 
 
+def _cells(cells: list) -> str:
+    return ",".join("" if c is None else repr(c) if isinstance(c, float) else str(c)
+                    for c in cells) + "\n"
+
+
+def _open_out(option: str, path: str, line_buffered: bool):
+    try:
+        # In real time each row reaches the file at once, so even a hard kill loses none.
+        return open(path, "w", encoding="utf-8", newline="", buffering=1 if line_buffered else -1)
+    except OSError as exc:
+        raise InputError(f"{option} {path}: {exc.strerror}") from None
+
+
 class CsvSink:
-    """`--csv`: header `seq,t,height_mm,status,z_mm`, the Zenoh message's values, empty for null."""
+    """`--csv`: header `seq,t,height_mm,status,z_mm,region_height_mm`, the Zenoh message's
+    values, empty for null."""
+
+    HEADER = "seq,t,height_mm,status,z_mm,region_height_mm"
 
     def __init__(self, path: str, line_buffered: bool = False):
-        try:
-            # In real time each row reaches the file at once, so even a hard kill loses none.
-            self._fp = open(path, "w", encoding="utf-8", newline="",
-                            buffering=1 if line_buffered else -1)
-        except OSError as exc:
-            raise InputError(f"--csv {path}: {exc.strerror}") from None
-        self._fp.write("seq,t,height_mm,status,z_mm\n")
+        self._fp = _open_out("--csv", path, line_buffered)
+        self._fp.write(self.HEADER + "\n")
 
     def publish(self, r: Reading) -> None:
         d = r.to_dict()
-        cells = [d["seq"], d["t"], d["height_mm"], d["status"], d["z_mm"]]
-        self._fp.write(",".join("" if c is None else repr(c) if isinstance(c, float) else str(c)
-                                for c in cells) + "\n")
+        self._fp.write(_cells([d["seq"], d["t"], d["height_mm"], d["status"], d["z_mm"],
+                               d["region_height_mm"]]))
+
+    def close(self) -> None:
+        self._fp.close()
+
+
+class DebugCsv:
+    """`--debug-csv`: what the detector saw in each frame, for checking it on your own data.
+
+    Columns: seq, t, status; tip_u_px, tip_v_px (where the tip was seen, empty when not),
+    tip_z_mm (its depth from the tip fit of this frame), face_score (0..1, the face-template
+    fit that verified the track), acquired (1 when a whole-frame search ran), candidates (how
+    many tips that search verified), region_height_mm."""
+
+    HEADER = ("seq,t,status,tip_u_px,tip_v_px,tip_z_mm,face_score,acquired,candidates,"
+              "region_height_mm")
+
+    def __init__(self, path: str, line_buffered: bool = False):
+        self._fp = _open_out("--debug-csv", path, line_buffered)
+        self._fp.write(self.HEADER + "\n")
+
+    def write(self, m: Measurement, n_candidates: int | None) -> None:
+        uv = m.tip_uv or (None, None)
+        r = lambda x, n: None if x is None or x != x else round(float(x), n)  # noqa: E731
+        self._fp.write(_cells([m.seq, m.t_s, m.status, r(uv[0], 2), r(uv[1], 2),
+                               r(m.tip_z_mm, 3), r(m.face_score, 4), int(m.acquired),
+                               n_candidates, r(m.region_height_mm, 4)]))
 
     def close(self) -> None:
         self._fp.close()
@@ -233,6 +280,10 @@ def run(args: argparse.Namespace) -> int:
         if viz.wanted(args):
             rerun_log = stack.enter_context(viz.RerunLog.from_args(args))
             rerun_log.log_camera(tracker.k, tracker.calibration.table_plane, source.description)
+        debug_csv = None
+        if getattr(args, "debug_csv", None):
+            debug_csv = stack.enter_context(closing(
+                DebugCsv(args.debug_csv, line_buffered=source.live or not args.fast)))
         progress = Progress(args.quiet)
         if not args.quiet:
             print(f"tracker: {source.description}; calibration: {tracker.calibration.origin} "
@@ -240,9 +291,14 @@ def run(args: argparse.Namespace) -> int:
                   f"tilt {tracker.calibration.tilt_deg:.2f} deg)", file=sys.stderr, flush=True)
         try:
             for frame in paced(frames, source.live, args.fast):
-                reading = tracker.process(frame)
+                m = tracker.process(frame)
+                reading = to_reading(m)
                 for sink in sinks:
                     sink.publish(reading)
+                if debug_csv is not None:
+                    dbg = tracker.debug
+                    debug_csv.write(m, sum(c.fit.accepted for c in dbg.candidates)
+                                    if dbg.acquired else None)
                 if rerun_log is not None:
                     rerun_log.log_frame(frame, reading, tracker.debug)
                 progress.update(reading)

@@ -1,4 +1,4 @@
-"""Depth-constrained face finding: the nose tip as the head-sized surface's sharpest peak.
+"""Face finding in depth: candidate tips that stand out toward the camera, verified by the face.
 
 Pure functions on arrays. Heights come from `HeightField`: for every pixel, height above
 the table = Z * g(u, v) + d, so a tilted camera and a straight-down one share one path.
@@ -6,12 +6,13 @@ the table = Z * g(u, v) + d, so a tilted camera and a straight-down one share on
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from ..recording import Intrinsics
+from .template import FaceFit, VerifyConfig, verify_face
 
 # Eight unit directions for the ring tests.
 _DIRS = np.array([(np.cos(a), np.sin(a)) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
@@ -19,16 +20,17 @@ _DIRS = np.array([(np.cos(a), np.sin(a)) for a in np.linspace(0, 2 * np.pi, 8, e
 
 @dataclass(frozen=True)
 class FaceConfig:
-    """Shape limits of a supine face, mm. Defaults fit adult faces and our mannequin."""
+    """Shape limits of a face, mm. Defaults fit adult faces, supine or seated."""
 
-    peak_radius_mm: float = 25.0       # ring on which the nose tip stands out in every direction
-    min_peak_mm: float = 6.0           # a nose rises at least this much above that ring
-    head_radius_mm: float = 90.0       # beyond the face: cheeks fall away to the pillow
-    head_drop_mm: float = 30.0         # ... by at least this much
-    min_head_dirs: int = 3             # ... in at least this many of 8 directions
-    min_height_mm: float = 60.0        # a nose tip lies at least this high above the table
-    max_height_mm: float = 600.0
-    coarse_step: int = 4               # detection runs on every 4th pixel
+    peak_radius_mm: float = 25.0       # ring on which the nose tip stands out toward the camera
+    min_peak_mm: float = 6.0           # a nose stands at least this much out of that ring
+    min_ring_known: int = 6            # of 8 ring samples; unknown ones are no evidence
+    min_depth_mm: float = 350.0        # a Kinect v1 sees 0.4-3.5 m
+    max_depth_mm: float = 3500.0
+    max_candidates: int = 6            # the strongest few are verified by the face fit
+    head_radius_mm: float = 90.0       # half the face box shown in the view
+    coarse_step: int = 2               # detection runs on every 2nd pixel
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
 
 
 @dataclass(frozen=True)
@@ -90,85 +92,109 @@ def nan_box_mean(a: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
-def _shift(a: np.ndarray, dx: int, dy: int) -> np.ndarray:
-    """a[y + dy, x + dx], NaN outside."""
-    out = np.full_like(a, np.nan)
-    h, w = a.shape
-    ys, yd = (slice(dy, h), slice(0, h - dy)) if dy >= 0 else (slice(0, h + dy), slice(-dy, h))
-    xs, xd = (slice(dx, w), slice(0, w - dx)) if dx >= 0 else (slice(0, w + dx), slice(-dx, w))
-    out[yd, xd] = a[ys, xs]
-    return out
-
-
-def ring_drops(h: np.ndarray, radius_px: float) -> np.ndarray:
-    """For every pixel, h minus h at 8 points on a ring: (8, H, W), NaN where unknown."""
-    drops = np.empty((8,) + h.shape, np.float32)
-    for i, (cx, cy) in enumerate(_DIRS):
-        drops[i] = h - _shift(h, int(round(cx * radius_px)), int(round(cy * radius_px)))
-    return drops
+def depth_map(depth_mm: np.ndarray, rows: slice, cols: slice, step: int, box: int = 3) -> np.ndarray:
+    """Depth of a crop every `step` pixels, float32 mm, smoothed over `box` samples; NaN unknown."""
+    z = depth_mm[rows, cols][::step, ::step].astype(np.float32)
+    z[z == 0] = np.nan
+    return nan_box_mean(z, box) if box > 1 else z
 
 
 @dataclass
 class Candidate:
-    u: float           # full-resolution pixel column
+    u: float            # full-resolution pixel column of the candidate tip
     v: float
-    height_mm: float   # smoothed height of the peak
-    peak_mm: float     # how far it stands above its 25 mm ring (smallest of 8 directions)
-    head_dirs: int     # directions in which the surface falls away like a head's
+    z_mm: float         # its (smoothed) depth
+    peak_mm: float      # how far it stands out toward the camera of its ring (smallest known)
+    n_known: int        # ring samples that were known (unknown ones are no evidence)
+    fit: FaceFit | None = None   # the face-template fit, when verified
+
+    @property
+    def face_score(self) -> float:
+        return float("nan") if self.fit is None else self.fit.score
 
 
-def detect_nose(depth_mm: np.ndarray, field: HeightField, cfg: FaceConfig,
-                roi: Roi | None = None) -> Candidate | None:
-    """Find the nose tip in a whole frame (or a hand-set ROI); None when no face fits.
+def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrinsics,
+                    cfg: FaceConfig) -> list[Candidate]:
+    """Points that stand out toward the camera of a ring of `peak_radius_mm` around them.
 
-    The nearest thing to the camera is often not the nose (a chest, a shoulder, a hand):
-    the tip is picked as the point that rises most above a 25 mm ring in *every*
-    direction, on a surface that falls away like a head's at 90 mm, and whose size in
-    pixels fits its depth because both radii are converted at the candidate's own depth.
+    `z` is a smoothed depth map sampled every `step` pixels from full-resolution `origin`.
+    Protrusion toward the camera is what a nose tip has whether the person lies under the
+    camera or sits facing it; no table plane is needed. A ring sample outside the image or
+    without depth is unknown: a candidate needs `min_ring_known` of 8 known samples, and
+    every known one must lie at least `min_peak_mm` behind it.
     """
+    filled = np.where(np.isfinite(z), z, np.float32(1e6))
+    local_min = filled <= cv2.erode(filled, np.ones((5, 5), np.uint8))
+    ok = local_min & (z > cfg.min_depth_mm) & (z < cfg.max_depth_mm)
+    iy, ix = np.nonzero(ok)
+    if iy.size == 0:
+        return []
+    zc = z[iy, ix]
+    r_px = cfg.peak_radius_mm * k.fx / zc / step                       # per-candidate ring
+    hh, ww = z.shape
+    ry = np.rint(iy[:, None] + _DIRS[None, :, 1] * r_px[:, None]).astype(np.int64)
+    rx = np.rint(ix[:, None] + _DIRS[None, :, 0] * r_px[:, None]).astype(np.int64)
+    inside = (ry >= 0) & (ry < hh) & (rx >= 0) & (rx < ww)
+    ring = np.full(ry.shape, np.nan, np.float32)
+    ring[inside] = z[ry[inside], rx[inside]]
+    drops = ring - zc[:, None]
+    n_known = np.isfinite(drops).sum(1)
+    with np.errstate(invalid="ignore"):
+        peak = np.nanmin(np.where(np.isfinite(drops), drops, np.inf), axis=1)
+    good = (n_known >= cfg.min_ring_known) & (peak >= cfg.min_peak_mm)
+    order = np.flatnonzero(good)[np.argsort(-peak[good])]
+    out: list[Candidate] = []
+    for i in order:
+        u = origin[0] + ix[i] * step
+        v = origin[1] + iy[i] * step
+        # One candidate per nose: suppress weaker ones within a nose's length of a kept one.
+        sep = cfg.peak_radius_mm * k.fx / zc[i]
+        if any((c.u - u) ** 2 + (c.v - v) ** 2 < sep * sep for c in out):
+            continue
+        out.append(Candidate(float(u), float(v), float(zc[i]), float(peak[i]), int(n_known[i])))
+        if len(out) >= cfg.max_candidates:
+            break
+    return out
+
+
+def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
+                 roi: Roi | None = None) -> list[Candidate]:
+    """Every candidate tip of a whole frame (or a hand-set ROI), each with its face fit,
+    best face score first."""
     s = cfg.coarse_step
     rows, cols = roi.slices() if roi else (slice(0, depth_mm.shape[0]), slice(0, depth_mm.shape[1]))
-    h = nan_box_mean(field.heights(depth_mm, rows, cols, s), 3)
-    raised = (h > cfg.min_height_mm) & (h < cfg.max_height_mm)
-    if not np.any(raised):
-        return None
-    z = depth_mm[rows, cols][::s, ::s].astype(np.float32)
-    k = field.k
-    best: Candidate | None = None
-    # Faces are searched at the depths the raised surface actually has, in bands, so that a
-    # 25 mm ring is 25 mm at that depth (a 700 mm and a 1000 mm camera both work).
-    zr = z[raised & (z > 0)]
-    if zr.size == 0:
-        return None
-    for z_band in np.unique(np.round(np.percentile(zr, [5, 50]) / 100) * 100):
-        px_per_mm = k.fx / max(float(z_band), 300.0) / s
-        drops = ring_drops(h, cfg.peak_radius_mm * px_per_mm)
-        n_known = np.sum(np.isfinite(drops), axis=0)
-        with np.errstate(invalid="ignore"):
-            peak = np.nanmin(np.where(np.isfinite(drops), drops, np.inf), axis=0)
-        peak[n_known < 5] = np.nan
-        far = ring_drops(h, cfg.head_radius_mm * px_per_mm)
-        # Unknown beyond the face (hair, shadow, off the image) counts as falling away.
-        head_dirs = np.sum(~(far < cfg.head_drop_mm), axis=0)
-        ok = raised & (peak >= cfg.min_peak_mm) & (head_dirs >= cfg.min_head_dirs)
-        if not np.any(ok):
-            continue
-        score = np.where(ok, peak, -np.inf)
-        iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
-        cand = Candidate(cols.start + ix * s, rows.start + iy * s, float(h[iy, ix]),
-                         float(peak[iy, ix]), int(head_dirs[iy, ix]))
-        if best is None or cand.peak_mm > best.peak_mm:
-            best = cand
-    return best
+    z = depth_map(depth_mm, rows, cols, s)
+    origin = (cols.start, rows.start)
+    cands = find_candidates(z, s, origin, k, cfg)
+    for c in cands:
+        c.fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, cfg.verify, origin=origin)
+    cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
+    return cands
 
 
-def peak_check(h_smooth: np.ndarray, iy: int, ix: int, radius_px: float) -> tuple[float, int]:
-    """Smallest drop from (iy, ix) to 8 ring points of radius_px, and how many were known."""
-    hh, ww = h_smooth.shape
-    c = h_smooth[iy, ix]
+def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
+                roi: Roi | None = None) -> Candidate | None:
+    """The candidate tip whose surroundings fit a face best; None when no face fits.
+
+    The nearest thing to the camera is often not the nose (a chest, a shoulder, a hand, the
+    edge of a torso cut by the image border): candidates that stand out of their ring are
+    kept only when the whole face around them fits a face template at their depth.
+    """
+    k = field_or_k.k if isinstance(field_or_k, HeightField) else field_or_k
+    cands = detect_faces(depth_mm, k, cfg, roi)
+    if cands and cands[0].fit.accepted:
+        return cands[0]
+    return None
+
+
+def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float) -> tuple[float, int]:
+    """Smallest depth step from (iy, ix) back to 8 ring points of radius_px (positive: the
+    point stands out toward the camera), and how many ring points were known."""
+    hh, ww = z_smooth.shape
+    c = z_smooth[iy, ix]
     drops = []
     for cx, cy in _DIRS:
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
-        if 0 <= y < hh and 0 <= x < ww and np.isfinite(h_smooth[y, x]):
-            drops.append(c - h_smooth[y, x])
+        if 0 <= y < hh and 0 <= x < ww and np.isfinite(z_smooth[y, x]):
+            drops.append(z_smooth[y, x] - c)
     return (min(drops) if drops else float("nan")), len(drops)

@@ -1,4 +1,4 @@
-"""The nose region: the tip followed from frame to frame, and the mean depth around it."""
+"""The nose: its tip followed from frame to frame by a quadratic fit, and the mean of its region."""
 
 from __future__ import annotations
 
@@ -12,7 +12,7 @@ from .face import HeightField, nan_box_mean, peak_check
 @dataclass(frozen=True)
 class NoseConfig:
     search_radius_mm: float = 20.0     # how far the tip may move between two frames
-    top_band_mm: float = 3.0           # the tip's position is the centroid of its top 3 mm
+    tip_fit_radius_mm: float = 8.0     # the quadratic of the tip is fitted over this disc
     region_radius_mm: float = 14.0     # the nose region: a disc around the tip ...
     min_region_px: int = 700           # ... widened on a far camera to hold this many pixels,
     max_region_radius_mm: float = 20.0  # ... but never beyond the nose (its half-width)
@@ -24,13 +24,36 @@ class NoseConfig:
 class TipFix:
     u: float            # subpixel column of the tip
     v: float
-    peak_mm: float      # drop to the 25 mm ring (smallest of 8), NaN when unknown
-    tip_height_mm: float
+    z_mm: float         # the tip's depth: the minimum of the fitted quadratic
+    peak_mm: float      # how far it stands out of the 25 mm ring (smallest of 8), NaN when unknown
 
 
-def locate_tip(depth_mm: np.ndarray, field: HeightField, u0: float, v0: float,
-               px_per_mm: float, cfg: NoseConfig, peak_radius_mm: float) -> TipFix | None:
-    """Find the tip near (u0, v0): the centroid of the highest 3 mm of the surface there."""
+def _quadratic_min(z: np.ndarray, xx: np.ndarray, yy: np.ndarray, u0: float, v0: float,
+                   r: float) -> tuple[float, float, float] | None:
+    """Fit z = quadratic(u, v) to the valid pixels within r of (u0, v0); its minimum (u, v, z).
+
+    None when the surface there is not a cap facing the camera (no minimum inside the disc)."""
+    dx, dy = xx - u0, yy - v0
+    m = (dx * dx + dy * dy <= r * r) & (z > 0)
+    if m.sum() < 12:
+        return None
+    x, y, zz = dx[m] / r, dy[m] / r, z[m].astype(np.float64)
+    a = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    c, *_ = np.linalg.lstsq(a, zz, rcond=None)
+    hess = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
+    if not (hess[0, 0] > 0 and np.linalg.det(hess) > 0):
+        return None
+    s = np.linalg.solve(hess, -c[1:3])
+    if s @ s > 1.0:
+        return None
+    zmin = c[0] + c[1] * s[0] + c[2] * s[1] + c[3] * s[0] ** 2 + c[4] * s[0] * s[1] + c[5] * s[1] ** 2
+    return u0 + s[0] * r, v0 + s[1] * r, float(zmin)
+
+
+def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg: NoseConfig,
+               peak_radius_mm: float) -> TipFix | None:
+    """Find the tip near (u0, v0): the nearest point of the smoothed surface within the search
+    radius, refined to the minimum of a quadratic fitted to the raw depth around it."""
     H, W = depth_mm.shape
     r = max(3, int(np.ceil(cfg.search_radius_mm * px_per_mm)))
     ring = int(np.ceil(peak_radius_mm * px_per_mm)) + 2
@@ -40,24 +63,29 @@ def locate_tip(depth_mm: np.ndarray, field: HeightField, u0: float, v0: float,
     x0, x1 = max(0, iu - reach), min(W, iu + reach + 1)
     if y1 - y0 < 3 or x1 - x0 < 3:
         return None
-    h = nan_box_mean(field.heights(depth_mm, slice(y0, y1), slice(x0, x1)),
-                     max(3, int(round(3.0 * px_per_mm)) | 1))  # ~3 mm smoothing against noise
+    raw = depth_mm[y0:y1, x0:x1]
+    z = raw.astype(np.float32)
+    z[raw == 0] = np.nan
+    zs = nan_box_mean(z, max(3, int(round(3.0 * px_per_mm)) | 1))  # ~3 mm against noise
     yy, xx = np.mgrid[y0:y1, x0:x1]
     inside = (yy - v0) ** 2 + (xx - u0) ** 2 <= r * r
-    hs = np.where(inside, h, np.nan)
-    if not np.any(np.isfinite(hs)):
+    cand = np.where(inside & np.isfinite(zs), zs, np.inf)
+    if not np.isfinite(cand).any():
         return None
-    top = float(np.nanmax(hs))
-    w = hs - (top - cfg.top_band_mm)
-    w = np.where(np.isfinite(w) & (w > 0), w, 0.0)
-    sw = float(w.sum())
-    if sw <= 0:
+    jy, jx = np.unravel_index(int(np.argmin(cand)), cand.shape)
+    u, v = float(xx[jy, jx]), float(yy[jy, jx])
+    rf = max(2.5, cfg.tip_fit_radius_mm * px_per_mm)
+    q = None
+    for _ in range(2):   # re-centred once: the fit is best balanced around its own minimum
+        q2 = _quadratic_min(raw, xx, yy, u, v, rf)
+        if q2 is None:
+            break
+        q = q2
+        u, v = q[0], q[1]
+    if q is None:
         return None
-    u = float((w * xx).sum() / sw)
-    v = float((w * yy).sum() / sw)
-    iy, ix = int(round(v)) - y0, int(round(u)) - x0
-    peak, n = peak_check(h, iy, ix, peak_radius_mm * px_per_mm)
-    return TipFix(u, v, peak if n >= 5 else float("nan"), top)
+    peak, n = peak_check(zs, int(round(v)) - y0, int(round(u)) - x0, peak_radius_mm * px_per_mm)
+    return TipFix(u, v, q[2], peak if n >= 5 else float("nan"))
 
 
 @dataclass
@@ -88,7 +116,9 @@ def region_mean(depth_mm: np.ndarray, field: HeightField, u: float, v: float,
     z = depth_mm[y0:y1, x0:x1]
     yy, xx = np.mgrid[y0:y1, x0:x1]
     disc = (yy - v) ** 2 + (xx - u) ** 2 <= r * r
-    n_total = int(disc.sum())
+    # The part of the disc outside the image counts as missing, not as absent.
+    gy, gx = np.mgrid[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1]
+    n_total = int(((gy - v) ** 2 + (gx - u) ** 2 <= r * r).sum())
     valid = disc & (z > 0)
     n_valid = int(valid.sum())
     if n_total == 0 or n_valid < cfg.min_valid_fraction * n_total:

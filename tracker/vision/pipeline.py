@@ -1,4 +1,4 @@
-"""Frame -> reading: find or follow the nose, average its region, hold or lose the height."""
+"""Frame -> measurement: find and verify the face, follow the tip, average its region, hold or lose."""
 
 from __future__ import annotations
 
@@ -9,9 +9,9 @@ import numpy as np
 
 from ..calibration import Calibration
 from ..recording import Frame, Intrinsics
-from ..transport.messages import Reading
-from .face import FaceConfig, HeightField, Roi, detect_nose
-from .nose import NoseConfig, NoseRegion, locate_tip, region_mean
+from .face import Candidate, FaceConfig, HeightField, Roi, depth_map, detect_faces
+from .nose import NoseConfig, NoseRegion, TipFix, locate_tip, region_mean
+from .template import verify_face
 
 
 @dataclass(frozen=True)
@@ -19,8 +19,33 @@ class TrackerConfig:
     face: FaceConfig = field(default_factory=FaceConfig)
     nose: NoseConfig = field(default_factory=NoseConfig)
     lost_after_s: float = 1.0          # no good reading for this long: status `lost`
-    reacquire_after: int = 3           # frames in a row without a nose-like peak: search again
+    reacquire_after: int = 3           # frames in a row without a nose-like tip: search again
     tip_smoothing: float = 0.5         # weight of the new tip position (the head moves slowly)
+    verify_every: int = 15             # while tracking, re-fit the face every N frames
+    max_tip_offset_dev_mm: float = 3.0  # a frame's tip-above-region far from the track's: ignored
+
+
+@dataclass(frozen=True)
+class Measurement:
+    """What the tracker measured in one frame (spec/messages.md fields, and why).
+
+    `height_mm` is the nose tip's height above the table: the nose region's mean height plus
+    the tip's offset above it, averaged over the track; `z_mm` is the tip's depth the same
+    way; `region_height_mm` is the region mean itself (the paper's quantity). All three are
+    None when `status` is `lost`, and the held values when it is `held`.
+    """
+
+    seq: int
+    t_s: float
+    status: str                               # "ok", "held" or "lost"
+    height_mm: float | None
+    z_mm: float | None
+    region_height_mm: float | None
+    tip_uv: tuple[float, float] | None = None  # where the tip was seen in this frame, px
+    tip_z_mm: float | None = None             # its depth from the quadratic fit in this frame
+    face_score: float | None = None           # the last face fit's score (0..1) on this track
+    face_box: tuple[int, int, int, int] | None = None   # x, y, w, h px around the face
+    acquired: bool = False                    # a whole-frame search ran in this frame
 
 
 @dataclass
@@ -31,10 +56,35 @@ class FrameDebug:
     roi_box: tuple[int, int, int, int] | None = None     # x, y, w, h around the face
     region: NoseRegion | None = None
     acquired: bool = False                                # a whole-frame search ran
+    candidates: list[Candidate] = field(default_factory=list)   # when acquired: all, best first
+    face_score: float | None = None
+
+
+class _TipOffset:
+    """The tip's offset above the nose-region mean, averaged over one track."""
+
+    def __init__(self, max_dev_mm: float):
+        self.max_dev_mm = max_dev_mm
+        self.reset()
+
+    def reset(self) -> None:
+        self.n = 0
+        self.h_mm = 0.0
+        self.z_mm = 0.0
+
+    def add(self, dh_mm: float, dz_mm: float) -> None:
+        if not (math.isfinite(dh_mm) and math.isfinite(dz_mm)):
+            return
+        # A frame whose tip fit went astray (a hole, a hand brushing the nose) is left out.
+        if self.n >= 5 and abs(dh_mm - self.h_mm) > self.max_dev_mm:
+            return
+        self.n += 1
+        self.h_mm += (dh_mm - self.h_mm) / self.n
+        self.z_mm += (dz_mm - self.z_mm) / self.n
 
 
 class HeightTracker:
-    """Turns frames into readings per spec/messages.md (`seq` from 0, +1 per frame)."""
+    """Turns frames into measurements (`seq` from 0, +1 per frame), per spec/messages.md."""
 
     def __init__(self, intrinsics: Intrinsics, calibration: Calibration,
                  config: TrackerConfig | None = None, roi: Roi | None = None):
@@ -45,10 +95,14 @@ class HeightTracker:
         self.field = HeightField(intrinsics, calibration.table_plane)
         self.seq = 0
         self._tip: tuple[float, float] | None = None
+        self._tip_z: float | None = None
         self._smooth = False   # blend new tip positions with the last (not right after a search)
         self._misses = 0
-        self._last_height: float | None = None
-        self._last_z: float | None = None
+        self._since_verify = 0
+        self._face_score: float | None = None
+        self._offset = _TipOffset(self.cfg.max_tip_offset_dev_mm)
+        self._track_height: float | None = None   # last ok height of the current track
+        self._held: tuple[float, float, float] | None = None   # height, z, region height
         self._last_ok_t: float | None = None
         self.debug = FrameDebug()
         self.counts = {"ok": 0, "held": 0, "lost": 0, "acquisitions": 0}
@@ -56,67 +110,117 @@ class HeightTracker:
     def _px_per_mm(self, z_mm: float) -> float:
         return self.k.fx / max(z_mm, 300.0)
 
-    def process(self, frame: Frame) -> Reading:
+    def process(self, frame: Frame) -> Measurement:
         depth = frame.depth_mm
         if depth.shape != (self.k.height, self.k.width):
             from ..errors import InputError
             raise InputError(f"frame {frame.index}: {depth.shape[1]}x{depth.shape[0]} does not "
                              f"match the intrinsics' {self.k.width}x{self.k.height}")
         dbg = FrameDebug()
-        region = self._measure(depth, dbg)
+        got = self._measure(depth, dbg)
+        dbg.face_score = self._face_score
         self.debug = dbg
         seq, self.seq = self.seq, self.seq + 1
-        if region is not None and self._plausible(region.height_mm):
-            self._last_height, self._last_z, self._last_ok_t = region.height_mm, region.z_mm, frame.t_s
-            self.counts["ok"] += 1
-            return Reading(seq, frame.t_s, region.height_mm, "ok", region.z_mm)
-        if self._last_ok_t is not None and frame.t_s - self._last_ok_t <= self.cfg.lost_after_s:
+        extra = dict(tip_uv=dbg.tip_uv, face_score=self._face_score, face_box=dbg.roi_box,
+                     acquired=dbg.acquired)
+        if got is not None:
+            region, fix = got
+            self._offset.add(self.field.g[int(round(fix.v)), int(round(fix.u))] * fix.z_mm
+                             + self.field.d - region.height_mm, fix.z_mm - region.z_mm)
+            height = region.height_mm + self._offset.h_mm
+            z = region.z_mm + self._offset.z_mm
+            if self._plausible(height):
+                self._track_height = height
+                self._held = (height, z, region.height_mm)
+                self._last_ok_t = frame.t_s
+                self.counts["ok"] += 1
+                return Measurement(seq, frame.t_s, "ok", height, z, region.height_mm,
+                                   tip_z_mm=fix.z_mm, **extra)
+            self._drop_track()   # jumped: whatever we follow is not the nose we had
+        if (self._held is not None and self._last_ok_t is not None
+                and frame.t_s - self._last_ok_t <= self.cfg.lost_after_s):
             self.counts["held"] += 1
-            return Reading(seq, frame.t_s, self._last_height, "held", self._last_z)
+            return Measurement(seq, frame.t_s, "held", *self._held, **extra)
         self.counts["lost"] += 1
-        return Reading(seq, frame.t_s, None, "lost", None)
+        # Lost: a head that comes back is followed wherever it is, not compared with the past.
+        self._track_height = None
+        return Measurement(seq, frame.t_s, "lost", None, None, None, **extra)
 
     def _plausible(self, height_mm: float) -> bool:
         if not math.isfinite(height_mm):
             return False
-        if self._last_height is None:
+        if self._track_height is None:
             return True
-        return abs(height_mm - self._last_height) <= self.cfg.nose.max_jump_mm
+        return abs(height_mm - self._track_height) <= self.cfg.nose.max_jump_mm
 
-    def _measure(self, depth: np.ndarray, dbg: FrameDebug) -> NoseRegion | None:
+    def _drop_track(self) -> None:
+        self._tip = None
+        self._track_height = None
+        self._face_score = None
+        self._offset.reset()
+
+    def _acquire(self, depth: np.ndarray, dbg: FrameDebug) -> bool:
+        dbg.acquired = True
+        self.counts["acquisitions"] += 1
+        cands = detect_faces(depth, self.k, self.cfg.face, self.roi)
+        dbg.candidates = cands
+        if not cands or not cands[0].fit.accepted:
+            return False
+        best = cands[0]
+        self._tip, self._tip_z = (best.u, best.v), best.z_mm
+        self._face_score = best.fit.score
+        self._misses = self._since_verify = 0
+        self._smooth = False
+        self._track_height = None
+        self._offset.reset()
+        return True
+
+    def _verify(self, depth: np.ndarray, u: float, v: float, z: float) -> bool:
+        """Re-fit the face at the tracked tip (on a crop around it): still a face?"""
+        s = self.cfg.face.coarse_step
+        half = int(1.3 * self.cfg.face.head_radius_mm * self._px_per_mm(z))
+        H, W = depth.shape
+        x0, y0 = max(0, int(u) - half), max(0, int(v) - half)
+        x1, y1 = min(W, int(u) + half + 1), min(H, int(v) + half + 1)
+        zmap = depth_map(depth, slice(y0, y1), slice(x0, x1), s)
+        fit = verify_face(zmap, s, u, v, z, self.k.fx, self.k.fy, self.cfg.face.verify,
+                          origin=(x0, y0))
+        self._face_score = fit.score
+        return fit.accepted
+
+    def _measure(self, depth: np.ndarray, dbg: FrameDebug) -> tuple[NoseRegion, TipFix] | None:
         cfg = self.cfg
-        if self._tip is None:
-            cand = detect_nose(depth, self.field, cfg.face, self.roi)
-            dbg.acquired = True
-            self.counts["acquisitions"] += 1
-            if cand is None:
-                return None
-            self._tip = (cand.u, cand.v)
-            self._misses = 0
-            self._smooth = False
+        if self._tip is None and not self._acquire(depth, dbg):
+            return None
         u0, v0 = self._tip
-        z0 = float(depth[int(v0), int(u0)]) or (self._last_z or 600.0)
-        ppm = self._px_per_mm(self._last_z or z0)
-        fix = locate_tip(depth, self.field, u0, v0, ppm, cfg.nose, cfg.face.peak_radius_mm)
-        if fix is None or not (fix.peak_mm >= cfg.face.min_peak_mm):
+        ppm = self._px_per_mm(self._tip_z or 700.0)
+        fix = locate_tip(depth, u0, v0, ppm, cfg.nose, cfg.face.peak_radius_mm)
+        if fix is None or not (fix.peak_mm >= cfg.face.min_peak_mm) or (
+                self.roi is not None and not _inside(self.roi, fix.u, fix.v)):
             self._misses += 1
-            if self._misses >= cfg.reacquire_after:
-                self._tip = None  # lost the face: search the whole frame again
+            if self._misses >= cfg.reacquire_after or self.roi is not None and fix is not None:
+                self._drop_track()  # lost the face: search the whole frame again
             return None
         self._misses = 0
-        if self.roi is not None and not _inside(self.roi, fix.u, fix.v):
-            self._tip = None
-            return None
         a = cfg.tip_smoothing if self._smooth else 1.0
         u = u0 + a * (fix.u - u0)
         v = v0 + a * (fix.v - v0)
-        self._tip, self._smooth = (u, v), True
+        self._tip, self._tip_z, self._smooth = (u, v), fix.z_mm, True
+        self._since_verify += 1
+        if self._since_verify >= cfg.verify_every:
+            self._since_verify = 0
+            if not self._verify(depth, u, v, fix.z_mm):
+                self._drop_track()
+                return None
+        ppm = self._px_per_mm(fix.z_mm)
         dbg.tip_uv = (u, v)
         half = int(cfg.face.head_radius_mm * ppm)
         dbg.roi_box = (int(u) - half, int(v) - half, 2 * half, 2 * half)
         region = region_mean(depth, self.field, u, v, ppm, cfg.nose)
         dbg.region = region
-        return region
+        if region is None:
+            return None
+        return region, fix
 
 
 def _inside(roi: Roi, u: float, v: float) -> bool:

@@ -1,0 +1,225 @@
+"""Face verification: a least-squares fit of generic face depth templates around a candidate tip.
+
+A template is the depth of a face behind its nose tip, mm, sampled on a regular grid of
+image-plane offsets (mm) around the tip, for a few head orientations (pitch, yaw). At a
+candidate the grid is scaled to pixels at the candidate's own depth (a face is accepted
+only where its size in pixels fits its depth) and rotated in the image (roll, the whole
+circle: a supine head may lie either way up). The fit has a free depth offset and plane
+tilt; it is scored only over known pixels (outside the image and depth 0 are unknown, never
+evidence), robustly (a hand, a blanket or hair over part of the face is trimmed), and only
+when enough of the face is known.
+
+The templates ship as `face_templates.npz` beside this module, built by
+`python -m tracker.vision.make_templates` from a photo-scanned real head and from
+parametric faces.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from functools import lru_cache
+from pathlib import Path
+
+import numpy as np
+
+TEMPLATE_FILE = Path(__file__).with_name("face_templates.npz")
+MAX_TEMPLATE_DEPTH_MM = 45.0   # template samples deeper behind the tip (the head's sides) are left out
+
+
+@dataclass(frozen=True)
+class VerifyConfig:
+    """Acceptance limits of the face fit."""
+
+    min_coverage: float = 0.45        # share of the template's samples known and fitted
+    max_rms_mm: float = 4.5           # RMS residual of the fitted (inlier) samples
+    min_explained: float = 0.55       # 1 - SSR(face) / SSR(plane) over the same samples
+    min_score: float = 0.35           # the face score needed to accept a candidate
+    trim_mm: float = 6.0              # residuals beyond max(this, 3 robust sigmas) are outliers
+    roll_step_deg: float = 15.0
+    min_scale: float = 0.6            # the template's relief may be scaled between these
+    max_scale: float = 1.6
+
+
+@dataclass
+class FaceTemplates:
+    """Templates `depth_mm` (M, N): depth behind the tip at grid offsets `xy_mm` (N, 2), x to
+    the face's left-right, y toward the crown; NaN where the face has no surface. `names` (M,)."""
+
+    depth_mm: np.ndarray
+    xy_mm: np.ndarray
+    names: list[str]
+    spacing_mm: float
+
+    @classmethod
+    def load(cls, path: Path = TEMPLATE_FILE) -> "FaceTemplates":
+        with np.load(path, allow_pickle=False) as z:
+            depth = z["depth_mm"].astype(np.float32)
+            # Beyond the cheeks a head's side turns away from the camera: seen edge-on, without
+            # readings, and where faces differ most.
+            depth[~(depth <= MAX_TEMPLATE_DEPTH_MM)] = np.nan
+            return cls(depth, z["xy_mm"].astype(np.float32),
+                       [str(n) for n in z["names"]], float(z["spacing_mm"]))
+
+    def subsample(self, step: int) -> "FaceTemplates":
+        """Every `step`-th grid point in x and y (a coarser, faster fit)."""
+        if step == 1:
+            return self
+        s = self.spacing_mm
+        ix = np.round(self.xy_mm[:, 0] / s).astype(int)
+        iy = np.round(self.xy_mm[:, 1] / s).astype(int)
+        keep = (ix % step == 0) & (iy % step == 0)
+        return FaceTemplates(self.depth_mm[:, keep], self.xy_mm[keep], self.names, s * step)
+
+
+@lru_cache(maxsize=1)
+def default_templates() -> FaceTemplates:
+    return FaceTemplates.load()
+
+
+@dataclass
+class FaceFit:
+    """The best fit at one candidate."""
+
+    score: float            # 0..1: explained share x coverage x fit quality
+    accepted: bool
+    coverage: float
+    rms_mm: float
+    explained: float
+    roll_deg: float
+    template: str
+    offset_mm: float        # depth offset of the fitted template's tip from the candidate
+    scale: float = 1.0      # the fitted depth scale of the template (faces are deep or flat)
+
+
+def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
+            fy: float, xy_mm: np.ndarray, rolls_rad: np.ndarray,
+            origin: tuple[int, int] = (0, 0)) -> np.ndarray:
+    """Depth (R, N) at the template grid rotated by each roll, NaN where unknown or outside.
+
+    Image v points down while the template's y points to the crown, hence the minus sign.
+    """
+    c, s = np.cos(rolls_rad)[:, None], np.sin(rolls_rad)[:, None]
+    x, y = xy_mm[None, :, 0], xy_mm[None, :, 1]
+    du = (c * x - s * y) * (fx / z_c)
+    dv = -(s * x + c * y) * (fy / z_c)
+    iu = np.rint((u - origin[0] + du) / step).astype(np.int64)
+    iv = np.rint((v - origin[1] + dv) / step).astype(np.int64)
+    hh, ww = z_map.shape
+    inside = (iu >= 0) & (iu < ww) & (iv >= 0) & (iv < hh)
+    out = np.full(iu.shape, np.nan, np.float32)
+    out[inside] = z_map[iv[inside], iu[inside]]
+    return out
+
+
+def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, xy_mm: np.ndarray):
+    """Least squares of obs = k templ + a + b x + c y for every (roll, template) at once.
+
+    obs_rel (R, N) and templ (M, N), NaN unknown. Through the normal equations as matrix
+    products (no (R, M, N) arrays): mean squared residual (R, M), samples used (R, M) and
+    the depth scale k (R, M)."""
+    n = len(xy_mm)
+    a_mat = np.column_stack([np.ones(n, np.float32), xy_mm / 50.0]).astype(np.float32)
+    ko = np.isfinite(obs_rel).astype(np.float32)
+    kt = np.isfinite(templ).astype(np.float32)
+    o = np.nan_to_num(obs_rel).astype(np.float32)
+    t = np.nan_to_num(templ).astype(np.float32)
+    r_, m_ = len(o), len(t)
+    # Unknowns (k, a, b, c); basis columns t, 1, x, y.
+    g = np.empty((r_, m_, 4, 4), np.float32)
+    h = np.empty((r_, m_, 4), np.float32)
+    g[:, :, 0, 0] = ko @ (t * t).T
+    h[:, :, 0] = o @ t.T
+    for i in range(3):
+        ai = a_mat[:, i]
+        g[:, :, 0, i + 1] = g[:, :, i + 1, 0] = (ko * ai) @ t.T
+        for j in range(i, 3):
+            g[:, :, i + 1, j + 1] = g[:, :, j + 1, i + 1] = (ko * (ai * a_mat[:, j])) @ kt.T
+        h[:, :, i + 1] = (o * ai) @ kt.T
+    yy = (o * o) @ kt.T
+    g += np.eye(4, dtype=np.float32) * np.float32(1e-3)
+    p = np.linalg.solve(g, h[..., None])[..., 0]
+    n_used = g[:, :, 1, 1]
+    ssr = np.maximum(yy - np.einsum("rmi,rmi->rm", p, h), 0.0)
+    return ssr / np.maximum(n_used, 1.0), n_used, p[..., 0]
+
+
+def _lsq(y: np.ndarray, a_mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares y = a_mat p: parameters and residuals (normal equations: tiny systems)."""
+    p = np.linalg.solve(a_mat.T @ a_mat + 1e-6 * np.eye(a_mat.shape[1]), a_mat.T @ y)
+    return p, y - a_mat @ p
+
+
+def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
+                fy: float, cfg: VerifyConfig, templates: FaceTemplates | None = None,
+                rolls_deg: np.ndarray | None = None, origin: tuple[int, int] = (0, 0)) -> FaceFit:
+    """Fit the face templates at the candidate tip (u, v) full-resolution pixels, depth z_c mm.
+
+    `z_map` is a smoothed depth map (mm, NaN unknown) sampled every `step` pixels from the
+    full-resolution pixel `origin` (u, v) on. A coarse pass over every roll and template
+    (non-robust; what lies far behind any face, such as the pillow beside a cheek, counts as
+    unknown there) picks the best few; a robust pass on the full grid scores them.
+    """
+    full = templates or default_templates()
+    coarse = full.subsample(2)
+    if rolls_deg is None:
+        rolls_deg = np.arange(0.0, 360.0, cfg.roll_step_deg)
+    rolls = np.radians(rolls_deg)
+    obs = _sample(z_map, step, u, v, z_c, fx, fy, coarse.xy_mm, rolls, origin) - np.float32(z_c)
+    obs[~(np.abs(obs) < 2.0 * MAX_TEMPLATE_DEPTH_MM)] = np.nan
+    msr, n_used, scale = _coarse_fit(obs, coarse.depth_mm, coarse.xy_mm)
+    n_templ = np.isfinite(coarse.depth_mm).sum(-1)[None, :]
+    cover = n_used / np.maximum(n_templ, 1)
+    good = (cover >= cfg.min_coverage) & (scale >= cfg.min_scale) & (scale <= cfg.max_scale)
+    # Far from any face already without trimming: not worth a robust fit.
+    good &= msr <= (3.0 * cfg.max_rms_mm) ** 2
+    rank = np.where(good, msr, np.inf)
+    order = np.argsort(rank, axis=None)[:2]
+    best = FaceFit(0.0, False, float(cover.max()), float("nan"), float("nan"), 0.0, "", 0.0)
+    for flat in order:
+        r, m = np.unravel_index(int(flat), rank.shape)
+        if not np.isfinite(rank[r, m]):
+            break
+        fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, full, int(m), float(rolls[r]), cfg,
+                          origin)
+        if (fit.accepted, fit.score) > (best.accepted, best.score) or np.isnan(best.rms_mm):
+            best = fit
+    return best
+
+
+def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, roll: float,
+                cfg: VerifyConfig, origin) -> FaceFit:
+    templ = full.depth_mm[m]
+    obs = _sample(z_map, step, u, v, z_c, fx, fy, full.xy_mm, np.array([roll]),
+                  origin)[0] - np.float32(z_c)
+    n_templ = int(np.isfinite(templ).sum())
+    known = np.isfinite(templ) & np.isfinite(obs)
+    fail = FaceFit(0.0, False, known.sum() / max(n_templ, 1), float("nan"), float("nan"),
+                   float(np.degrees(roll)), full.names[m], 0.0)
+    if known.sum() < 10:
+        return fail
+    t0 = np.nan_to_num(templ).astype(np.float64)
+    a_all = np.column_stack([t0, np.ones(len(templ)), full.xy_mm / 50.0])
+    y_all = np.nan_to_num(obs).astype(np.float64)
+    use = known
+    p, res = _lsq(y_all[use], a_all[use])
+    for _ in range(2):
+        sigma = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        thr = max(cfg.trim_mm, 3.0 * sigma)
+        r_all = np.where(known, y_all - a_all @ p, np.inf)
+        use = np.abs(r_all) <= thr
+        if use.sum() < 10:
+            return fail
+        p, res = _lsq(y_all[use], a_all[use])
+    n = int(use.sum())
+    coverage = n / max(n_templ, 1)
+    rms = float(np.sqrt(np.mean(res ** 2)))
+    # The null model: a tilted plane through the same samples, nothing of a face.
+    _, res0 = _lsq(y_all[use], a_all[use][:, 1:])
+    explained = 1.0 - float(np.sum(res ** 2)) / max(float(np.sum(res0 ** 2)), 1e-6)
+    scale = float(p[0])
+    score = max(0.0, explained) * min(1.0, coverage / 0.8) * float(np.exp(-(rms / 6.0) ** 2))
+    accepted = (coverage >= cfg.min_coverage and rms <= cfg.max_rms_mm
+                and explained >= cfg.min_explained and score >= cfg.min_score
+                and cfg.min_scale <= scale <= cfg.max_scale)
+    return FaceFit(score, accepted, coverage, rms, explained, float(np.degrees(roll)),
+                   full.names[m], float(p[1]), scale)
