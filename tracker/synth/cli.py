@@ -1,4 +1,4 @@
-"""Render a synthetic Kinect v1 recording of a supine mannequin, with the nose tip's true height."""
+"""Render a synthetic Kinect v1 recording of a head (supine or seated), with its true height and pose."""
 
 from __future__ import annotations
 
@@ -9,6 +9,8 @@ import time
 
 from ..errors import InputError
 from .motion import MOTIONS
+from .rig import FACES, SCENE_KINDS
+from .scenes import SCENES, scene_kind
 from .writer import CALIB_MODES, synthesize
 
 
@@ -23,20 +25,20 @@ def _size(text: str) -> tuple[int, int]:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="the .npz recording to write")
     parser.add_argument("--seconds", type=float, default=10.0, help="length, s (default 10)")
-    parser.add_argument("--motion", default="step", choices=list(MOTIONS),
+    parser.add_argument("--motion", default=None, choices=list(MOTIONS),
                         help="head motion: step 245.1->253.2 mm at 30%% of the recording, sine "
                              "lift, flexion +-4 deg, slide +-12 mm, still, mix, or six (+-12 mm and "
                              "+-5 deg on every axis) (default step)")
-    parser.add_argument("--camera-height-mm", type=float, default=710.0,
+    parser.add_argument("--camera-height-mm", type=float, default=None,
                         help="optical centre above the table, mm (default 710)")
-    parser.add_argument("--tilt-deg", type=float, default=0.0, help="camera tilt, deg (default 0)")
-    parser.add_argument("--tilt-axis-deg", type=float, default=0.0,
+    parser.add_argument("--tilt-deg", type=float, default=None, help="camera tilt, deg (default 0)")
+    parser.add_argument("--tilt-axis-deg", type=float, default=None,
                         help="direction of the tilt axis in the image plane, deg from +X (default 0)")
     parser.add_argument("--no-pillow", action="store_true", help="no pillow under the head")
     parser.add_argument("--distractor", action="store_true",
                         help="a hand resting on the chest, nearer the camera than the nose")
     parser.add_argument("--no-hair", action="store_true", help="a bald mannequin (hair returns no depth)")
-    parser.add_argument("--calib", default="plane", choices=CALIB_MODES,
+    parser.add_argument("--calib", default=None, choices=CALIB_MODES,
                         help="what calibration the file carries: plane (table_plane and "
                              "camera_height_mm), height (camera_height_mm), none (default plane)")
     parser.add_argument("--fps", type=float, default=30.0, help="frame rate, Hz (default 30)")
@@ -53,16 +55,77 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",
                         help="image size: 640x480 or e.g. 320x240 (intrinsics scale) (default 640x480)")
     parser.add_argument("--quiet", action="store_true", help="no progress on stderr")
+    g = parser.add_argument_group("scene and face (any flag given overrides the --kind)")
+    g.add_argument("--kind", choices=list(SCENES), metavar="NAME",
+                   help="a named scene kind (tracker.synth.scenes): " + ", ".join(SCENES))
+    g.add_argument("--scene", choices=SCENE_KINDS, default=None,
+                   help="supine: the camera above a couch (default); seated: a person facing "
+                        "the camera, the reference plane vertical behind the head")
+    g.add_argument("--face", choices=FACES, default=None,
+                   help="mannequin (procedural, default), scan (Lee Perry-Smith's scanned head), "
+                        "param (anthropometric: --nose-mm, --face-width-mm)")
+    g.add_argument("--nose-mm", type=float, default=None,
+                   help="param face: nose protrusion 12-30 mm (default 22)")
+    g.add_argument("--face-width-mm", type=float, default=None,
+                   help="scan / param face: head breadth, 120-170 mm (scan 110-190; default "
+                        "150 scan, 148 param)")
+    for axis, what in (("pitch", "positive lifts the chin"), ("yaw", "positive turns the face "
+                       "toward image right"), ("roll", "positive moves the image-right ear toward the crown")):
+        g.add_argument(f"--head-{axis}-deg", type=float, default=None,
+                       help=f"static head {axis}, -30..30 deg ({what}; default 0)")
+    g.add_argument("--camera-distance-mm", type=float, default=None,
+                   help="the camera's distance from the rest nose tip, along the reference "
+                        "plane's normal, mm (instead of --camera-height-mm; seated default 850)")
+    g.add_argument("--clip-mm", type=float, default=None,
+                   help="remove everything farther than this to depth 0, as a real pipeline's "
+                        "background removal does, mm (seated kinds: 1100)")
+    g.add_argument("--hand-near-face", action="store_true", default=None,
+                   help="a hand beside the face (supine: on the pillow, fingers at the cheek; "
+                        "seated: raised to the cheek)")
+    g.add_argument("--blanket", action="store_true", default=None,
+                   help="supine: a blanket over the body up to the chin")
+
+
+# Options a --kind may set; the parser leaves them None (or False) when not given.
+_KIND_OPTIONS = ("motion", "camera_height_mm", "tilt_deg", "tilt_axis_deg", "calib", "scene", "face",
+                 "nose_mm", "face_width_mm", "head_pitch_deg", "head_yaw_deg", "head_roll_deg",
+                 "camera_distance_mm", "clip_mm", "hand_near_face", "blanket")
+
+
+def synth_options(args: argparse.Namespace) -> dict:
+    """synthesize() keywords from the command line: the --kind's set, then every flag given."""
+    opts = scene_kind(args.kind) if args.kind else {}
+    opts.setdefault("motion", "step")
+    given = {k: getattr(args, k) for k in _KIND_OPTIONS if getattr(args, k, None) is not None}
+    if args.camera_distance_mm is not None:
+        opts.pop("camera_height_mm", None)
+    elif given.get("camera_height_mm") is not None:
+        opts.pop("camera_distance_mm", None)
+    opts.update(given)
+    if args.no_pillow:
+        opts["pillow"] = False
+    if args.distractor:
+        opts["distractor"] = True
+    if args.no_hair:
+        opts["hair"] = False
+    if opts.get("scene") == "seated" and "camera_height_mm" not in opts:
+        opts.setdefault("camera_distance_mm", 850.0)
+    opts.update(fps=args.fps, jitter_ms=args.jitter_ms, drop_rate=args.drop_rate,
+                zero_rate=args.zero_rate, disparity_noise_px=args.noise_px, seed=args.seed,
+                rgb=not args.no_rgb, compress=args.compress, width=args.size[0], height=args.size[1])
+    if args.kind:
+        opts["kind"] = args.kind
+    return opts
 
 
 def run(args: argparse.Namespace) -> int:
     for name in ("seconds", "camera_height_mm", "tilt_deg", "tilt_axis_deg", "fps", "jitter_ms",
-                 "drop_rate", "zero_rate", "noise_px"):
-        if not math.isfinite(getattr(args, name)):
+                 "drop_rate", "zero_rate", "noise_px", "nose_mm", "face_width_mm", "head_pitch_deg",
+                 "head_yaw_deg", "head_roll_deg", "camera_distance_mm", "clip_mm"):
+        if getattr(args, name) is not None and not math.isfinite(getattr(args, name)):
             raise InputError(f"--{name.replace('_', '-')} must be a finite number")
     if args.seconds > 24 * 3600:
         raise InputError(f"--seconds {args.seconds} is longer than a day")
-    width, height = args.size
     started = time.monotonic()
     last = [0.0]
 
@@ -77,13 +140,7 @@ def run(args: argparse.Namespace) -> int:
             sys.stderr.write("\n")
         sys.stderr.flush()
 
-    path = synthesize(args.out, args.seconds, args.motion, camera_height_mm=args.camera_height_mm,
-                      tilt_deg=args.tilt_deg, tilt_axis_deg=args.tilt_axis_deg,
-                      pillow=not args.no_pillow, distractor=args.distractor, hair=not args.no_hair,
-                      calib=args.calib, fps=args.fps, jitter_ms=args.jitter_ms,
-                      drop_rate=args.drop_rate, zero_rate=args.zero_rate,
-                      disparity_noise_px=args.noise_px, seed=args.seed, rgb=not args.no_rgb,
-                      compress=args.compress, width=width, height=height, progress=progress)
+    path = synthesize(args.out, args.seconds, progress=progress, **synth_options(args))
     if not args.quiet:
         sys.stderr.write(f"tracker synth: wrote {path}\n")
     return 0

@@ -10,7 +10,7 @@ import open3d as o3d
 
 from ..errors import InputError
 from ..recording import Intrinsics
-from .meshes import HeadMesh, make_head, rounded_box
+from .meshes import HeadMesh, make_head, make_param_head, rounded_box
 
 # Kinect v1: structured light, IR camera and projector 75 mm apart, f ~ 580 px at 640x480.
 KINECT_FOCAL_PX = 580.0
@@ -20,7 +20,7 @@ MIN_RANGE_MM, MAX_RANGE_MM = 400.0, 3000.0
 REST_NOSE_HEIGHT_MM = 245.1  # the paper's nose-tip height before the step
 
 # Surface labels: what a pixel sees.
-NONE, TABLE, FLOOR, PILLOW, TORSO, ARM, NECK, HAND, SKIN, HAIR = range(10)
+NONE, TABLE, FLOOR, PILLOW, TORSO, ARM, NECK, HAND, SKIN, HAIR, HAIR_SPARSE, BLANKET = range(12)
 ALBEDO = np.array([
     [0, 0, 0],          # nothing
     [62, 64, 70],       # carbon-fibre couch top
@@ -32,6 +32,8 @@ ALBEDO = np.array([
     [220, 170, 140],    # hand skin
     [224, 176, 146],    # face skin
     [48, 34, 26],       # hair
+    [64, 48, 38],       # sparse hair
+    [170, 120, 110],    # blanket
 ], dtype=np.float32)
 
 
@@ -112,14 +114,67 @@ def _rays(origin: np.ndarray, dirs: np.ndarray) -> o3d.core.Tensor:
     return o3d.core.Tensor.from_numpy(r)
 
 
-class KinectRig:
-    """A Kinect v1 above a couch with a supine mannequin; `render(pose)` gives one frame.
+FACES = ("mannequin", "scan", "param")
+SCENE_KINDS = ("supine", "seated")
+SEATED_TIP_Y_MM = 30.0       # seated: the nose tip this far above the optical axis at rest
+HAIR_SPARSE_DROP = 0.55      # share of sparse-hair pixels with no reading, per frame
 
-    World (table) frame, mm: origin on the table top under the camera's optical centre,
-    x to the patient's side (image right when untilted), y along the body toward the crown,
-    z up. The camera frame is OpenCV's (X right, Y down, Z forward). The static scene
-    (couch, floor, pillow, torso, arms, neck, hand) is ray-cast once; each frame casts
-    only the rays near the head, transformed into the head's own frame.
+
+def make_face(face: str = "mannequin", *, hair: bool = True, nose_mm: float | None = None,
+              face_width_mm: float | None = None, seed: int = 0) -> HeadMesh:
+    """The head model called `face`: mannequin (procedural, clean hair cap), scan (Lee
+    Perry-Smith's scanned head, 150 mm broad; `face_width_mm` rescales it), or param (the
+    anthropometric parametric face: `nose_mm` 12-30, `face_width_mm` 120-170)."""
+    if face not in FACES:
+        raise InputError(f"unknown face {face!r}: expected one of {', '.join(FACES)}")
+    if face != "param" and nose_mm is not None:
+        raise InputError("a nose protrusion can be set only for the parametric face (param)")
+    if face == "mannequin":
+        if face_width_mm is not None:
+            raise InputError("a face width can be set only for the scan and param faces")
+        return make_head(hair=hair)
+    if face == "scan":
+        from .scan import HEAD_BREADTH_MM, make_scan_head
+        return make_scan_head(hair=hair, breadth_mm=face_width_mm or HEAD_BREADTH_MM, seed=seed)
+    kw = {k: v for k, v in (("nose_mm", nose_mm), ("face_width_mm", face_width_mm)) if v is not None}
+    return make_param_head(hair=hair, seed=seed, **kw)
+
+
+def make_hand(centre_mm, fingers_toward, palm_normal) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A hand (palm, four fingers, thumb) as rounded-box meshes, mm: centred on the palm at
+    `centre_mm`, fingers pointing along `fingers_toward`, the palm's back facing `palm_normal`."""
+    f = np.asarray(fingers_toward, float)
+    f /= np.linalg.norm(f)
+    n = np.asarray(palm_normal, float)
+    n = n - f * (n @ f)
+    n /= np.linalg.norm(n)
+    s = np.cross(f, n)  # across the palm
+    frame = np.stack([s, f, n], axis=1)  # local (across, along, out) -> world
+    c = np.asarray(centre_mm, float)
+    parts = [rounded_box((0, 0, 0), (42, 48, 14), 0.6, 0.8, n_alpha=16, n_beta=32)]
+    for k, length in zip((-1.5, -0.5, 0.5, 1.5), (34.0, 40.0, 38.0, 30.0)):
+        parts.append(rounded_box((k * 20.0, 48 + length, 0), (8.5, length, 8.0), 0.9, 0.9,
+                                 n_alpha=12, n_beta=24))
+    parts.append(rounded_box((50, 5, 2), (9, 28, 9), 0.9, 0.9, n_alpha=12, n_beta=24))  # thumb
+    return [(v @ frame.T + c, t) for v, t in parts]
+
+
+class KinectRig:
+    """A Kinect v1 over a head; `render(pose)` gives one frame.
+
+    World (reference) frame, mm: z is the reference plane's normal toward the camera, the
+    origin on that plane under the camera's optical centre, x image right when untilted, y
+    toward the crown (image up). Scenes (`scene`):
+
+    - supine: the camera above a couch; the plane is the table top; a mannequin body lies on
+      it, the head on a pillow, the nose tip 245.1 mm above the table at rest.
+    - seated: a person sitting up, facing the camera; the plane is a vertical plane behind the
+      head, touching the back of the skull at rest (a virtual head-rest), so a "height" is the
+      distance toward the camera; the torso runs out of the image at the bottom.
+
+    The camera frame is OpenCV's (X right, Y down, Z forward). The static scene (everything
+    but the head) is ray-cast once; each frame casts only the rays near the head, transformed
+    into the head's own frame.
     """
 
     def __init__(self, camera_height_mm: float = 710.0, tilt_deg: float = 0.0, pillow: bool = True,
@@ -127,9 +182,55 @@ class KinectRig:
                  tilt_axis_deg: float = 0.0, hair: bool = True, disparity_noise_px: float = 0.07,
                  dropout_rate: float = 0.004, projector_offset_mm: float = KINECT_BASELINE_MM,
                  blank_right_columns: bool = True, noise_correlation_px: float = 1.5,
-                 noise_white_share: float = 0.3):
+                 noise_white_share: float = 0.3, face: str = "mannequin",
+                 nose_mm: float | None = None, face_width_mm: float | None = None,
+                 head_pitch_deg: float = 0.0, head_yaw_deg: float = 0.0, head_roll_deg: float = 0.0,
+                 scene: str = "supine", camera_distance_mm: float | None = None,
+                 clip_mm: float | None = None, hand_near_face: bool = False, blanket: bool = False):
+        if scene not in SCENE_KINDS:
+            raise InputError(f"unknown scene {scene!r}: expected one of {', '.join(SCENE_KINDS)}")
+        for name, val in (("head pitch", head_pitch_deg), ("head yaw", head_yaw_deg),
+                          ("head roll", head_roll_deg)):
+            if not (np.isfinite(val) and -30.0 <= val <= 30.0):
+                raise InputError(f"{name} {val} deg is outside -30..30 deg")
+        if clip_mm is not None and not (np.isfinite(clip_mm) and clip_mm > MIN_RANGE_MM):
+            raise InputError(f"clip distance {clip_mm} mm must be beyond {MIN_RANGE_MM:.0f} mm")
+        if blanket and scene != "supine":
+            raise InputError("a blanket is for the supine scene only")
+        if scene == "seated" and (pillow is False or distractor):
+            pass  # no couch, pillow or chest-hand when seated: those options do not apply
+        self.scene = scene
+        self.face = face
+        self.clip_mm = None if clip_mm is None else float(clip_mm)
+        self.head: HeadMesh = make_face(face, hair=hair, nose_mm=nose_mm,
+                                        face_width_mm=face_width_mm, seed=seed)
+        # A static head orientation, anatomical, about the neck point a: pitch about the head's
+        # x (positive lifts the chin), yaw about its y (positive turns the face toward +x),
+        # roll about its z (positive lifts the +x ear).
+        self.head_orientation_deg = (float(head_pitch_deg), float(head_yaw_deg), float(head_roll_deg))
+        self._head_rest_r = (_rot_axis([0.0, 0.0, 1.0], np.radians(head_roll_deg))
+                             @ _rot_axis([0.0, 1.0, 0.0], np.radians(head_yaw_deg))
+                             @ _rot_axis([1.0, 0.0, 0.0], np.radians(-head_pitch_deg)))
+        a = self.head.neck_axis_mm
+        tip = self.head.nose_tip_mm
+        tip_r = self._head_rest_r @ (tip - a) + a
+        if scene == "supine":
+            # Nose tip of the unturned head 245.1 mm above the table, 40 mm crown-ward of the axis.
+            self._head_rest_t = np.array([0.0, 40.0, REST_NOSE_HEIGHT_MM]) - tip
+        else:
+            # The reference plane touches the back of the (turned) head.
+            verts_r = (self.head.vertices_mm - a) @ self._head_rest_r.T + a
+            self._head_rest_t = np.array([-tip_r[0], SEATED_TIP_Y_MM - tip_r[1], -verts_r[:, 2].min()])
+        self._rest_tip_w = tip_r + self._head_rest_t
+        if camera_distance_mm is not None:
+            if not np.isfinite(camera_distance_mm):
+                raise InputError("camera distance must be a finite number")
+            camera_height_mm = float(camera_distance_mm) + float(self._rest_tip_w[2])
         if not 400.0 <= camera_height_mm <= 2500.0:
             raise InputError(f"camera height {camera_height_mm} mm is outside 400-2500 mm")
+        if camera_height_mm - self._rest_tip_w[2] < 300.0:
+            raise InputError(f"camera {camera_height_mm - self._rest_tip_w[2]:.0f} mm from the nose "
+                             "tip is nearer than 300 mm")
         if not -30.0 <= tilt_deg <= 30.0:
             raise InputError(f"camera tilt {tilt_deg} deg is outside -30..30 deg")
         if width < 16 or height < 12 or width > 1280 or height > 1024:
@@ -156,10 +257,10 @@ class KinectRig:
         # Disparity is formed at the sensor's native 640 px resolution whatever the output size.
         self.focal_baseline = KINECT_FOCAL_PX * KINECT_BASELINE_MM
 
-        # Camera pose: straight down, then tilted about an axis in the image plane.
+        # Camera pose: looking along -z, then tilted about an axis in the image plane.
         r0 = np.array([[1.0, 0.0, 0.0], [0.0, -1.0, 0.0], [0.0, 0.0, -1.0]])  # columns: X, Y, Z
-        a = np.radians(tilt_axis_deg)
-        self.world_from_camera_rot = r0 @ _rot_axis([np.cos(a), np.sin(a), 0.0], np.radians(tilt_deg))
+        ang = np.radians(tilt_axis_deg)
+        self.world_from_camera_rot = r0 @ _rot_axis([np.cos(ang), np.sin(ang), 0.0], np.radians(tilt_deg))
         self.camera_centre_w = np.array([0.0, 0.0, self.camera_height_mm])
         # The IR projector sits 75 mm to the camera's +X (the emitter is on the Kinect's left
         # seen from the front), so shadows fall on the -X side of whatever stands out.
@@ -176,27 +277,36 @@ class KinectRig:
         self._dirs_w_img = self._dirs_w.reshape(height, width, 3)
         self._inv_len = (1.0 / np.linalg.norm(dirs_c, axis=-1)).astype(np.float32)
 
-        # Head at rest: nose tip 245.1 mm above the table, 40 mm crown-ward of the optical axis.
-        self.head: HeadMesh = make_head(hair=hair)
-        tip = self.head.nose_tip_mm
-        self._head_rest_t = np.array([0.0, 40.0, REST_NOSE_HEIGHT_MM]) - tip
         self._head_scene, _ = _scene_of([(self.head.vertices_mm, self.head.triangles)])
-        self._head_label = np.where(self.head.hair, HAIR, SKIN).astype(np.uint8)
+        label = np.where(self.head.hair, HAIR, SKIN)
+        if self.head.hair_sparse is not None:
+            label = np.where(self.head.hair_sparse, HAIR_SPARSE, label)
+        self._head_label = label.astype(np.uint8)
         self._head_vertex_normals = _vertex_normals(self.head.vertices_mm, self.head.triangles)
         lo, hi = self.head.bounds_mm
         self._head_corners = np.array([[x, y, z] for x in (lo[0], hi[0]) for y in (lo[1], hi[1])
                                        for z in (lo[2], hi[2])])
 
-        self._build_static(pillow, distractor)
+        if scene == "supine":
+            parts = self._supine_parts(pillow, distractor, hand_near_face, blanket)
+        else:
+            parts = self._seated_parts(hand_near_face)
+        self._build_static(parts)
 
     # -- the static scene --------------------------------------------------------------------
-    def _build_static(self, pillow: bool, distractor: bool) -> None:
+    def _rest_point(self, p_head: np.ndarray) -> np.ndarray:
+        """World point of head-frame point(s) `p_head` (..., 3) at rest, without the head's turn."""
+        return np.asarray(p_head, float) + self._head_rest_t
+
+    def _supine_parts(self, pillow: bool, distractor: bool, hand_near_face: bool, blanket: bool):
         hc = self._head_rest_t  # head centre at rest (the head frame's origin), world mm
+        tip = self._rest_tip_w
         parts: list[tuple[int, tuple[np.ndarray, np.ndarray]]] = []
         parts.append((TABLE, rounded_box((0, 0, -20), (270, 1100, 20), 0.1, 0.1)))
         parts.append((FLOOR, rounded_box((0, 0, -960), (3000, 3000, 10), 0.1, 0.1)))
+        back_z = hc[2] + self.head.bounds_mm[0][2]  # the back of the skull, world z
         if pillow:
-            top = hc[2] - 97.0 * 0.95 + 38.0  # the head sinks ~38 mm into the pillow
+            top = back_z + 38.0  # the head sinks ~38 mm into the pillow
             parts.append((PILLOW, rounded_box((0, hc[1] + 25, top / 2), (240, 150, top / 2), 0.35, 0.6)))
         y_sup = hc[1] - 175.0  # the shoulders' crown-ward edge
         parts.append((TORSO, rounded_box((0, y_sup - 190, 130), (205, 190, 128), 0.45, 0.85)))
@@ -205,6 +315,48 @@ class KinectRig:
         parts.append((NECK, rounded_box((0, hc[1] - 110, hc[2] - 25), (52, 70, 62), 0.9, 0.9)))
         if distractor:
             parts.append((HAND, rounded_box((75, y_sup - 95, 262), (42, 88, 17), 0.7, 0.8)))
+        if hand_near_face:
+            # Resting on the pillow beside the head, fingers reaching to the cheek.
+            half = 0.5 * (self.head.bounds_mm[1][0] - self.head.bounds_mm[0][0])
+            centre = (hc[0] + half + 70.0, tip[1] - 25.0, max(back_z + 52.0, tip[2] - 120.0))
+            parts += [(HAND, m) for m in make_hand(centre, (-1.0, 0.15, 0.0), (0.0, 0.0, 1.0))]
+        if blanket:
+            # Over the torso and arms, and up the neck to the chin.
+            chin_y = hc[1] + self.head.bounds_mm[0][1]
+            parts.append((BLANKET, rounded_box((0, y_sup - 330, 140), (320, 350, 140), 0.3, 0.6)))
+            span = 0.5 * (chin_y - (y_sup - 40.0))
+            parts.append((BLANKET, rounded_box((0, y_sup - 40.0 + span, 0.5 * (tip[2] - 75.0)),
+                                               (150, span + 15.0, 0.5 * (tip[2] - 75.0)), 0.5, 0.7)))
+        return parts
+
+    def _seated_parts(self, hand_near_face: bool):
+        hc = self._head_rest_t
+        tip = self._rest_tip_w
+        parts: list[tuple[int, tuple[np.ndarray, np.ndarray]]] = []
+        # The room behind: a wall 1.5 m behind the head (a real pipeline clips it away).
+        parts.append((FLOOR, rounded_box((0, 0, -1500), (4000, 4000, 10), 0.1, 0.1)))
+        if self.head.body is not None:
+            bv, bt = self.head.body
+            bv = self._rest_point(bv)
+            parts.append((NECK, (bv, bt)))
+            lo, hi = bv.min(0), bv.max(0)
+            bottom = bv[bv[:, 1] < lo[1] + 25.0]
+            blo, bhi = bottom.min(0), bottom.max(0)
+            # The clothed torso below the bust, reaching past the bottom of the image.
+            parts.append((TORSO, rounded_box((0.5 * (blo[0] + bhi[0]), lo[1] - 330.0, 0.5 * (blo[2] + bhi[2])),
+                                             (0.5 * (bhi[0] - blo[0]) + 8.0, 360.0, 0.5 * (bhi[2] - blo[2]) + 6.0),
+                                             0.5, 0.7)))
+        else:
+            parts.append((NECK, rounded_box((0, hc[1] - 110, hc[2] - 15), (52, 70, 55), 0.9, 0.9)))
+            parts.append((TORSO, rounded_box((0, hc[1] - 520, hc[2] - 30), (200, 360, 95), 0.5, 0.7)))
+        if hand_near_face:
+            # Raised to the cheek, fingers up, the back of the hand toward the camera.
+            half = 0.5 * (self.head.bounds_mm[1][0] - self.head.bounds_mm[0][0])
+            centre = (tip[0] + half + 8.0, tip[1] - 55.0, tip[2] - 55.0)
+            parts += [(HAND, m) for m in make_hand(centre, (-0.25, 1.0, 0.0), (0.3, 0.0, 1.0))]
+        return parts
+
+    def _build_static(self, parts) -> None:
         scene, ids = _scene_of([p for _, p in parts])
         self._static_boxes = np.array([[v.min(0), v.max(0)] for _, (v, _) in parts])  # (K, 2, 3)
         labels = np.zeros(max(ids) + 2, dtype=np.uint8)
@@ -286,13 +438,14 @@ class KinectRig:
         """World-from-head rotation (3, 3) and translation (3,) mm for `pose`."""
         if not all(np.isfinite(pose.values())):
             raise InputError(f"head pose must be finite numbers, got {pose}")
-        r = _rot_axis([1.0, 0.0, 0.0], np.radians(pose.flexion_deg))
+        # The static orientation and the flexion, both about the neck axis point a; then place
+        # at rest.
+        r = _rot_axis([1.0, 0.0, 0.0], np.radians(pose.flexion_deg)) @ self._head_rest_r
         a = self.head.neck_axis_mm
-        # Rotate about the neck axis point a, then place at rest.
         t = a - r @ a + self._head_rest_t
         if pose.roll_deg or pose.pitch_deg or pose.yaw_deg:
             # Then about the rest nose tip c (world): p -> R6 (p - c) + c.
-            c = self.head.nose_tip_mm + self._head_rest_t
+            c = self._rest_tip_w
             r6 = rotation_rpy(pose.roll_deg, pose.pitch_deg, pose.yaw_deg)
             r, t = r6 @ r, r6 @ (t - c) + c
         return r, t + np.array([pose.tx_mm, pose.slide_mm, pose.lift_mm])
@@ -410,7 +563,7 @@ class KinectRig:
         su0, su1 = (u0, min(w_img, u1 + reach)) if side[0] < 0 else (max(0, u0 - reach), u1)
         zs = z[v0:v1, su0:su1]
         ls = label[v0:v1, su0:su1]
-        cand = np.isfinite(zs) & (ls != SKIN) & (ls != HAIR)
+        cand = np.isfinite(zs) & (ls != SKIN) & (ls != HAIR) & (ls != HAIR_SPARSE)
         # Outside the head's window a point can be shadowed only within its own disparity
         # difference to the head's nearest point.
         beyond = (np.arange(su0, su1) - (u1 - 1)) if side[0] < 0 else (u0 - np.arange(su0, su1))
@@ -444,6 +597,8 @@ class KinectRig:
         with np.errstate(divide="ignore"):
             zq = np.float32(fb / DISPARITY_STEP_PX) / q
         bad = shadow | (label == HAIR) | (label == NONE) | ~(zq >= MIN_RANGE_MM) | ~(zq <= MAX_RANGE_MM)
+        if self.clip_mm is not None:
+            bad |= zq > np.float32(self.clip_mm)  # what a pipeline's background removal does
         if win is None:
             p_drop = self._drop_odds(z, cos)
         else:
@@ -455,6 +610,10 @@ class KinectRig:
             i1, j1 = odds.shape[0] - (1 if v1 < self.height else 0), odds.shape[1] - (1 if u1 < self.width else 0)
             p_drop = self._static_drop_odds.copy()
             p_drop[v0 + i0:v0 + i1, u0 + j0:u0 + j1] = odds[i0:i1, j0:j1]
+        if win is not None or self.head.hair_sparse is not None:
+            # Sparse hair: a reading here and there, fresh each frame.
+            sparse = label == HAIR_SPARSE
+            p_drop = np.where(sparse, np.maximum(p_drop, np.float32(HAIR_SPARSE_DROP)), p_drop)
         bad |= rng.random(z.shape, dtype=np.float32) < p_drop
         out = np.rint(zq)
         out[bad] = 0

@@ -38,12 +38,14 @@ def synthesize(out_path: str | os.PathLike, seconds: float = 10.0, motion: str =
                jitter_ms: float = 2.0, drop_rate: float = 0.02, zero_rate: float = 0.01,
                seed: int = 0, rgb: bool = True, compress: bool = False, width: int = 640,
                height: int = 480, progress: Callable[[int, int], None] | None = None,
-               **rig_options) -> Path:
+               kind: str | None = None, **rig_options) -> Path:
     """Render `seconds` of `motion` to a spec recording at `out_path`; returns the path.
 
     Frames are written as they are rendered (memory does not grow with length). `calib`:
     "plane" stores table_plane and camera_height_mm, "height" only camera_height_mm,
-    "none" neither. `progress(done, total)` is called after each frame.
+    "none" neither. `progress(done, total)` is called after each frame. `rig_options` go to
+    KinectRig (face, scene, clip_mm, ...); `kind` names the scene kind (only recorded in meta).
+    Every frame carries truth_height_mm and truth_camera_from_head.
     """
     if calib not in CALIB_MODES:
         raise InputError(f"unknown calib mode {calib!r}: expected one of {', '.join(CALIB_MODES)}")
@@ -76,6 +78,10 @@ def synthesize(out_path: str | os.PathLike, seconds: float = 10.0, motion: str =
         "drop_rate": drop_rate, "zero_rate": zero_rate, "seed": seed,
         "camera_height_mm": camera_height_mm, "tilt_deg": tilt_deg, "pillow": pillow,
         "distractor": distractor, "calib": calib, "width": width, "height": height,
+        "kind": kind, "scene": rig.scene, "face": rig.face,
+        "reference_plane": ("the table top" if rig.scene == "supine" else
+                            "a vertical plane behind the head, touching the back of the skull at "
+                            "rest; heights are distances toward the camera"),
         "disparity_noise_px": rig.disparity_noise_px, "dropout_rate": rig.dropout_rate,
         "rig_options": {k: v for k, v in rig_options.items() if isinstance(v, (bool, int, float, str))},
         "nose_tip_pixel_at_rest": [round(c, 2) for c in rig.nose_tip_pixel(HeadPose())],

@@ -1,0 +1,52 @@
+"""Named scene kinds for `tracker synth --kind NAME`, benchmarks and tests: synthesize() keyword sets."""
+
+from __future__ import annotations
+
+from ..errors import InputError
+
+# Each kind is a set of keyword arguments of tracker.synth.synthesize (and so of KinectRig).
+# Anything not named takes synthesize's default: supine, mannequin, 710 mm, pillow, the step.
+SCENES: dict[str, dict] = {
+    # Today's scenes, with the procedural mannequin.
+    "supine": {},
+    "supine-near": {"camera_height_mm": 600.0},
+    "supine-far-tilted": {"camera_height_mm": 1000.0, "tilt_deg": 5.0, "tilt_axis_deg": 30.0},
+    "flexion": {"motion": "flexion", "camera_height_mm": 800.0},
+    "slide": {"motion": "slide", "camera_height_mm": 900.0, "tilt_deg": 3.0},
+    "no-pillow": {"pillow": False},
+    "hand-on-chest": {"distractor": True, "camera_height_mm": 750.0},
+    "no-calibration": {"calib": "none", "camera_height_mm": 850.0, "tilt_deg": 4.0},
+    # A real head: the scan, supine.
+    "scan": {"face": "scan", "camera_height_mm": 750.0},
+    "scan-far-tilted": {"face": "scan", "camera_height_mm": 1000.0, "tilt_deg": 5.0},
+    "scan-turned": {"face": "scan", "head_yaw_deg": 25.0, "head_pitch_deg": -10.0},
+    "scan-blanket-hand": {"face": "scan", "blanket": True, "hand_near_face": True},
+    # The anthropometric parametric face: small and large noses, narrow and wide faces, turned.
+    "param-small-nose": {"face": "param", "nose_mm": 12.0, "face_width_mm": 130.0},
+    "param-large-nose": {"face": "param", "nose_mm": 30.0, "face_width_mm": 160.0,
+                         "camera_height_mm": 900.0},
+    "param-turned": {"face": "param", "nose_mm": 18.0, "face_width_mm": 140.0,
+                     "head_pitch_deg": 30.0, "head_yaw_deg": -30.0, "head_roll_deg": 15.0},
+    # A seated person facing a camera 0.8-0.9 m away, background beyond 1.1 m removed.
+    "seated": {"scene": "seated", "face": "scan", "camera_distance_mm": 850.0, "clip_mm": 1100.0},
+    "seated-near-hand": {"scene": "seated", "face": "scan", "camera_distance_mm": 800.0,
+                         "clip_mm": 1100.0, "hand_near_face": True},
+    "seated-pitched-up": {"scene": "seated", "face": "scan", "camera_distance_mm": 880.0,
+                          "clip_mm": 1100.0, "head_pitch_deg": 20.0},
+    "seated-param": {"scene": "seated", "face": "param", "nose_mm": 16.0, "face_width_mm": 145.0,
+                     "camera_distance_mm": 900.0, "clip_mm": 1150.0, "head_yaw_deg": 15.0},
+    # Six degrees of freedom (+-12 mm, +-5 deg on every axis), for the head-pose registration.
+    "six-scan": {"motion": "six", "face": "scan", "camera_height_mm": 800.0},
+    "six-param": {"motion": "six", "face": "param", "nose_mm": 20.0, "camera_height_mm": 1000.0,
+                  "tilt_deg": 4.0},
+    "six-seated": {"motion": "six", "scene": "seated", "face": "scan", "camera_distance_mm": 850.0,
+                   "clip_mm": 1100.0},
+}
+
+
+def scene_kind(name: str) -> dict:
+    """A copy of the keyword set of kind `name`, or InputError naming the known ones."""
+    try:
+        return dict(SCENES[name])
+    except KeyError:
+        raise InputError(f"unknown scene kind {name!r}: expected one of {', '.join(SCENES)}") from None
