@@ -54,9 +54,9 @@ def _scan_mm(breadth_mm: float, subdivide: int) -> tuple[np.ndarray, np.ndarray]
 def _boundary_loops(tris: np.ndarray) -> list[np.ndarray]:
     """Closed boundary loops (vertex indices in order) of a triangle mesh."""
     e = np.concatenate([tris[:, [0, 1]], tris[:, [1, 2]], tris[:, [2, 0]]])
-    key = np.sort(e, axis=1)
-    _, inv, counts = np.unique(key, axis=0, return_inverse=True, return_counts=True)
-    border = e[counts[inv.ravel()] == 1]  # directed as in their one triangle
+    lo, hi = np.minimum(e[:, 0], e[:, 1]).astype(np.int64), np.maximum(e[:, 0], e[:, 1]).astype(np.int64)
+    _, inv, counts = np.unique(lo * (int(hi.max()) + 1) + hi, return_inverse=True, return_counts=True)
+    border = e[counts[inv] == 1]  # directed as in their one triangle
     nxt = {int(a): int(b) for a, b in border}
     loops, seen = [], set()
     for start in nxt:

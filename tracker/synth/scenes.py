@@ -9,7 +9,10 @@ from ..errors import InputError
 SCENES: dict[str, dict] = {
     # Today's scenes, with the procedural mannequin.
     "supine": {},
-    "supine-near": {"camera_height_mm": 600.0},
+    # The camera as near as a Kinect v1 reads the nose (~405 mm from it), and 600 mm from the
+    # nose (a camera 600 mm above the table would put the nose in the 400 mm dead zone).
+    "supine-near": {"camera_height_mm": 650.0},
+    "supine-600-from-nose": {"camera_distance_mm": 600.0},
     "supine-far-tilted": {"camera_height_mm": 1000.0, "tilt_deg": 5.0, "tilt_axis_deg": 30.0},
     "flexion": {"motion": "flexion", "camera_height_mm": 800.0},
     "slide": {"motion": "slide", "camera_height_mm": 900.0, "tilt_deg": 3.0},
