@@ -13,17 +13,22 @@ from pathlib import Path
 import numpy as np
 
 from tracker.synth import HeadPose, KinectRig, synthesize
-from tracker.synth.motion import mix
+from tracker.synth.motion import mix, six
+from tracker.synth.scenes import SCENES
+
+# The faces and scenes measured by default (--all: every kind in tracker.synth.scenes).
+KINDS = ["supine", "scan", "param-large-nose", "scan-blanket-hand", "seated", "seated-near-hand",
+         "six-scan"]
 
 
-def bench_render(width: int, height: int, n: int, **rig_options) -> tuple[np.ndarray, float]:
+def bench_render(width: int, height: int, n: int, motion=mix, **rig_options) -> tuple[np.ndarray, float]:
     """Wall time per frame (n,) ms, and CPU time per frame ms (all threads: open3d uses two)."""
     rig = KinectRig(width=width, height=height, seed=0, **rig_options)
     rig.render(HeadPose())  # warm-up: first calls allocate
     times_ms = []
     cpu0 = time.process_time()
     for i in range(n):
-        pose = mix(i / 30.0, n / 30.0)
+        pose = motion(i / 30.0, n / 30.0)
         t0 = time.perf_counter()
         rig.render(pose)
         times_ms.append((time.perf_counter() - t0) * 1e3)
@@ -49,14 +54,32 @@ def peak_rss_mb(seconds: float, out: Path) -> float:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__)
     ap.add_argument("--frames", type=int, default=200, help="frames per configuration (default 200)")
+    ap.add_argument("--all", action="store_true", help="every scene kind, not only the usual few")
+    ap.add_argument("--kinds-only", action="store_true", help="only the per-kind render speeds")
     ap.add_argument("--memory", action="store_true",
                     help="also measure peak memory of synthesize for 5 s and 40 s recordings")
     args = ap.parse_args()
     print(f"load average before: {os.getloadavg()[0]:.2f} on {os.cpu_count()} cores "
           "(wall times grow with other work on the machine)")
+    for name in (SCENES if args.all else KINDS):
+        opts = dict(SCENES[name])
+        motion = six if opts.pop("motion", None) == "six" else mix
+        opts.pop("calib", None)
+        for w, h in ((640, 480), (320, 240)):
+            t0 = time.perf_counter()
+            ms, cpu_ms = bench_render(w, h, args.frames, motion, **opts)
+            print(f"render kind {name:18s} {w}x{h}: p50 {np.percentile(ms, 50):5.1f} ms, p99 "
+                  f"{np.percentile(ms, 99):5.1f} ms wall per frame; CPU {cpu_ms:5.1f} ms "
+                  f"({time.perf_counter() - t0:.1f} s with the rig's construction)", flush=True)
+    if args.kinds_only:
+        return
     t0 = time.perf_counter()
     KinectRig()
     print(f"rig construction (head mesh, static scene cast): {(time.perf_counter() - t0) * 1e3:.0f} ms")
+    t0 = time.perf_counter()
+    KinectRig(face="scan")
+    print(f"rig construction, scanned head (load, weld, subdivide, cut, hair; cached after): "
+          f"{(time.perf_counter() - t0) * 1e3:.0f} ms")
     for (w, h), opts in [((640, 480), {}), ((640, 480), {"camera_height_mm": 1000.0, "tilt_deg": 5.0,
                                                          "distractor": True}), ((320, 240), {})]:
         ms, cpu_ms = bench_render(w, h, args.frames, **opts)

@@ -214,12 +214,14 @@ class KinectRig:
         a = self.head.neck_axis_mm
         tip = self.head.nose_tip_mm
         tip_r = self._head_rest_r @ (tip - a) + a
+        verts_r = (self.head.vertices_mm - a) @ self._head_rest_r.T + a
         if scene == "supine":
-            # Nose tip of the unturned head 245.1 mm above the table, 40 mm crown-ward of the axis.
+            # Nose tip of the unturned head 245.1 mm above the table, 40 mm crown-ward of the
+            # axis; a turned head still rests on the pillow (its lowest point stays put).
             self._head_rest_t = np.array([0.0, 40.0, REST_NOSE_HEIGHT_MM]) - tip
+            self._head_rest_t[2] += self.head.vertices_mm[:, 2].min() - verts_r[:, 2].min()
         else:
             # The reference plane touches the back of the (turned) head.
-            verts_r = (self.head.vertices_mm - a) @ self._head_rest_r.T + a
             self._head_rest_t = np.array([-tip_r[0], SEATED_TIP_Y_MM - tip_r[1], -verts_r[:, 2].min()])
         self._rest_tip_w = tip_r + self._head_rest_t
         if camera_distance_mm is not None:
@@ -610,10 +612,12 @@ class KinectRig:
             i1, j1 = odds.shape[0] - (1 if v1 < self.height else 0), odds.shape[1] - (1 if u1 < self.width else 0)
             p_drop = self._static_drop_odds.copy()
             p_drop[v0 + i0:v0 + i1, u0 + j0:u0 + j1] = odds[i0:i1, j0:j1]
-        if win is not None or self.head.hair_sparse is not None:
-            # Sparse hair: a reading here and there, fresh each frame.
-            sparse = label == HAIR_SPARSE
-            p_drop = np.where(sparse, np.maximum(p_drop, np.float32(HAIR_SPARSE_DROP)), p_drop)
+        if self.head.hair_sparse is not None and win is not None:
+            # Sparse hair (only on the head, in its window): a reading here and there, fresh
+            # each frame.
+            sparse = label[win] == HAIR_SPARSE
+            p_drop[win] = np.where(sparse, np.maximum(p_drop[win], np.float32(HAIR_SPARSE_DROP)),
+                                   p_drop[win])
         bad |= rng.random(z.shape, dtype=np.float32) < p_drop
         out = np.rint(zq)
         out[bad] = 0
