@@ -2,9 +2,10 @@
 
     python benchmarks/bench_perception.py [--seconds 10] [--quick]
 
-Prints one row per scene (bias, sigma, max |error - bias|, ok share, p50/p99 ms) against the
-issue's targets, then whole-process `--fast` playback frames/s and the reader's peak memory on
-a short and a long recording.
+Prints one row per scene kind of `tracker.synth.scenes` (bias, sigma, max |error - bias|
+against the nose tip's true height, ok share, whether the first frame was ok, p50/p99 ms per
+frame, the whole-frame acquisition's time) against issue 8's targets, then whole-process
+`--fast` playback frames/s and the reader's peak memory on a short and a long recording.
 """
 
 from __future__ import annotations
@@ -24,27 +25,17 @@ sys.path.insert(0, str(REPO))
 
 from tracker.evaluate import evaluate  # noqa: E402
 from tracker.recording import RecordingReader, RecordingWriter  # noqa: E402
+from tracker.synth.scenes import SCENES, scene_kind  # noqa: E402
 from tracker.synth.writer import synthesize  # noqa: E402
 
-SCENES = [
-    # name, motion, camera height, tilt, pillow, calib, extra
-    ("step-710", "step", 710, 0.0, True, "plane", {}),
-    ("step-1000-height", "step", 1000, 0.0, True, "height", {}),
-    ("mix-850-tilt5-nocalib", "mix", 850, 5.0, True, "none", {}),
-    ("flexion-710", "flexion", 710, 0.0, True, "plane", {}),
-    ("slide-760", "slide", 760, 0.0, True, "plane", {}),
-    ("slide-900-nopillow-tilt3-nocalib", "slide", 900, 3.0, False, "none", {}),
-    ("sine-780-hand", "sine", 780, 0.0, True, "plane", {"distractor": True}),
-    ("flexion-950-tilt4", "flexion", 950, 4.0, True, "plane", {}),
-    ("still-700-nocalib", "still", 700, 0.0, True, "none", {}),
-]
-
-TARGETS = {"sigma_mm": 0.25, "max_dev_mm": 0.8, "abs_bias_mm": 20.0, "ok_share": 0.97,
-           "p50_ms": 1.0, "playback_fps": 300.0}
+# Issue 8's targets; the scene kinds are tracker.synth.scenes.SCENES (every one is run).
+TARGETS = {"sigma_mm": 0.10, "max_dev_mm": 0.4, "abs_bias_mm": 1.5, "ok_share": 0.99,
+           "p50_ms": 0.5, "playback_fps": 1000.0}
+QUICK = ("supine", "supine-far-tilted", "scan", "seated", "param-turned", "no-calibration")
 
 
 def eval_args() -> SimpleNamespace:
-    return SimpleNamespace(calib=None, roi=None, lost_after_s=1.0)
+    return SimpleNamespace(calib=None, roi=None, lost_after_s=1.0, min_nose_mm=6.0)
 
 
 def peak_rss_mb(cmd: list[str]) -> float:
@@ -71,34 +62,46 @@ def long_copy(src: Path, dst: Path, n_frames: int) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each scene (default 10)")
-    ap.add_argument("--quick", action="store_true", help="three scenes of 4 s")
+    ap.add_argument("--quick", action="store_true", help=f"{len(QUICK)} scenes of 4 s")
+    ap.add_argument("--kinds", help="comma-separated scene kinds (default: every kind)")
     a = ap.parse_args()
-    scenes = SCENES[:3] if a.quick else SCENES
+    kinds = list(SCENES) if not a.kinds else a.kinds.split(",")
+    if a.quick:
+        kinds = [k for k in kinds if k in QUICK]
     seconds = 4.0 if a.quick else a.seconds
     tmp = Path(tempfile.mkdtemp(prefix="bench-perception-"))
-    print(f"scenes of {seconds:g} s at 30 Hz, 640x480, Kinect v1 noise, 2 % dropped and 1 % empty frames")
-    print(f"{'scene':34} {'bias':>8} {'sigma':>7} {'maxdev':>7} {'ok %':>7} {'p50 ms':>7} {'p99 ms':>7}")
+    print(f"scenes of {seconds:g} s at 30 Hz, 640x480, Kinect v1 noise, 2 % dropped and 1 % empty "
+          "frames; error against the nose tip's true height")
+    print(f"{'scene':20} {'motion':8} {'bias':>8} {'sigma':>7} {'maxdev':>7} {'ok %':>7} {'1st':>4} "
+          f"{'p50 ms':>7} {'p99 ms':>7}  {'acq ms':>6}")
     worst = {"sigma_mm": 0.0, "max_dev_mm": 0.0, "abs_bias_mm": 0.0, "ok_share": 1.0, "p50_ms": 0.0}
-    for name, motion, cam, tilt, pillow, calib, extra in scenes:
+    first_path = None
+    for name in kinds:
+        opts = scene_kind(name)
+        motion = opts.pop("motion", "step")
         path = tmp / f"{name}.npz"
-        synthesize(path, seconds, motion, camera_height_mm=cam, tilt_deg=tilt, pillow=pillow,
-                   calib=calib, seed=zlib.crc32(name.encode()) % 1000, rgb=False, **extra)
-        ev, _ = evaluate(str(path), eval_args())
-        print(f"{name:34} {ev.bias_mm:+8.3f} {ev.sigma_mm:7.3f} {ev.max_dev_mm:7.3f} "
-              f"{100 * ev.ok_share:7.2f} {ev.process_p50_ms:7.3f} {ev.process_p99_ms:7.3f}")
+        synthesize(path, seconds, motion, seed=zlib.crc32(name.encode()) % 1000, rgb=False, **opts)
+        ev, series = evaluate(str(path), eval_args())
+        first_ok = ev.first_status
+        acq = float("nan") if ev.acquire_max_ms is None else ev.acquire_max_ms
+        print(f"{name:20} {motion:8} {ev.bias_mm:+8.3f} {ev.sigma_mm:7.3f} {ev.max_dev_mm:7.3f} "
+              f"{100 * ev.ok_share:7.2f} {first_ok:>4} {ev.process_p50_ms:7.3f} "
+              f"{ev.process_p99_ms:7.3f}  {acq:6.1f}", flush=True)
         worst["sigma_mm"] = max(worst["sigma_mm"], ev.sigma_mm)
         worst["max_dev_mm"] = max(worst["max_dev_mm"], ev.max_dev_mm)
         worst["abs_bias_mm"] = max(worst["abs_bias_mm"], abs(ev.bias_mm))
         worst["ok_share"] = min(worst["ok_share"], ev.ok_share)
         worst["p50_ms"] = max(worst["p50_ms"], ev.process_p50_ms)
-        if name != scenes[0][0]:
+        if first_path is None and opts.get("calib", "plane") == "plane" and motion == "step":
+            first_path = path
+        else:
             path.unlink()
     print("worst over scenes: " + ", ".join(
         f"{k} {v:.3f} (target {'>=' if k == 'ok_share' else '<='} {TARGETS[k]})"
         for k, v in worst.items()))
 
     # Whole-process playback of an uncompressed recording, --fast, start-up included.
-    first = tmp / f"{scenes[0][0]}.npz"
+    first = first_path
     long = tmp / "long.npz"
     long_copy(first, long, 3000)
     cmd = [sys.executable, "-m", "tracker", "--source", str(long), "--fast", "--no-zenoh", "--quiet"]

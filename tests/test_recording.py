@@ -192,5 +192,5 @@ def test_a_file_corrupt_mid_play_keeps_what_was_published(tmp_path, step_recordi
     lines = proc.stderr.strip().splitlines()
     assert len(lines) == 1 and "corrupt" in lines[0], proc.stderr
     rows = (tmp_path / "h.csv").read_text().splitlines()
-    assert rows[0] == "seq,t,height_mm,status,z_mm"
-    assert len(rows) > 10 and all(r.count(",") == 4 for r in rows)
+    assert rows[0] == "seq,t,height_mm,status,z_mm,region_height_mm"
+    assert len(rows) > 10 and all(r.count(",") == 5 for r in rows)

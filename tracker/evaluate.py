@@ -29,6 +29,9 @@ class Evaluation:
     process_p50_ms: float
     process_p99_ms: float
     calibration: str
+    first_status: str = ""                # status of the first non-empty frame
+    acquisitions: int = 0                 # whole-frame searches that ran
+    acquire_max_ms: float | None = None   # the slowest of them
 
     def lines(self) -> list[str]:
         out = [f"frames               {self.frames} ({self.non_empty_frames} non-empty)",
@@ -41,6 +44,9 @@ class Evaluation:
                     f"sigma                {self.sigma_mm:.3f} mm",
                     f"max |error - bias|   {self.max_dev_mm:.3f} mm"]
         out += [f"processing / frame   p50 {self.process_p50_ms:.3f} ms   p99 {self.process_p99_ms:.3f} ms",
+                f"whole-frame search   {self.acquisitions} x, slowest "
+                + ("-" if self.acquire_max_ms is None else f"{self.acquire_max_ms:.1f} ms"),
+                f"first non-empty      {self.first_status}",
                 f"calibration          {self.calibration}"]
         return out
 
@@ -59,11 +65,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
     with NpzSource(path) as source:
         tracker, frames = open_tracker(args, source, iter(source.frames()))
-        t, meas, truth, status, dt_ms, empty = [], [], [], [], [], []
+        t, meas, truth, status, dt_ms, empty, acquired = [], [], [], [], [], [], []
         for frame in frames:
             t0 = time.perf_counter()
             r = tracker.process(frame)
             dt_ms.append(1e3 * (time.perf_counter() - t0))
+            acquired.append(r.acquired)
             t.append(frame.t_s)
             meas.append(np.nan if r.height_mm is None else r.height_mm)
             truth.append(frame.truth_height_mm)
@@ -74,6 +81,9 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
     ok = st == "ok"
     non_empty = ~np.array(empty)
     err = (m_a - tr_a)[ok & np.isfinite(tr_a)]
+    acq = np.array(acquired, bool)
+    dt_a = np.array(dt_ms)
+    first = st[non_empty][0] if non_empty.any() else "none"
     bias = sigma = max_dev = None
     if err.size:
         bias = float(err.mean())
@@ -83,8 +93,10 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
                     int((st == "lost").sum()),
                     float((ok & non_empty).sum() / max(1, non_empty.sum())), bias, sigma, max_dev,
                     float(np.percentile(dt_ms, 50)), float(np.percentile(dt_ms, 99)),
-                    tracker.calibration.origin)
-    series = {"t_s": t_a, "measured_mm": m_a, "truth_mm": tr_a, "status": st}
+                    tracker.calibration.origin, str(first), int(acq.sum()),
+                    float(dt_a[acq].max()) if acq.any() else None)
+    series = {"t_s": t_a, "measured_mm": m_a, "truth_mm": tr_a, "status": st, "acquired": acq,
+              "process_ms": dt_a}
     return ev, series
 
 

@@ -11,7 +11,7 @@ import zipfile
 from contextlib import nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import IO, Iterator
+from typing import IO, Callable, Iterator
 
 import numpy as np
 from numpy.lib import format as npformat
@@ -53,6 +53,22 @@ class Frame:
     truth_height_mm: float = float("nan")
     # Synthetic truth: (4, 4) float64 camera_from_head (head-model mm -> camera mm), or None.
     truth_camera_from_head: np.ndarray | None = None
+    # Colour read only when asked for (`rgb`): decoding it halves the playback rate, and
+    # the tracker itself never looks at it.
+    rgb_loader: Callable[[], np.ndarray] | None = field(default=None, repr=False, compare=False)
+
+
+def _frame_rgb(self: Frame) -> np.ndarray | None:
+    if self._rgb is None and self.rgb_loader is not None:
+        self._rgb, self.rgb_loader = self.rgb_loader(), None
+    return self._rgb
+
+
+def _set_frame_rgb(self: Frame, value: np.ndarray | None) -> None:
+    self._rgb = value
+
+
+Frame.rgb = property(_frame_rgb, _set_frame_rgb)  # the dataclass field `rgb`, lazily filled
 
 
 @dataclass
@@ -106,6 +122,26 @@ class _Member:
                 return npformat.read_array(fp, allow_pickle=False)
         except (ValueError, zipfile.BadZipFile, EOFError, OSError) as exc:
             raise _fail(self._path, f"member {self.name[:-4]!r} cannot be read ({exc})") from None
+
+
+class _RgbAt:
+    """Reads one frame's colour (H, W, 3) uint8 at a byte offset of the open recording."""
+
+    __slots__ = ("fp", "offset", "shape", "path")
+
+    def __init__(self, fp: IO[bytes], offset: int, shape: tuple[int, int, int], path: Path):
+        self.fp, self.offset, self.shape, self.path = fp, offset, shape, path
+
+    def __call__(self) -> np.ndarray:
+        n = self.shape[0] * self.shape[1] * 3
+        try:
+            buf = os.pread(self.fp.fileno(), n, self.offset)
+        except (OSError, ValueError) as exc:
+            raise _fail(self.path, f"colour can no longer be read ({exc}): ask for a frame's "
+                                   "rgb while its recording is playing") from None
+        if len(buf) != n:
+            raise _fail(self.path, "truncated archive: rgb ends early")
+        return np.frombuffer(buf, dtype=np.uint8).reshape(self.shape)
 
 
 class RecordingReader:
@@ -258,8 +294,13 @@ class RecordingReader:
         d_dtype = depth_m.dtype
         truth = hd.truth_height_mm
         poses = hd.truth_camera_from_head
+        # An uncompressed colour member is read in place, only for the frames that ask for it.
+        lazy = rgb_m is not None and rgb_m.info.compress_type == zipfile.ZIP_STORED
         try:
-            with depth_m.open_data() as dfp, (rgb_m.open_data() if rgb_m else nullcontext()) as cfp:
+            with depth_m.open_data() as dfp, \
+                    (rgb_m.open_data() if rgb_m and not lazy else nullcontext()) as cfp, \
+                    (open(self.path, "rb") if lazy else nullcontext()) as raw:
+                c0 = self._stored_data_start(rgb_m) if lazy else 0
                 for i in range(hd.n_frames):
                     buf = dfp.read(d_bytes)
                     if len(buf) != d_bytes:
@@ -267,17 +308,29 @@ class RecordingReader:
                     depth = np.frombuffer(buf, dtype=d_dtype).reshape(hd.height, hd.width)
                     if d_dtype.byteorder == ">":
                         depth = depth.astype(np.uint16)
-                    rgb = None
-                    if rgb_m is not None:
+                    rgb = loader = None
+                    if lazy:
+                        loader = _RgbAt(raw, c0 + i * c_bytes, (hd.height, hd.width, 3), self.path)
+                    elif rgb_m is not None:
                         cbuf = cfp.read(c_bytes)
                         if len(cbuf) != c_bytes:
                             raise _fail(self.path, f"truncated archive: rgb ends at frame {i}")
                         rgb = np.frombuffer(cbuf, dtype=np.uint8).reshape(hd.height, hd.width, 3)
                     t = float(hd.timestamps_s[i])
                     yield Frame(i, t, depth, rgb, float(truth[i]) if truth is not None else float("nan"),
-                                None if poses is None else poses[i])
+                                None if poses is None else poses[i], loader)
         except (zipfile.BadZipFile, EOFError, OSError) as exc:
             raise _fail(self.path, f"corrupt archive while playing ({exc})") from None
+
+    def _stored_data_start(self, m: "_Member") -> int:
+        """Byte offset in the file of an uncompressed member's array data."""
+        with open(self.path, "rb") as fp:
+            fp.seek(m.info.header_offset)
+            head = fp.read(30)
+        if len(head) != 30 or head[:4] != b"PK\x03\x04":
+            raise _fail(self.path, f"corrupt archive: no local header for {m.name!r}")
+        name_len, extra_len = struct.unpack("<HH", head[26:30])
+        return m.info.header_offset + 30 + name_len + extra_len + m.data_offset
 
     def _frames_fortran(self) -> Iterator[Frame]:
         # Fortran-ordered frames are strided across the whole member: they cannot be streamed,

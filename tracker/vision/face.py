@@ -104,13 +104,25 @@ class Candidate:
     u: float            # full-resolution pixel column of the candidate tip
     v: float
     z_mm: float         # its (smoothed) depth
-    peak_mm: float      # how far it stands out toward the camera of its ring (smallest known)
+    peak_mm: float      # how far it stands out toward the camera of its ring (`ring_peak`)
     n_known: int        # ring samples that were known (unknown ones are no evidence)
     fit: FaceFit | None = None   # the face-template fit, when verified
 
     @property
     def face_score(self) -> float:
         return float("nan") if self.fit is None else self.fit.score
+
+
+def ring_peak(drops: np.ndarray) -> np.ndarray:
+    """How far a point stands out of its ring: the third smallest of the known drops (..., 8).
+
+    A nose tip stands out in every direction of a face seen from the front; with the head
+    pitched or turned by 30 deg, the direction toward the chin (or the far cheek) drops
+    little, so two directions are let off. Unknown samples are never counted as drops.
+    """
+    d = np.where(np.isfinite(drops), drops, np.inf)
+    third = np.partition(d, 2, axis=-1)[..., 2]
+    return np.where(np.isfinite(third), third, np.nan)
 
 
 def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrinsics,
@@ -120,8 +132,8 @@ def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrin
     `z` is a smoothed depth map sampled every `step` pixels from full-resolution `origin`.
     Protrusion toward the camera is what a nose tip has whether the person lies under the
     camera or sits facing it; no table plane is needed. A ring sample outside the image or
-    without depth is unknown: a candidate needs `min_ring_known` of 8 known samples, and
-    every known one must lie at least `min_peak_mm` behind it.
+    without depth is unknown: a candidate needs `min_ring_known` of 8 known samples, and all
+    but two of the known ones must lie at least `min_peak_mm` behind it (`ring_peak`).
     """
     filled = np.where(np.isfinite(z), z, np.float32(1e6))
     local_min = filled <= cv2.erode(filled, np.ones((5, 5), np.uint8))
@@ -139,8 +151,7 @@ def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrin
     ring[inside] = z[ry[inside], rx[inside]]
     drops = ring - zc[:, None]
     n_known = np.isfinite(drops).sum(1)
-    with np.errstate(invalid="ignore"):
-        peak = np.nanmin(np.where(np.isfinite(drops), drops, np.inf), axis=1)
+    peak = ring_peak(drops)
     good = (n_known >= cfg.min_ring_known) & (peak >= cfg.min_peak_mm)
     order = np.flatnonzero(good)[np.argsort(-peak[good])]
     out: list[Candidate] = []
@@ -188,13 +199,13 @@ def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
 
 
 def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float) -> tuple[float, int]:
-    """Smallest depth step from (iy, ix) back to 8 ring points of radius_px (positive: the
-    point stands out toward the camera), and how many ring points were known."""
+    """`ring_peak` of (iy, ix) on a ring of radius_px in a smoothed depth crop (positive: it
+    stands out toward the camera), and how many ring points were known."""
     hh, ww = z_smooth.shape
     c = z_smooth[iy, ix]
-    drops = []
-    for cx, cy in _DIRS:
+    drops = np.full(8, np.nan)
+    for i, (cx, cy) in enumerate(_DIRS):
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
-        if 0 <= y < hh and 0 <= x < ww and np.isfinite(z_smooth[y, x]):
-            drops.append(z_smooth[y, x] - c)
-    return (min(drops) if drops else float("nan")), len(drops)
+        if 0 <= y < hh and 0 <= x < ww:
+            drops[i] = z_smooth[y, x] - c
+    return float(ring_peak(drops)), int(np.isfinite(drops).sum())

@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
+from functools import lru_cache
 
 import numpy as np
 
@@ -25,28 +27,37 @@ class TipFix:
     u: float            # subpixel column of the tip
     v: float
     z_mm: float         # the tip's depth: the minimum of the fitted quadratic
-    peak_mm: float      # how far it stands out of the 25 mm ring (smallest of 8), NaN when unknown
+    peak_mm: float      # how far it stands out of the 25 mm ring (`ring_peak`), NaN when unknown
 
 
-def _quadratic_min(z: np.ndarray, xx: np.ndarray, yy: np.ndarray, u0: float, v0: float,
+def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
                    r: float) -> tuple[float, float, float] | None:
     """Fit z = quadratic(u, v) to the valid pixels within r of (u0, v0); its minimum (u, v, z).
 
-    None when the surface there is not a cap facing the camera (no minimum inside the disc)."""
-    dx, dy = xx - u0, yy - v0
-    m = (dx * dx + dy * dy <= r * r) & (z > 0)
+    `raw` is a depth crop (0: no reading) whose pixel [0, 0] is image pixel (x0, y0). None
+    when the surface there is not a cap facing the camera (no minimum inside the disc)."""
+    ri = int(np.ceil(r))
+    iu, iv = int(round(u0)) - x0, int(round(v0)) - y0
+    ya, yb = max(0, iv - ri), min(raw.shape[0], iv + ri + 1)
+    xa, xb = max(0, iu - ri), min(raw.shape[1], iu + ri + 1)
+    win = raw[ya:yb, xa:xb]
+    dy = (np.arange(ya, yb, dtype=np.float64) + y0 - v0)[:, None] / r
+    dx = (np.arange(xa, xb, dtype=np.float64) + x0 - u0)[None, :] / r
+    m = (dx * dx + dy * dy <= 1.0) & (win > 0)
     if m.sum() < 12:
         return None
-    x, y, zz = dx[m] / r, dy[m] / r, z[m].astype(np.float64)
+    x = np.broadcast_to(dx, m.shape)[m]
+    y = np.broadcast_to(dy, m.shape)[m]
     a = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
-    c, *_ = np.linalg.lstsq(a, zz, rcond=None)
+    c = np.linalg.solve(a.T @ a + 1e-9 * np.eye(6), a.T @ win[m].astype(np.float64))
     hess = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
-    if not (hess[0, 0] > 0 and np.linalg.det(hess) > 0):
+    det = hess[0, 0] * hess[1, 1] - hess[0, 1] ** 2
+    if not (hess[0, 0] > 0 and det > 0):
         return None
     s = np.linalg.solve(hess, -c[1:3])
     if s @ s > 1.0:
         return None
-    zmin = c[0] + c[1] * s[0] + c[2] * s[1] + c[3] * s[0] ** 2 + c[4] * s[0] * s[1] + c[5] * s[1] ** 2
+    zmin = c[0] + 0.5 * (c[1] * s[0] + c[2] * s[1])   # at a quadratic's stationary point
     return u0 + s[0] * r, v0 + s[1] * r, float(zmin)
 
 
@@ -67,25 +78,29 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     z = raw.astype(np.float32)
     z[raw == 0] = np.nan
     zs = nan_box_mean(z, max(3, int(round(3.0 * px_per_mm)) | 1))  # ~3 mm against noise
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    inside = (yy - v0) ** 2 + (xx - u0) ** 2 <= r * r
-    cand = np.where(inside & np.isfinite(zs), zs, np.inf)
-    if not np.isfinite(cand).any():
+    dy = (np.arange(y0, y1) - v0)[:, None]
+    dx = (np.arange(x0, x1) - u0)[None, :]
+    cand = np.where((dy * dy + dx * dx <= r * r) & np.isfinite(zs), zs, np.inf)
+    j = int(np.argmin(cand))
+    if not np.isfinite(cand.flat[j]):
         return None
-    jy, jx = np.unravel_index(int(np.argmin(cand)), cand.shape)
-    u, v = float(xx[jy, jx]), float(yy[jy, jx])
+    jy, jx = divmod(j, cand.shape[1])
+    u, v = float(x0 + jx), float(y0 + jy)
     rf = max(2.5, cfg.tip_fit_radius_mm * px_per_mm)
     q = None
     for _ in range(2):   # re-centred once: the fit is best balanced around its own minimum
-        q2 = _quadratic_min(raw, xx, yy, u, v, rf)
+        q2 = _quadratic_min(raw, x0, y0, u, v, rf)
         if q2 is None:
             break
+        moved = abs(q2[0] - u) + abs(q2[1] - v)
         q = q2
         u, v = q[0], q[1]
+        if moved < 0.5:
+            break
     if q is None:
         return None
     peak, n = peak_check(zs, int(round(v)) - y0, int(round(u)) - x0, peak_radius_mm * px_per_mm)
-    return TipFix(u, v, q[2], peak if n >= 5 else float("nan"))
+    return TipFix(u, v, q[2], peak if n >= 6 else float("nan"))
 
 
 @dataclass
@@ -114,11 +129,11 @@ def region_mean(depth_mm: np.ndarray, field: HeightField, u: float, v: float,
     if y1 <= y0 or x1 <= x0:
         return None
     z = depth_mm[y0:y1, x0:x1]
-    yy, xx = np.mgrid[y0:y1, x0:x1]
-    disc = (yy - v) ** 2 + (xx - u) ** 2 <= r * r
+    dy = (np.arange(y0, y1) - v)[:, None]
+    dx = (np.arange(x0, x1) - u)[None, :]
+    disc = dy * dy + dx * dx <= r * r
     # The part of the disc outside the image counts as missing, not as absent.
-    gy, gx = np.mgrid[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1]
-    n_total = int(((gy - v) ** 2 + (gx - u) ** 2 <= r * r).sum())
+    n_total = int(np.pi * r * r) if (y1 - y0, x1 - x0) != (2 * ri + 1, 2 * ri + 1) else int(disc.sum())
     valid = disc & (z > 0)
     n_valid = int(valid.sum())
     if n_total == 0 or n_valid < cfg.min_valid_fraction * n_total:
@@ -129,3 +144,124 @@ def region_mean(depth_mm: np.ndarray, field: HeightField, u: float, v: float,
     # of the mean nose-region point: right under tilt, y_h - Z when looking straight down.
     height = float(np.mean(zf * g) + field.d)
     return NoseRegion(float(zf.mean()), height, n_valid, n_total, slice(y0, y1), slice(x0, x1), valid)
+
+
+@dataclass(frozen=True)
+class TipHeightConfig:
+    """The wide region whose displacement carries the tip's height from frame to frame."""
+
+    min_radius_mm: float = 25.0
+    max_radius_mm: float = 50.0
+    # Kinect v1 noise grows with Z^2 and the region shrinks in pixels as 1/Z, so the mean's
+    # noise grows as Z^3 / radius: the radius follows Z^3 (25 mm at 600 mm holds ~0.05 mm).
+    radius_at_ref_mm: float = 25.0
+    ref_depth_mm: float = 600.0
+    outlier_mm: float = 8.0           # a pixel this far from the face's own shape is not the face
+    min_valid_fraction: float = 0.4   # of the disc, after symmetry and outliers
+    reference_frames: int = 30        # the reference shape follows the face over about this many
+    max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
+
+
+class TipHeight:
+    """The nose tip's height over one track: a wide face region's displacement, plus the tip.
+
+    Each frame, the region around the tip (pixel offsets from it) is compared with the
+    track's own reference shape of that region: the mean of the differences, over pixels
+    valid at both an offset and its mirror through the tip (so a small rotation of the head
+    changes the mean only to second order) and within `outlier_mm` of the shape (a hand or
+    a blanket edge moving in is left out), is the region's displacement `D` since the
+    reference. The tip's height is `D` plus the tip's height in the reference, which is the
+    track's average of (quadratic tip fit - D): averaging many pixels makes it quiet, the
+    tip fit makes it the tip's.
+    """
+
+    def __init__(self, cfg: TipHeightConfig | None = None):
+        self.cfg = cfg or TipHeightConfig()
+        self.reset()
+
+    def reset(self) -> None:
+        self.r_px: int | None = None
+        self.ref_h = self.ref_n = None
+        self._g_mean = -1.0
+        self.n_tip = 0
+        self.tip_h = self.tip_z = 0.0
+        self._last_d: float | None = None
+
+    def radius_mm(self, z_mm: float) -> float:
+        c = self.cfg
+        r = c.radius_at_ref_mm * (z_mm / c.ref_depth_mm) ** 3
+        return float(min(max(r, c.min_radius_mm), c.max_radius_mm))
+
+    def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
+               px_per_mm: float, tip_height_mm: float, tip_z_mm: float
+               ) -> tuple[float, float] | None:
+        """(tip height, tip depth) mm for this frame, or None when the region is too empty."""
+        c = self.cfg
+        if self.r_px is None:
+            self.r_px = max(3, int(round(self.radius_mm(tip_z_mm) * px_per_mm)))
+        r = self.r_px
+        H, W = depth_mm.shape
+        iu, iv = int(round(u)), int(round(v))
+        z = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
+        y0, y1 = max(0, iv - r), min(H, iv + r + 1)
+        x0, x1 = max(0, iu - r), min(W, iu + r + 1)
+        if y1 <= y0 or x1 <= x0:
+            return None
+        z[y0 - (iv - r):y1 - (iv - r), x0 - (iu - r):x1 - (iu - r)] = depth_mm[y0:y1, x0:x1]
+        g = np.zeros_like(z)
+        g[y0 - (iv - r):y1 - (iv - r), x0 - (iu - r):x1 - (iu - r)] = field.g[y0:y1, x0:x1]
+        disc = _disc(r)
+        valid = disc & (z > 0)
+        h = z * g + field.d
+        n_min = c.min_valid_fraction * _disc_count(r)
+        if self.ref_h is None:
+            if valid.sum() < n_min:
+                return None
+            self.ref_h = np.where(valid, h, np.float32(0))
+            self.ref_n = valid.astype(np.float32)
+            self._g_mean = float(g[valid].mean())
+            d_h = 0.0
+        else:
+            known = valid & (self.ref_n > 0)
+            res_h = h - self.ref_h
+            # Outliers are judged from the last displacement (the head moves little between
+            # frames), or from the median right after the reference was made.
+            centres = ([] if self._last_d is None else [self._last_d]) + [None]
+            for med in centres:   # a step of the head: judged again around the median
+                if med is None:
+                    if not known.any():
+                        return None
+                    med = float(np.median(res_h[known]))
+                inl = known & (np.abs(res_h - med) <= c.outlier_mm)
+                use = inl & inl[::-1, ::-1]
+                if use.sum() >= n_min:
+                    break
+            else:
+                return None
+            d_h = float(res_h[use].mean())
+            # The reference follows the face's shape (a slow turn) but not its displacement.
+            upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
+            n = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
+            self.ref_h += np.where(upd, (h - d_h - self.ref_h) / n, np.float32(0))
+            self.ref_n = np.where(upd, n, self.ref_n)
+        # h = g Z + d per pixel: a displacement d_h in height is d_h / g in depth.
+        d_z = d_h / self._g_mean
+        a_h, a_z = tip_height_mm - d_h, tip_z_mm - d_z
+        if math.isfinite(a_h) and math.isfinite(a_z) and (
+                self.n_tip < 5 or abs(a_h - self.tip_h) <= c.max_tip_dev_mm):
+            self.n_tip += 1
+            self.tip_h += (a_h - self.tip_h) / self.n_tip
+            self.tip_z += (a_z - self.tip_z) / self.n_tip
+        self._last_d = d_h
+        return d_h + self.tip_h, d_z + self.tip_z
+
+
+@lru_cache(maxsize=16)
+def _disc_count(r: int) -> int:
+    return int(_disc(r).sum())
+
+
+@lru_cache(maxsize=16)
+def _disc(r: int) -> np.ndarray:
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
+    return xx * xx + yy * yy <= r * r

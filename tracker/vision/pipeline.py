@@ -10,8 +10,9 @@ import numpy as np
 from ..calibration import Calibration
 from ..recording import Frame, Intrinsics
 from .face import Candidate, FaceConfig, HeightField, Roi, depth_map, detect_faces
-from .nose import NoseConfig, NoseRegion, TipFix, locate_tip, region_mean
-from .template import verify_face
+from .nose import (NoseConfig, NoseRegion, TipFix, TipHeight, TipHeightConfig, locate_tip,
+                   region_mean)
+from .template import default_templates, verify_face
 
 
 @dataclass(frozen=True)
@@ -22,17 +23,17 @@ class TrackerConfig:
     reacquire_after: int = 3           # frames in a row without a nose-like tip: search again
     tip_smoothing: float = 0.5         # weight of the new tip position (the head moves slowly)
     verify_every: int = 15             # while tracking, re-fit the face every N frames
-    max_tip_offset_dev_mm: float = 3.0  # a frame's tip-above-region far from the track's: ignored
+    tip: TipHeightConfig = field(default_factory=TipHeightConfig)
 
 
 @dataclass(frozen=True)
 class Measurement:
     """What the tracker measured in one frame (spec/messages.md fields, and why).
 
-    `height_mm` is the nose tip's height above the table: the nose region's mean height plus
-    the tip's offset above it, averaged over the track; `z_mm` is the tip's depth the same
-    way; `region_height_mm` is the region mean itself (the paper's quantity). All three are
-    None when `status` is `lost`, and the held values when it is `held`.
+    `height_mm` is the nose tip's height above the table (`nose.TipHeight`: a wide region's
+    mean displacement plus the tip's track-averaged place in it); `z_mm` is the tip's depth
+    the same way; `region_height_mm` is the paper's quantity, the mean height of the nose
+    disc. All three are None when `status` is `lost`, and the held values when it is `held`.
     """
 
     seq: int
@@ -60,29 +61,6 @@ class FrameDebug:
     face_score: float | None = None
 
 
-class _TipOffset:
-    """The tip's offset above the nose-region mean, averaged over one track."""
-
-    def __init__(self, max_dev_mm: float):
-        self.max_dev_mm = max_dev_mm
-        self.reset()
-
-    def reset(self) -> None:
-        self.n = 0
-        self.h_mm = 0.0
-        self.z_mm = 0.0
-
-    def add(self, dh_mm: float, dz_mm: float) -> None:
-        if not (math.isfinite(dh_mm) and math.isfinite(dz_mm)):
-            return
-        # A frame whose tip fit went astray (a hole, a hand brushing the nose) is left out.
-        if self.n >= 5 and abs(dh_mm - self.h_mm) > self.max_dev_mm:
-            return
-        self.n += 1
-        self.h_mm += (dh_mm - self.h_mm) / self.n
-        self.z_mm += (dz_mm - self.z_mm) / self.n
-
-
 class HeightTracker:
     """Turns frames into measurements (`seq` from 0, +1 per frame), per spec/messages.md."""
 
@@ -93,6 +71,7 @@ class HeightTracker:
         self.cfg = config or TrackerConfig()
         self.roi = roi
         self.field = HeightField(intrinsics, calibration.table_plane)
+        default_templates()   # loaded now, not in the first frame's search
         self.seq = 0
         self._tip: tuple[float, float] | None = None
         self._tip_z: float | None = None
@@ -100,7 +79,7 @@ class HeightTracker:
         self._misses = 0
         self._since_verify = 0
         self._face_score: float | None = None
-        self._offset = _TipOffset(self.cfg.max_tip_offset_dev_mm)
+        self._tip_height = TipHeight(self.cfg.tip)
         self._track_height: float | None = None   # last ok height of the current track
         self._held: tuple[float, float, float] | None = None   # height, z, region height
         self._last_ok_t: float | None = None
@@ -124,11 +103,7 @@ class HeightTracker:
         extra = dict(tip_uv=dbg.tip_uv, face_score=self._face_score, face_box=dbg.roi_box,
                      acquired=dbg.acquired)
         if got is not None:
-            region, fix = got
-            self._offset.add(self.field.g[int(round(fix.v)), int(round(fix.u))] * fix.z_mm
-                             + self.field.d - region.height_mm, fix.z_mm - region.z_mm)
-            height = region.height_mm + self._offset.h_mm
-            z = region.z_mm + self._offset.z_mm
+            region, fix, height, z = got
             if self._plausible(height):
                 self._track_height = height
                 self._held = (height, z, region.height_mm)
@@ -157,7 +132,7 @@ class HeightTracker:
         self._tip = None
         self._track_height = None
         self._face_score = None
-        self._offset.reset()
+        self._tip_height.reset()
 
     def _acquire(self, depth: np.ndarray, dbg: FrameDebug) -> bool:
         dbg.acquired = True
@@ -172,7 +147,7 @@ class HeightTracker:
         self._misses = self._since_verify = 0
         self._smooth = False
         self._track_height = None
-        self._offset.reset()
+        self._tip_height.reset()
         return True
 
     def _verify(self, depth: np.ndarray, u: float, v: float, z: float) -> bool:
@@ -188,7 +163,8 @@ class HeightTracker:
         self._face_score = fit.score
         return fit.accepted
 
-    def _measure(self, depth: np.ndarray, dbg: FrameDebug) -> tuple[NoseRegion, TipFix] | None:
+    def _measure(self, depth: np.ndarray, dbg: FrameDebug
+                 ) -> tuple[NoseRegion, TipFix, float, float] | None:
         cfg = self.cfg
         if self._tip is None and not self._acquire(depth, dbg):
             return None
@@ -220,7 +196,15 @@ class HeightTracker:
         dbg.region = region
         if region is None:
             return None
-        return region, fix
+        k = self.k
+        tip_h = float(self.field.d + fix.z_mm * (
+            self.calibration.table_plane[0] * (fix.u - k.cx) / k.fx
+            + self.calibration.table_plane[1] * (fix.v - k.cy) / k.fy
+            + self.calibration.table_plane[2]))
+        got = self._tip_height.update(depth, self.field, u, v, ppm, tip_h, fix.z_mm)
+        if got is None:
+            return None
+        return region, fix, got[0], got[1]
 
 
 def _inside(roi: Roi, u: float, v: float) -> bool:

@@ -38,6 +38,7 @@ class VerifyConfig:
     roll_step_deg: float = 15.0
     min_scale: float = 0.6            # the template's relief may be scaled between these
     max_scale: float = 1.6
+    max_offset_mm: float = 10.0       # the fitted template's tip lies this close to the candidate
 
 
 @dataclass
@@ -220,6 +221,7 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
     score = max(0.0, explained) * min(1.0, coverage / 0.8) * float(np.exp(-(rms / 6.0) ** 2))
     accepted = (coverage >= cfg.min_coverage and rms <= cfg.max_rms_mm
                 and explained >= cfg.min_explained and score >= cfg.min_score
-                and cfg.min_scale <= scale <= cfg.max_scale)
+                and cfg.min_scale <= scale <= cfg.max_scale
+                and abs(float(p[1])) <= cfg.max_offset_mm)
     return FaceFit(score, accepted, coverage, rms, explained, float(np.degrees(roll)),
                    full.names[m], float(p[1]), scale)
