@@ -10,7 +10,7 @@ import open3d as o3d
 
 from ..errors import InputError
 from ..recording import Intrinsics
-from .meshes import HeadMesh, make_head, make_param_head, rounded_box
+from .meshes import HeadMesh, _smooth_field, make_head, make_param_head, rounded_box
 
 # Kinect v1: structured light, IR camera and projector 75 mm apart, f ~ 580 px at 640x480.
 KINECT_FOCAL_PX = 580.0
@@ -159,6 +159,15 @@ def make_hand(centre_mm, fingers_toward, palm_normal) -> list[tuple[np.ndarray, 
     return [(v @ frame.T + c, t) for v, t in parts]
 
 
+def folded(mesh: tuple[np.ndarray, np.ndarray], amplitude_mm: float, seed: int,
+           scale_mm: float = 18.0) -> tuple[np.ndarray, np.ndarray]:
+    """Cloth folds on a mesh: its vertices pushed along their normals by a smooth random field
+    (patches ~`scale_mm` x 2 pi across, about +-`amplitude_mm`)."""
+    verts, tris = mesh
+    n = _vertex_normals(verts, tris).astype(np.float64)
+    return verts + n * (amplitude_mm * _smooth_field(verts, seed, scale_mm))[:, None], tris
+
+
 class KinectRig:
     """A Kinect v1 over a head; `render(pose)` gives one frame.
 
@@ -201,6 +210,7 @@ class KinectRig:
             pass  # no couch, pillow or chest-hand when seated: those options do not apply
         self.scene = scene
         self.face = face
+        self._seed = int(seed)
         self.clip_mm = None if clip_mm is None else float(clip_mm)
         self.head: HeadMesh = make_face(face, hair=hair, nose_mm=nose_mm,
                                         face_width_mm=face_width_mm, seed=seed)
@@ -325,10 +335,12 @@ class KinectRig:
         if blanket:
             # Over the torso and arms, and up the neck to the chin.
             chin_y = hc[1] + self.head.bounds_mm[0][1]
-            parts.append((BLANKET, rounded_box((0, y_sup - 330, 140), (320, 350, 140), 0.3, 0.6)))
+            body = rounded_box((0, y_sup - 330, 140), (320, 350, 140), 0.3, 0.6, n_alpha=96, n_beta=192)
+            parts.append((BLANKET, folded(body, 6.0, self._seed + 21)))
             span = 0.5 * (chin_y - (y_sup - 40.0))
-            parts.append((BLANKET, rounded_box((0, y_sup - 40.0 + span, 0.5 * (tip[2] - 75.0)),
-                                               (150, span + 15.0, 0.5 * (tip[2] - 75.0)), 0.5, 0.7)))
+            neck = rounded_box((0, y_sup - 40.0 + span, 0.5 * (tip[2] - 75.0)),
+                               (150, span + 15.0, 0.5 * (tip[2] - 75.0)), 0.5, 0.7, n_alpha=64, n_beta=128)
+            parts.append((BLANKET, folded(neck, 4.0, self._seed + 22)))
         return parts
 
     def _seated_parts(self, hand_near_face: bool):
@@ -345,12 +357,21 @@ class KinectRig:
             bottom = bv[bv[:, 1] < lo[1] + 25.0]
             blo, bhi = bottom.min(0), bottom.max(0)
             # The clothed torso below the bust, reaching past the bottom of the image.
-            parts.append((TORSO, rounded_box((0.5 * (blo[0] + bhi[0]), lo[1] - 330.0, 0.5 * (blo[2] + bhi[2])),
-                                             (0.5 * (bhi[0] - blo[0]) + 8.0, 360.0, 0.5 * (bhi[2] - blo[2]) + 6.0),
-                                             0.5, 0.7)))
+            centre = (0.5 * (blo[0] + bhi[0]), lo[1] - 330.0, 0.5 * (blo[2] + bhi[2]))
+            semi = (0.5 * (bhi[0] - blo[0]) + 8.0, 360.0, 0.5 * (bhi[2] - blo[2]) + 6.0)
+            shoulder_y = lo[1] + 90.0  # the bust's shoulders stand ~90 mm above its cut
         else:
             parts.append((NECK, rounded_box((0, hc[1] - 110, hc[2] - 15), (52, 70, 55), 0.9, 0.9)))
-            parts.append((TORSO, rounded_box((0, hc[1] - 520, hc[2] - 30), (200, 360, 95), 0.5, 0.7)))
+            centre, semi = (0.0, hc[1] - 520, hc[2] - 30), (200.0, 360.0, 95.0)
+            shoulder_y = hc[1] - 175.0
+        # The clothed torso, with folds, and the upper arms hanging beside it, both running
+        # out of the bottom of the image.
+        torso = rounded_box(centre, semi, 0.5, 0.7, n_alpha=96, n_beta=192)
+        parts.append((TORSO, folded(torso, 5.0, self._seed + 23)))
+        for s in (-1.0, 1.0):
+            arm = rounded_box((centre[0] + s * (semi[0] + 30.0), shoulder_y - 330.0, centre[2]),
+                              (48.0, 340.0, 52.0), 0.9, 0.9, n_alpha=48, n_beta=96)
+            parts.append((ARM, folded(arm, 3.0, self._seed + 24 + int(s))))
         if hand_near_face:
             # Raised to the cheek, fingers up, the back of the hand toward the camera.
             half = 0.5 * (self.head.bounds_mm[1][0] - self.head.bounds_mm[0][0])

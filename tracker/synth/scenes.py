@@ -24,6 +24,7 @@ SCENES: dict[str, dict] = {
     "scan-far-tilted": {"face": "scan", "camera_height_mm": 1000.0, "tilt_deg": 5.0},
     "scan-turned": {"face": "scan", "head_yaw_deg": 25.0, "head_pitch_deg": -10.0},
     "scan-blanket-hand": {"face": "scan", "blanket": True, "hand_near_face": True},
+    "scan-small-far": {"face": "scan", "face_width_mm": 135.0, "camera_height_mm": 950.0},
     # The anthropometric parametric face: small and large noses, narrow and wide faces, turned.
     "param-small-nose": {"face": "param", "nose_mm": 12.0, "face_width_mm": 130.0},
     "param-large-nose": {"face": "param", "nose_mm": 30.0, "face_width_mm": 160.0,
@@ -36,6 +37,8 @@ SCENES: dict[str, dict] = {
                          "clip_mm": 1100.0, "hand_near_face": True},
     "seated-pitched-up": {"scene": "seated", "face": "scan", "camera_distance_mm": 880.0,
                           "clip_mm": 1100.0, "head_pitch_deg": 20.0},
+    "seated-large-head": {"scene": "seated", "face": "scan", "face_width_mm": 165.0,
+                          "camera_distance_mm": 820.0, "clip_mm": 1100.0},
     "seated-param": {"scene": "seated", "face": "param", "nose_mm": 16.0, "face_width_mm": 145.0,
                      "camera_distance_mm": 900.0, "clip_mm": 1150.0, "head_yaw_deg": 15.0},
     # Six degrees of freedom (+-12 mm, +-5 deg on every axis), for the head-pose registration.
