@@ -28,9 +28,10 @@ def edge_counts(tris: np.ndarray) -> np.ndarray:
     return counts
 
 
-def tip_patch_check(rig: KinectRig, depth: np.ndarray, pose: HeadPose = HeadPose(), tol_mm: float = 4.0):
+def tip_patch_check(rig: KinectRig, depth: np.ndarray, pose: HeadPose = HeadPose(), tol_mm: float = 4.0,
+                    camera_from_head: np.ndarray | None = None):
     """The truth tip projects inside the image onto valid depth at the tip's distance."""
-    m = rig.camera_from_head(pose)
+    m = rig.camera_from_head(pose) if camera_from_head is None else camera_from_head
     tip_c = m[:3, :3] @ rig.head.nose_tip_mm + m[:3, 3]
     k = rig.intrinsics
     u, v = k.fx * tip_c[0] / tip_c[2] + k.cx, k.fy * tip_c[1] / tip_c[2] + k.cy
@@ -283,7 +284,7 @@ def test_every_scene_kind_renders_with_its_truth(tmp_path, name):
             tip_c = m[:3, :3] @ rig.head.nose_tip_mm + m[:3, 3]
             plane = rig.table_plane
             assert plane[:3] @ tip_c + plane[3] == pytest.approx(f.truth_height_mm, abs=1e-9)
-            tip_patch_check(rig, f.depth_mm, tol_mm=5.0)
+            tip_patch_check(rig, f.depth_mm, tol_mm=5.0, camera_from_head=m)
             if opts.get("clip_mm"):
                 assert f.depth_mm.max() <= opts["clip_mm"]
             # Kinect v1 artefacts stay: blank right columns, 1/8 px disparity steps.

@@ -30,7 +30,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "lift, flexion +-4 deg, slide +-12 mm, still, mix, or six (+-12 mm and "
                              "+-5 deg on every axis) (default step)")
     parser.add_argument("--camera-height-mm", type=float, default=None,
-                        help="optical centre above the table, mm (default 710)")
+                        help="optical centre above the table (seated: in front of the reference "
+                             "plane), mm (default 710)")
     parser.add_argument("--tilt-deg", type=float, default=None, help="camera tilt, deg (default 0)")
     parser.add_argument("--tilt-axis-deg", type=float, default=None,
                         help="direction of the tilt axis in the image plane, deg from +X (default 0)")
