@@ -340,3 +340,25 @@ def test_cli_refuses_bad_scene_options(tmp_path, args, word):
     lines = [ln for ln in res.stderr.splitlines() if ln.strip()]
     assert len(lines) == 1 and word in lines[-1] and "Traceback" not in res.stderr, res.stderr
     assert not (tmp_path / "x.npz").exists()
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(600)
+def test_cli_makes_every_scene_kind(tmp_path):
+    for name in SCENES:
+        res = run_cli("synth", "--kind", name, "--out", f"{name}.npz", "--seconds", "0.1",
+                      "--size", "64x48", "--no-rgb", "--quiet", cwd=tmp_path, timeout=120)
+        assert res.returncode == 0, (name, res.stderr)
+        with RecordingReader(tmp_path / f"{name}.npz") as rec:
+            assert rec.header.meta["kind"] == name
+            assert rec.header.truth_camera_from_head is not None
+
+
+def test_the_kind_helper_writes_a_kind(tmp_path):
+    from .util import write_kind_recording
+
+    path = write_kind_recording(tmp_path / "k.npz", "seated", 0.1, width=64, height=48, rgb=False,
+                                motion="six")
+    with RecordingReader(path) as rec:
+        assert rec.header.meta["kind"] == "seated" and rec.header.meta["motion"] == "six"
+        assert rec.header.meta["scene"] == "seated" and not rec.header.has_rgb

@@ -40,3 +40,16 @@ def write_rig_recording(path: Path, n_frames: int, *, lift_mm=lambda i: 0.0, zer
                 depth = np.zeros_like(depth)
             w.append(depth, i / 30.0, colour if rgb else None, truth)
     return path
+
+
+def write_kind_recording(path: Path, kind: str, seconds: float = 0.5, *, width: int = 320,
+                         height: int = 240, **overrides) -> Path:
+    """A recording of the named scene kind (tracker.synth.scenes.SCENES), `overrides` on top:
+    synthesize() keywords, e.g. motion="six", rgb=False, drop_rate=0.0."""
+    from tracker.synth import synthesize
+    from tracker.synth.scenes import scene_kind
+
+    opts = scene_kind(kind)
+    opts.update(overrides)
+    motion = opts.pop("motion", "step")
+    return synthesize(path, seconds, motion, width=width, height=height, kind=kind, **opts)
