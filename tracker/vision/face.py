@@ -25,9 +25,12 @@ class FaceConfig:
     peak_radius_mm: float = 25.0       # ring on which the nose tip stands out toward the camera
     min_peak_mm: float = 6.0           # a nose stands at least this much out of that ring
     min_ring_known: int = 6            # of 8 ring samples; unknown ones are no evidence
+    max_ring_drop_mm: float = 60.0     # a ring sample further behind than this is off the face
     min_depth_mm: float = 350.0        # a Kinect v1 sees 0.4-3.5 m
     max_depth_mm: float = 3500.0
     max_candidates: int = 6            # the strongest few are verified by the face fit
+    depth_noise_at_1m_mm: float = 1.6  # Kinect v1: one depth reading's sigma at 1 m (grows as Z^2)
+    noise_sigmas: float = 3.0          # a nose stands out of its ring by this many of them
     head_radius_mm: float = 90.0       # half the face box shown in the view
     coarse_step: int = 2               # detection runs on every 2nd pixel
     verify: VerifyConfig = field(default_factory=VerifyConfig)
@@ -125,6 +128,29 @@ def ring_peak(drops: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(third), third, np.nan)
 
 
+def detrend_ring(drops: np.ndarray) -> np.ndarray:
+    """Ring drops (..., 8) less the tilt of the plane through the known ones.
+
+    A face turned or pitched toward the camera tilts its surroundings: the chin side comes
+    nearer, the forehead side goes away. Protrusion is measured from the plane that the ring
+    itself lies on, so that a nose stands out along the face's own normal, not the camera's.
+    """
+    w = np.isfinite(drops)
+    d = np.where(w, drops, 0.0)
+    cx, cy = _DIRS[:, 0], _DIRS[:, 1]
+    wf = w.astype(np.float64)
+    g = np.empty(drops.shape[:-1] + (3, 3))
+    basis = (np.ones(8), cx, cy)
+    for i in range(3):
+        for j in range(3):
+            g[..., i, j] = (wf * basis[i] * basis[j]).sum(-1)
+    h = np.stack([(d * b).sum(-1) for b in basis], -1)
+    g += np.eye(3) * 1e-6
+    p = np.linalg.solve(g, h[..., None])[..., 0]
+    tilt = p[..., 1:2] * cx + p[..., 2:3] * cy
+    return np.where(w, drops - tilt, np.nan)
+
+
 def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrinsics,
                     cfg: FaceConfig) -> list[Candidate]:
     """Points that stand out toward the camera of a ring of `peak_radius_mm` around them.
@@ -150,10 +176,17 @@ def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrin
     ring = np.full(ry.shape, np.nan, np.float32)
     ring[inside] = z[ry[inside], rx[inside]]
     drops = ring - zc[:, None]
+    # What lies far behind (the pillow beside a turned face's edge) is not the face's ring.
+    drops[drops > cfg.max_ring_drop_mm] = np.nan
     n_known = np.isfinite(drops).sum(1)
-    peak = ring_peak(drops)
-    good = (n_known >= cfg.min_ring_known) & (peak >= cfg.min_peak_mm)
-    order = np.flatnonzero(good)[np.argsort(-peak[good])]
+    peak = ring_peak(detrend_ring(drops))
+    # Far away, noise alone makes bumps of several mm: a nose must stand out of the noise too,
+    # and the candidates are ranked by how far they do.
+    noise = cfg.depth_noise_at_1m_mm * (zc / 1000.0) ** 2
+    good = ((n_known >= cfg.min_ring_known) & (peak >= cfg.min_peak_mm)
+            & (peak >= cfg.noise_sigmas * noise))
+    strength = peak / np.maximum(noise, 1.0)
+    order = np.flatnonzero(good)[np.argsort(-strength[good])]
     out: list[Candidate] = []
     for i in order:
         u = origin[0] + ix[i] * step
@@ -198,9 +231,10 @@ def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
     return None
 
 
-def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float) -> tuple[float, int]:
-    """`ring_peak` of (iy, ix) on a ring of radius_px in a smoothed depth crop (positive: it
-    stands out toward the camera), and how many ring points were known."""
+def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
+               max_drop_mm: float = 60.0) -> tuple[float, int]:
+    """`ring_peak` of the detrended drops from (iy, ix) to a ring of radius_px in a smoothed
+    depth crop (positive: it stands out), and how many ring points were known."""
     hh, ww = z_smooth.shape
     c = z_smooth[iy, ix]
     drops = np.full(8, np.nan)
@@ -208,4 +242,5 @@ def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float) -> tupl
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
         if 0 <= y < hh and 0 <= x < ww:
             drops[i] = z_smooth[y, x] - c
-    return float(ring_peak(drops)), int(np.isfinite(drops).sum())
+    drops[drops > max_drop_mm] = np.nan
+    return float(ring_peak(detrend_ring(drops))), int(np.isfinite(drops).sum())

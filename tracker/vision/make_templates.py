@@ -4,7 +4,7 @@
 
 Faces: the photo-scanned head "Infinite, 3D Head Scan" by Lee Perry-Smith (CC BY 3.0,
 www.triplegangers.com), scaled to a 150 mm head breadth, and the synthetic mannequin's
-face. Each is posed at pitch and yaw of -25, 0 and +25 deg about its nose tip and ray-cast
+face. Each is posed at pitch and yaw of -30 to +30 deg in 15 deg steps about its nose tip and ray-cast
 orthographically toward the camera on a 4 mm grid around its nearest point.
 """
 
@@ -21,7 +21,7 @@ SCAN = Path("/work/shared/assets/lee-perry-smith-head/LeePerrySmith.glb")
 SPACING_MM = 4.0
 X_RANGE_MM = (-64.0, 64.0)
 Y_RANGE_MM = (-76.0, 52.0)        # chin below the tip to the brows above it
-ANGLES_DEG = (-25.0, 0.0, 25.0)
+ANGLES_DEG = (-30.0, -15.0, 0.0, 15.0, 30.0)
 
 
 def scan_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
@@ -29,10 +29,13 @@ def scan_mesh(path: Path) -> tuple[np.ndarray, np.ndarray]:
     import open3d as o3d
     m = o3d.io.read_triangle_mesh(str(path))
     v = np.asarray(m.vertices, dtype=np.float64)
-    # The scan holds the shoulders too: the head's breadth is measured above the nose tip.
+    # The scan holds the shoulders too: the head's breadth is the widest cross-section of the
+    # cranium, 30-65 % of the way from the nose tip up to the crown (as tracker.synth does).
     tip = v[np.argmax(v[:, 2])]
-    head = v[(v[:, 1] > tip[1]) & (v[:, 1] < tip[1] + 0.35 * (v[:, 1].max() - tip[1]))]
-    v = (v - tip) * (150.0 / (head[:, 0].max() - head[:, 0].min()))
+    crown = v[:, 1].max()
+    edges = np.linspace(tip[1] + 0.30 * (crown - tip[1]), tip[1] + 0.65 * (crown - tip[1]), 21)
+    widths = [np.ptp(v[(v[:, 1] >= a) & (v[:, 1] < b), 0]) for a, b in zip(edges[:-1], edges[1:])]
+    v = (v - tip) * (150.0 / max(widths))
     return v, np.asarray(m.triangles, dtype=np.int32)
 
 

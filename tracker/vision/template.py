@@ -35,10 +35,15 @@ class VerifyConfig:
     min_explained: float = 0.55       # 1 - SSR(face) / SSR(plane) over the same samples
     min_score: float = 0.35           # the face score needed to accept a candidate
     trim_mm: float = 6.0              # residuals beyond max(this, 3 robust sigmas) are outliers
-    roll_step_deg: float = 15.0
-    min_scale: float = 0.6            # the template's relief may be scaled between these
-    max_scale: float = 1.6
-    max_offset_mm: float = 10.0       # the fitted template's tip lies this close to the candidate
+    roll_step_deg: float = 30.0       # coarse roll steps (the robust fit tries +-half a step)
+    min_scale: float = 0.5            # the template's relief may be scaled between these
+    max_scale: float = 2.0
+    min_nose_scale: float = 0.4       # ... and its nose's (the templates' noses stand ~20 mm out)
+    max_nose_scale: float = 2.0
+    # The fitted face's tip lies this close behind the candidate (mm); a face whose tip would
+    # stand in front of the candidate has its nose elsewhere: the candidate is a cheek or chin.
+    min_offset_mm: float = -5.0
+    max_offset_mm: float = 10.0
 
 
 @dataclass
@@ -50,6 +55,11 @@ class FaceTemplates:
     xy_mm: np.ndarray
     names: list[str]
     spacing_mm: float
+    nose_mm: np.ndarray | None = None    # (M, N): the nose's own relief, part of depth_mm
+
+    def __post_init__(self):
+        if self.nose_mm is None:
+            self.nose_mm = _nose_part(self.depth_mm, self.xy_mm)
 
     @classmethod
     def load(cls, path: Path = TEMPLATE_FILE) -> "FaceTemplates":
@@ -69,7 +79,20 @@ class FaceTemplates:
         ix = np.round(self.xy_mm[:, 0] / s).astype(int)
         iy = np.round(self.xy_mm[:, 1] / s).astype(int)
         keep = (ix % step == 0) & (iy % step == 0)
-        return FaceTemplates(self.depth_mm[:, keep], self.xy_mm[keep], self.names, s * step)
+        return FaceTemplates(self.depth_mm[:, keep], self.xy_mm[keep], self.names, s * step,
+                             self.nose_mm[:, keep])
+
+
+def _nose_part(depth_mm: np.ndarray, xy_mm: np.ndarray) -> np.ndarray:
+    """The nose's relief in each template (M, N): in front of the face around it, faded out
+    from 15 to 30 mm from the tip. Noses differ between people far more than the rest of
+    the face does (12 to 30 mm of protrusion), so the fit scales the two apart."""
+    rho = np.hypot(xy_mm[:, 0], xy_mm[:, 1])
+    ring = (rho >= 25.0) & (rho <= 35.0)
+    base = np.array([np.nanmean(t[ring]) for t in depth_mm], np.float32)[:, None]
+    w = np.clip((30.0 - rho) / 15.0, 0.0, 1.0).astype(np.float32)
+    w = w * w * (3 - 2 * w)
+    return np.where(np.isfinite(depth_mm), w * np.minimum(depth_mm - base, 0.0), np.nan)
 
 
 @lru_cache(maxsize=1)
@@ -90,6 +113,7 @@ class FaceFit:
     template: str
     offset_mm: float        # depth offset of the fitted template's tip from the candidate
     scale: float = 1.0      # the fitted depth scale of the template (faces are deep or flat)
+    nose_scale: float = 1.0  # ... and of its nose (12 to 30 mm noses)
 
 
 def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
@@ -112,36 +136,42 @@ def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: fl
     return out
 
 
-def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, xy_mm: np.ndarray):
-    """Least squares of obs = k templ + a + b x + c y for every (roll, template) at once.
+def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, nose: np.ndarray, xy_mm: np.ndarray):
+    """Least squares of obs = k (templ - nose) + k_n nose + a + b x + c y for every (roll,
+    template) at once.
 
-    obs_rel (R, N) and templ (M, N), NaN unknown. Through the normal equations as matrix
+    obs_rel (R, N); templ, nose (M, N); NaN unknown. Through the normal equations as matrix
     products (no (R, M, N) arrays): mean squared residual (R, M), samples used (R, M) and
-    the depth scale k (R, M)."""
+    the face and nose depth scales (R, M)."""
     n = len(xy_mm)
     a_mat = np.column_stack([np.ones(n, np.float32), xy_mm / 50.0]).astype(np.float32)
     ko = np.isfinite(obs_rel).astype(np.float32)
     kt = np.isfinite(templ).astype(np.float32)
     o = np.nan_to_num(obs_rel).astype(np.float32)
-    t = np.nan_to_num(templ).astype(np.float32)
-    r_, m_ = len(o), len(t)
-    # Unknowns (k, a, b, c); basis columns t, 1, x, y.
-    g = np.empty((r_, m_, 4, 4), np.float32)
-    h = np.empty((r_, m_, 4), np.float32)
-    g[:, :, 0, 0] = ko @ (t * t).T
-    h[:, :, 0] = o @ t.T
+    tn = np.nan_to_num(nose).astype(np.float32)
+    tf = np.nan_to_num(templ).astype(np.float32) - tn
+    r_, m_ = len(o), len(tf)
+    # Unknowns (k, k_n, a, b, c); basis columns tf, tn, 1, x, y.
+    t_basis = (tf, tn)
+    g = np.empty((r_, m_, 5, 5), np.float32)
+    h = np.empty((r_, m_, 5), np.float32)
+    for i in range(2):
+        for j in range(i, 2):
+            g[:, :, i, j] = g[:, :, j, i] = ko @ (t_basis[i] * t_basis[j]).T
+        h[:, :, i] = o @ t_basis[i].T
+        for j in range(3):
+            g[:, :, i, j + 2] = g[:, :, j + 2, i] = (ko * a_mat[:, j]) @ t_basis[i].T
     for i in range(3):
         ai = a_mat[:, i]
-        g[:, :, 0, i + 1] = g[:, :, i + 1, 0] = (ko * ai) @ t.T
         for j in range(i, 3):
-            g[:, :, i + 1, j + 1] = g[:, :, j + 1, i + 1] = (ko * (ai * a_mat[:, j])) @ kt.T
-        h[:, :, i + 1] = (o * ai) @ kt.T
+            g[:, :, i + 2, j + 2] = g[:, :, j + 2, i + 2] = (ko * (ai * a_mat[:, j])) @ kt.T
+        h[:, :, i + 2] = (o * ai) @ kt.T
     yy = (o * o) @ kt.T
-    g += np.eye(4, dtype=np.float32) * np.float32(1e-3)
+    g += np.eye(5, dtype=np.float32) * np.float32(1e-3)
     p = np.linalg.solve(g, h[..., None])[..., 0]
-    n_used = g[:, :, 1, 1]
+    n_used = g[:, :, 2, 2]
     ssr = np.maximum(yy - np.einsum("rmi,rmi->rm", p, h), 0.0)
-    return ssr / np.maximum(n_used, 1.0), n_used, p[..., 0]
+    return ssr / np.maximum(n_used, 1.0), n_used, p[..., 0], p[..., 1]
 
 
 def _lsq(y: np.ndarray, a_mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -161,30 +191,45 @@ def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx
     unknown there) picks the best few; a robust pass on the full grid scores them.
     """
     full = templates or default_templates()
-    coarse = full.subsample(2)
+    coarse, fine = _grids_of(full)
     if rolls_deg is None:
         rolls_deg = np.arange(0.0, 360.0, cfg.roll_step_deg)
     rolls = np.radians(rolls_deg)
     obs = _sample(z_map, step, u, v, z_c, fx, fy, coarse.xy_mm, rolls, origin) - np.float32(z_c)
     obs[~(np.abs(obs) < 2.0 * MAX_TEMPLATE_DEPTH_MM)] = np.nan
-    msr, n_used, scale = _coarse_fit(obs, coarse.depth_mm, coarse.xy_mm)
+    msr, n_used, scale, nose = _coarse_fit(obs, coarse.depth_mm, coarse.nose_mm, coarse.xy_mm)
     n_templ = np.isfinite(coarse.depth_mm).sum(-1)[None, :]
     cover = n_used / np.maximum(n_templ, 1)
     good = (cover >= cfg.min_coverage) & (scale >= cfg.min_scale) & (scale <= cfg.max_scale)
+    good &= (nose >= cfg.min_nose_scale) & (nose <= cfg.max_nose_scale)
     # Far from any face already without trimming: not worth a robust fit.
-    good &= msr <= (3.0 * cfg.max_rms_mm) ** 2
+    good &= msr <= (2.5 * cfg.max_rms_mm) ** 2
     rank = np.where(good, msr, np.inf)
-    order = np.argsort(rank, axis=None)[:2]
-    best = FaceFit(0.0, False, float(cover.max()), float("nan"), float("nan"), 0.0, "", 0.0)
+    order = np.argsort(rank, axis=None)[:1]
+    best = FaceFit(0.0, False, float(min(cover.max(), 1.0)), float("nan"), float("nan"), 0.0, "", 0.0)
+    half = np.radians(cfg.roll_step_deg) / 2
     for flat in order:
         r, m = np.unravel_index(int(flat), rank.shape)
         if not np.isfinite(rank[r, m]):
             break
-        fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, full, int(m), float(rolls[r]), cfg,
-                          origin)
-        if (fit.accepted, fit.score) > (best.accepted, best.score) or np.isnan(best.rms_mm):
-            best = fit
+        # The coarse roll steps are wide: the robust fit tries the step's middle and halves.
+        for roll in (rolls[r], rolls[r] - half, rolls[r] + half):
+            fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, int(m), float(roll), cfg,
+                              origin)
+            if (fit.accepted, fit.score) > (best.accepted, best.score) or np.isnan(best.rms_mm):
+                best = fit
     return best
+
+
+_GRIDS: dict[int, tuple[FaceTemplates, FaceTemplates, FaceTemplates]] = {}
+
+
+def _grids_of(full: FaceTemplates) -> tuple[FaceTemplates, FaceTemplates]:
+    """The 12 mm (search) and 8 mm (scoring) grids of a template set, made once per set."""
+    got = _GRIDS.get(id(full))
+    if got is None or got[0] is not full:
+        got = _GRIDS[id(full)] = (full, full.subsample(3), full.subsample(2))
+    return got[1], got[2]
 
 
 def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, roll: float,
@@ -198,8 +243,9 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
                    float(np.degrees(roll)), full.names[m], 0.0)
     if known.sum() < 10:
         return fail
-    t0 = np.nan_to_num(templ).astype(np.float64)
-    a_all = np.column_stack([t0, np.ones(len(templ)), full.xy_mm / 50.0])
+    tn = np.nan_to_num(full.nose_mm[m]).astype(np.float64)
+    tf = np.nan_to_num(templ).astype(np.float64) - tn
+    a_all = np.column_stack([tf, tn, np.ones(len(templ)), full.xy_mm / 50.0])
     y_all = np.nan_to_num(obs).astype(np.float64)
     use = known
     p, res = _lsq(y_all[use], a_all[use])
@@ -215,13 +261,17 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
     coverage = n / max(n_templ, 1)
     rms = float(np.sqrt(np.mean(res ** 2)))
     # The null model: a tilted plane through the same samples, nothing of a face.
-    _, res0 = _lsq(y_all[use], a_all[use][:, 1:])
+    _, res0 = _lsq(y_all[use], a_all[use][:, 2:])
     explained = 1.0 - float(np.sum(res ** 2)) / max(float(np.sum(res0 ** 2)), 1e-6)
-    scale = float(p[0])
+    scale, nose = float(p[0]), float(p[1])
+    # Where the fitted face puts its nose tip, relative to the candidate (template origin).
+    i0 = int(np.argmin(np.hypot(full.xy_mm[:, 0], full.xy_mm[:, 1])))
+    offset = float(a_all[i0] @ p)
     score = max(0.0, explained) * min(1.0, coverage / 0.8) * float(np.exp(-(rms / 6.0) ** 2))
     accepted = (coverage >= cfg.min_coverage and rms <= cfg.max_rms_mm
                 and explained >= cfg.min_explained and score >= cfg.min_score
                 and cfg.min_scale <= scale <= cfg.max_scale
-                and abs(float(p[1])) <= cfg.max_offset_mm)
+                and cfg.min_nose_scale <= nose <= cfg.max_nose_scale
+                and cfg.min_offset_mm <= offset <= cfg.max_offset_mm)
     return FaceFit(score, accepted, coverage, rms, explained, float(np.degrees(roll)),
-                   full.names[m], float(p[1]), scale)
+                   full.names[m], offset, scale, nose)
