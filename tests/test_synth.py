@@ -13,7 +13,7 @@ import pytest
 from tracker.errors import InputError
 from tracker.recording import RecordingReader
 from tracker.synth import REST_NOSE_HEIGHT_MM, HeadPose, KinectRig, synthesize
-from tracker.synth.motion import MOTIONS
+from tracker.synth.motion import MOTIONS, PAPER_MOTIONS
 from tracker.synth.rig import DISPARITY_STEP_PX, HAIR, PILLOW, SKIN, TABLE
 
 REPO = Path(__file__).resolve().parents[1]
@@ -247,9 +247,8 @@ def test_calib_modes_choose_what_the_file_carries(tmp_path, calib, plane, height
 
 
 def test_every_motion_stays_in_the_papers_ranges():
-    for name, motion in MOTIONS.items():
-        if name == "six":
-            continue  # the 6-DoF motion has its own ranges (tests/test_synth_pose.py)
+    for name in PAPER_MOTIONS:  # six, snap and away: tests/test_synth_pose.py
+        motion = MOTIONS[name]
         poses = [motion(t, 20.0) for t in np.arange(0.0, 20.0, 0.1)]
         lift = np.array([p.lift_mm for p in poses])
         assert lift.min() >= 0.0 and lift.max() <= 8.1 + 1e-9, name

@@ -222,3 +222,32 @@ def test_a_recovered_partial_keeps_the_poses(tmp_path):
     assert recover_partial(folder, tmp_path / "r.npz") == 3
     with RecordingReader(tmp_path / "r.npz") as r:
         np.testing.assert_array_equal(r.header.truth_camera_from_head, np.stack([_pose(i) for i in range(3)]))
+
+
+def test_snap_turns_the_head_30_deg_in_one_frame(tmp_path):
+    out = tmp_path / "snap.npz"
+    synthesize(out, 0.4, "snap", width=160, height=120, rgb=False, drop_rate=0.0, zero_rate=0.0)
+    with RecordingReader(out) as rec:
+        m = rec.header.truth_camera_from_head
+        t = rec.header.timestamps_s
+    rel = np.einsum("nij,nkj->nik", m[1:, :3, :3], m[:-1, :3, :3])  # R_{i+1} R_i^T
+    angle = np.degrees(np.arccos(np.clip((np.trace(rel, axis1=1, axis2=2) - 1) / 2, -1, 1)))
+    jumps = np.flatnonzero(angle > 1e-6)
+    assert len(jumps) == 1 and angle[jumps[0]] == pytest.approx(30.0, abs=1e-6)
+    assert t[jumps[0]] < 0.2 <= t[jumps[0] + 1]
+
+
+def test_away_leaves_the_view_and_comes_back_elsewhere(tmp_path):
+    rig = KinectRig(camera_height_mm=1000.0, width=160, height=120, seed=3)
+    gone_depth, _, _ = rig.render(HeadPose(tx_mm=700.0))
+    _, labels = rig.render_ideal(HeadPose(tx_mm=700.0))
+    assert not np.any(labels == SKIN)  # no face in the view: only the body and the couch
+    assert np.count_nonzero(gone_depth) > 0.5 * gone_depth.size
+    from tracker.synth.motion import away
+    back = away(0.7, 1.0)
+    assert (back.slide_mm, back.lift_mm) == (30.0, 5.0) and away(0.1, 1.0) == HeadPose()
+    depth, _, truth = rig.render(back)
+    u, v, z = rig.nose_tip_pixel(back)
+    # It came back 30 mm crown-ward: up the image by that many mm at the tip's depth.
+    assert rig.nose_tip_pixel(HeadPose())[1] - v == pytest.approx(30.0 * rig.intrinsics.fy / z, rel=0.1)
+    assert truth == pytest.approx(rig.truth_height_mm(HeadPose()) + 5.0)

@@ -27,8 +27,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--seconds", type=float, default=10.0, help="length, s (default 10)")
     parser.add_argument("--motion", default=None, choices=list(MOTIONS),
                         help="head motion: step 245.1->253.2 mm at 30%% of the recording, sine "
-                             "lift, flexion +-4 deg, slide +-12 mm, still, mix, or six (+-12 mm and "
-                             "+-5 deg on every axis) (default step)")
+                             "lift, flexion +-4 deg, slide +-12 mm, still, mix, six (+-12 mm and "
+                             "+-5 deg on every axis), snap (a 30 deg turn in one frame at half-time), "
+                             "away (out of view from 30%% to 60%%, then back 30 mm crown-ward) "
+                             "(default step)")
     parser.add_argument("--camera-height-mm", type=float, default=None,
                         help="optical centre above the table (seated: in front of the reference "
                              "plane), mm (default 710)")

@@ -70,8 +70,30 @@ def six(t_s: float, duration_s: float) -> HeadPose:
     return HeadPose(**{k: amp[k] * math.sin(2.0 * math.pi * t_s / p) for k, p in SIX_PERIODS_S.items()})
 
 
+SNAP_DEG = 30.0
+AWAY_MM = 700.0   # far enough sideways to leave the view of any of the rig's cameras
+BACK_SLIDE_MM = 30.0
+
+
+def snap(t_s: float, duration_s: float) -> HeadPose:
+    """At rest, then at half-time the head turns 30 deg about the body axis (the spec's pitch:
+    the face turns to a side) from one frame to the next, and stays there."""
+    return HeadPose(pitch_deg=SNAP_DEG if t_s >= 0.5 * duration_s else 0.0)
+
+
+def away(t_s: float, duration_s: float) -> HeadPose:
+    """At rest; from 30 % to 60 % of the recording the head is out of view (700 mm sideways);
+    then it is back, 30 mm crown-ward of where it was and 5 mm higher."""
+    if t_s < 0.3 * duration_s:
+        return HeadPose()
+    if t_s < 0.6 * duration_s:
+        return HeadPose(tx_mm=AWAY_MM)
+    return HeadPose(slide_mm=BACK_SLIDE_MM, lift_mm=5.0)
+
+
 MOTIONS: dict[str, Motion] = {"step": step, "sine": sine, "flexion": flexion, "slide": slide,
-                              "still": still, "mix": mix, "six": six}
+                              "still": still, "mix": mix, "six": six, "snap": snap, "away": away}
+PAPER_MOTIONS = ("step", "sine", "flexion", "slide", "still", "mix")  # within the paper's ranges
 
 
 def get_motion(name: str) -> Motion:
