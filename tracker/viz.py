@@ -15,6 +15,7 @@ APP_ID = "tracker"
 CAMERA = "world/camera"
 NOSE_3D = "world/nose_points"
 HEIGHT = "height"
+FACE = "face"
 CONTROL = "control"
 
 STATUS_COLOURS = {"ok": (40, 170, 60), "held": (230, 160, 20), "lost": (220, 40, 40)}
@@ -66,12 +67,15 @@ def blueprint():
         rrb.Horizontal(
             rrb.Vertical(
                 rrb.Spatial2DView(name="colour + face", origin=CAMERA,
-                                  contents=["$origin/rgb", "$origin/face", "$origin/nose"]),
-                rrb.Spatial2DView(name="depth", origin=CAMERA,
-                                  contents=["$origin/depth", "$origin/face", "$origin/nose"]),
+                                  contents=["$origin/rgb", "$origin/face", "$origin/nose",
+                                            "$origin/tip"]),
+                rrb.Spatial2DView(name="depth + candidates", origin=CAMERA,
+                                  contents=["$origin/depth", "$origin/face", "$origin/nose",
+                                            "$origin/tip", "$origin/candidates"]),
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="head height, mm", origin=HEIGHT),
+                rrb.TimeSeriesView(name="face score (0..1)", origin=FACE),
                 rrb.TimeSeriesView(name="controller", origin=CONTROL),
                 rrb.Horizontal(
                     rrb.Spatial3DView(name="nose region, camera frame (mm)", origin="world"),
@@ -221,12 +225,31 @@ class RerunLog:
             if frame.rgb is not None:
                 self.rec.log(f"{CAMERA}/rgb", rr.Image(frame.rgb, color_model="RGB"))
         colour = STATUS_COLOURS[reading.status]
+        score = getattr(debug, "face_score", None)
         if debug.roi_box is not None:
             x, y, w, h = debug.roi_box
+            label = reading.status if score is None else f"{reading.status}, face {score:.2f}"
             self.rec.log(f"{CAMERA}/face", rr.Boxes2D(mins=[[x, y]], sizes=[[w, h]],
-                                                      colors=[colour], labels=[reading.status]))
+                                                      colors=[colour], labels=[label]))
         else:
             self.rec.log(f"{CAMERA}/face", rr.Clear(recursive=False))
+        if debug.tip_uv is not None:
+            self.rec.log(f"{CAMERA}/tip", rr.Points2D([debug.tip_uv], radii=[3.0],
+                                                      colors=[colour]))
+        else:
+            self.rec.log(f"{CAMERA}/tip", rr.Clear(recursive=False))
+        cands = getattr(debug, "candidates", None) or []
+        if debug.acquired:
+            # What a whole-frame search weighed: every candidate tip and its face score.
+            if cands:
+                self.rec.log(f"{CAMERA}/candidates", rr.Points2D(
+                    [[c.u, c.v] for c in cands], radii=[4.0],
+                    colors=[(40, 170, 60) if c.fit.accepted else (220, 40, 40) for c in cands],
+                    labels=[f"{c.fit.score:.2f}" for c in cands]))
+            else:
+                self.rec.log(f"{CAMERA}/candidates", rr.Clear(recursive=False))
+        if score is not None and np.isfinite(score):
+            self.rec.log(f"{FACE}/score", rr.Scalars([score]))
         region = debug.region
         if region is not None:
             vs, us = np.nonzero(region.mask)

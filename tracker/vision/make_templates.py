@@ -3,8 +3,8 @@
     python -m tracker.vision.make_templates [--scan PATH.glb]
 
 Faces: the photo-scanned head "Infinite, 3D Head Scan" by Lee Perry-Smith (CC BY 3.0,
-www.triplegangers.com), scaled to a 150 mm head breadth, and the synthetic mannequin's
-face. Each is posed at pitch and yaw of -30 to +30 deg in 15 deg steps about its nose tip and ray-cast
+www.triplegangers.com), scaled to a 150 mm head breadth, the synthetic mannequin's face and
+the synthetic Kinect's anthropometric parametric face (middle-sized). Each is posed at pitch and yaw of -30 to +30 deg in 15 deg steps about its nose tip and ray-cast
 orthographically toward the camera on a 4 mm grid around its nearest point.
 """
 
@@ -81,6 +81,13 @@ def render(verts: np.ndarray, tris: np.ndarray, pitch_deg: float, yaw_deg: float
     return (z0 - cast(xy_mm + origin)).astype(np.float32)
 
 
+def param_mesh() -> tuple[np.ndarray, np.ndarray]:
+    """The synthetic Kinect's anthropometric parametric face, middle-sized (18 mm nose, 145 mm)."""
+    from ..synth.rig import make_face
+    h = make_face("param", hair=False, nose_mm=18.0, face_width_mm=145.0)
+    return h.vertices_mm, h.triangles
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--scan", type=Path, default=SCAN)
@@ -89,7 +96,7 @@ def main() -> int:
     xs = np.arange(X_RANGE_MM[0], X_RANGE_MM[1] + 1e-6, SPACING_MM)
     ys = np.arange(Y_RANGE_MM[0], Y_RANGE_MM[1] + 1e-6, SPACING_MM)
     xy = np.stack(np.meshgrid(xs, ys), -1).reshape(-1, 2)
-    faces = {"scan": scan_mesh(a.scan), "mannequin": mannequin_mesh()}
+    faces = {"scan": scan_mesh(a.scan), "mannequin": mannequin_mesh(), "param": param_mesh()}
     depth, names = [], []
     for name, (v, t) in faces.items():
         for p in ANGLES_DEG:

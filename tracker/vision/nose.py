@@ -31,7 +31,7 @@ class TipFix:
 
 
 def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
-                   r: float) -> tuple[float, float, float] | None:
+                   r: float, valid: np.ndarray | None = None) -> tuple[float, float, float] | None:
     """Fit z = quadratic(u, v) to the valid pixels within r of (u0, v0); its minimum (u, v, z).
 
     `raw` is a depth crop (0: no reading) whose pixel [0, 0] is image pixel (x0, y0). None
@@ -43,7 +43,8 @@ def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
     win = raw[ya:yb, xa:xb]
     dy = (np.arange(ya, yb, dtype=np.float64) + y0 - v0)[:, None] / r
     dx = (np.arange(xa, xb, dtype=np.float64) + x0 - u0)[None, :] / r
-    m = (dx * dx + dy * dy <= 1.0) & (win > 0)
+    ok = (win > 0) if valid is None else valid[ya:yb, xa:xb]
+    m = (dx * dx + dy * dy <= 1.0) & ok
     if m.sum() < 12:
         return None
     x = np.broadcast_to(dx, m.shape)[m]
@@ -62,9 +63,14 @@ def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
 
 
 def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg: NoseConfig,
-               peak_radius_mm: float) -> TipFix | None:
-    """Find the tip near (u0, v0): the nearest point of the smoothed surface within the search
-    radius, refined to the minimum of a quadratic fitted to the raw depth around it."""
+               peak_radius_mm: float, k=None,
+               anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)) -> TipFix | None:
+    """Find the tip near (u0, v0): the face's most anterior point within the search radius
+    (on the smoothed surface), refined to the extremum of a quadratic fitted to the raw depth.
+
+    `anterior` is the face's forward direction in the camera frame (from the face fit): a
+    turned face's nose tip (the pronasale) is not the point nearest the camera but the one
+    farthest forward along it. `k` (Intrinsics) is needed unless it is (0, 0, -1)."""
     H, W = depth_mm.shape
     r = max(3, int(np.ceil(cfg.search_radius_mm * px_per_mm)))
     ring = int(np.ceil(peak_radius_mm * px_per_mm)) + 2
@@ -78,18 +84,28 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     z = raw.astype(np.float32)
     z[raw == 0] = np.nan
     zs = nan_box_mean(z, max(3, int(round(3.0 * px_per_mm)) | 1))  # ~3 mm against noise
-    dy = (np.arange(y0, y1) - v0)[:, None]
-    dx = (np.arange(x0, x1) - u0)[None, :]
-    cand = np.where((dy * dy + dx * dx <= r * r) & np.isfinite(zs), zs, np.inf)
+    ys = np.arange(y0, y1, dtype=np.float64)[:, None]
+    xs = np.arange(x0, x1, dtype=np.float64)[None, :]
+    dy, dx = ys - v0, xs - u0
+    fin = np.isfinite(zs)
+    # Depth along the face's backward direction: Z w(u, v) with w = -anterior . ray(u, v).
+    n = anterior
+    if k is None or (n[0] == 0.0 and n[1] == 0.0):
+        w = np.ones(zs.shape)
+    else:
+        w = -(n[0] * (xs - k.cx) / k.fx + n[1] * (ys - k.cy) / k.fy + n[2])
+    zd = zs * w
+    cand = np.where((dy * dy + dx * dx <= r * r) & fin, zd, np.inf)
     j = int(np.argmin(cand))
     if not np.isfinite(cand.flat[j]):
         return None
     jy, jx = divmod(j, cand.shape[1])
     u, v = float(x0 + jx), float(y0 + jy)
     rf = max(2.5, cfg.tip_fit_radius_mm * px_per_mm)
+    back = np.where(raw > 0, raw * w, 0.0)
     q = None
     for _ in range(2):   # re-centred once: the fit is best balanced around its own minimum
-        q2 = _quadratic_min(raw, x0, y0, u, v, rf)
+        q2 = _quadratic_min(back, x0, y0, u, v, rf, valid=raw > 0)
         if q2 is None:
             break
         moved = abs(q2[0] - u) + abs(q2[1] - v)
@@ -99,8 +115,12 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
             break
     if q is None:
         return None
+    wy = min(max(int(round(v)) - y0, 0), w.shape[0] - 1) if w.ndim == 2 else 0
+    wx = min(max(int(round(u)) - x0, 0), w.shape[1] - 1) if w.ndim == 2 else 0
+    z_tip = q[2] / float(np.broadcast_to(w, zs.shape)[wy, wx])
     peak, n = peak_check(zs, int(round(v)) - y0, int(round(u)) - x0, peak_radius_mm * px_per_mm)
-    return TipFix(u, v, q[2], peak if n >= 6 else float("nan"))
+    # A verified face is followed with one ring sample fewer than a new candidate needs.
+    return TipFix(u, v, z_tip, peak if n >= 5 else float("nan"))
 
 
 @dataclass

@@ -79,6 +79,7 @@ class HeightTracker:
         self._misses = 0
         self._since_verify = 0
         self._face_score: float | None = None
+        self._anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
         self._tip_height = TipHeight(self.cfg.tip)
         self._track_height: float | None = None   # last ok height of the current track
         self._held: tuple[float, float, float] | None = None   # height, z, region height
@@ -144,6 +145,7 @@ class HeightTracker:
         best = cands[0]
         self._tip, self._tip_z = (best.u, best.v), best.z_mm
         self._face_score = best.fit.score
+        self._anterior = best.fit.anterior
         self._misses = self._since_verify = 0
         self._smooth = False
         self._track_height = None
@@ -161,6 +163,8 @@ class HeightTracker:
         fit = verify_face(zmap, s, u, v, z, self.k.fx, self.k.fy, self.cfg.face.verify,
                           origin=(x0, y0))
         self._face_score = fit.score
+        if fit.accepted:
+            self._anterior = fit.anterior
         return fit.accepted
 
     def _measure(self, depth: np.ndarray, dbg: FrameDebug
@@ -170,7 +174,8 @@ class HeightTracker:
             return None
         u0, v0 = self._tip
         ppm = self._px_per_mm(self._tip_z or 700.0)
-        fix = locate_tip(depth, u0, v0, ppm, cfg.nose, cfg.face.peak_radius_mm)
+        fix = locate_tip(depth, u0, v0, ppm, cfg.nose, cfg.face.peak_radius_mm, self.k,
+                         self._anterior)
         if fix is None or not (fix.peak_mm >= cfg.face.min_peak_mm) or (
                 self.roi is not None and not _inside(self.roi, fix.u, fix.v)):
             self._misses += 1

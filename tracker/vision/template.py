@@ -31,9 +31,9 @@ class VerifyConfig:
     """Acceptance limits of the face fit."""
 
     min_coverage: float = 0.45        # share of the template's samples known and fitted
-    max_rms_mm: float = 4.5           # RMS residual of the fitted (inlier) samples
+    max_rms_mm: float = 4.0           # RMS residual of the fitted (inlier) samples
     min_explained: float = 0.55       # 1 - SSR(face) / SSR(plane) over the same samples
-    min_score: float = 0.35           # the face score needed to accept a candidate
+    min_score: float = 0.5            # the face score needed to accept a candidate
     trim_mm: float = 6.0              # residuals beyond max(this, 3 robust sigmas) are outliers
     roll_step_deg: float = 30.0       # coarse roll steps (the robust fit tries +-half a step)
     min_scale: float = 0.5            # the template's relief may be scaled between these
@@ -114,6 +114,10 @@ class FaceFit:
     offset_mm: float        # depth offset of the fitted template's tip from the candidate
     scale: float = 1.0      # the fitted depth scale of the template (faces are deep or flat)
     nose_scale: float = 1.0  # ... and of its nose (12 to 30 mm noses)
+    # The face's anterior direction (3,), camera frame (X right, Y down, Z away), unit, from
+    # the template's pose, the roll and the fitted tilt: the nose tip is the face's most
+    # anterior point along it.
+    anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
 
 
 def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
@@ -205,18 +209,27 @@ def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx
     # Far from any face already without trimming: not worth a robust fit.
     good &= msr <= (2.5 * cfg.max_rms_mm) ** 2
     rank = np.where(good, msr, np.inf)
-    order = np.argsort(rank, axis=None)[:1]
+    order = np.argsort(rank, axis=None)[:3]
     best = FaceFit(0.0, False, float(min(cover.max(), 1.0)), float("nan"), float("nan"), 0.0, "", 0.0)
-    half = np.radians(cfg.roll_step_deg) / 2
+    best_rm = None
+
+    def better(fit: FaceFit) -> bool:
+        return (fit.accepted, fit.score) > (best.accepted, best.score) or np.isnan(best.rms_mm)
+
+    # The coarse pass is not robust: the best three (roll, template) pairs are fitted robustly,
+    # and the winner again half a roll step either side (the coarse roll steps are wide).
     for flat in order:
         r, m = np.unravel_index(int(flat), rank.shape)
         if not np.isfinite(rank[r, m]):
             break
-        # The coarse roll steps are wide: the robust fit tries the step's middle and halves.
-        for roll in (rolls[r], rolls[r] - half, rolls[r] + half):
-            fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, int(m), float(roll), cfg,
-                              origin)
-            if (fit.accepted, fit.score) > (best.accepted, best.score) or np.isnan(best.rms_mm):
+        fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, int(m), float(rolls[r]), cfg, origin)
+        if better(fit):
+            best, best_rm = fit, (float(rolls[r]), int(m))
+    if best_rm is not None:
+        half = np.radians(cfg.roll_step_deg) / 2
+        for roll in (best_rm[0] - half, best_rm[0] + half):
+            fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, best_rm[1], roll, cfg, origin)
+            if better(fit):
                 best = fit
     return best
 
@@ -274,4 +287,21 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
                 and cfg.min_nose_scale <= nose <= cfg.max_nose_scale
                 and cfg.min_offset_mm <= offset <= cfg.max_offset_mm)
     return FaceFit(score, accepted, coverage, rms, explained, float(np.degrees(roll)),
-                   full.names[m], offset, scale, nose)
+                   full.names[m], offset, scale, nose,
+                   _anterior(full.names[m], roll, float(p[3]) / 50.0, float(p[4]) / 50.0))
+
+
+def _anterior(name: str, roll: float, slope_x: float, slope_y: float) -> tuple[float, float, float]:
+    """The face's anterior unit vector in the camera frame for template `name` (its "pitch P
+    yaw Y"), image roll (rad) and fitted depth slopes (mm/mm along the template's x, y)."""
+    words = name.split()
+    pitch = np.radians(float(words[words.index("pitch") + 1]))
+    yaw = np.radians(float(words[words.index("yaw") + 1]))
+    # As make_templates posed it: R = Ry(yaw) Rx(pitch) applied to the head's +z.
+    a = np.array([np.sin(yaw) * np.cos(pitch), -np.sin(pitch), np.cos(yaw) * np.cos(pitch)])
+    # Depth (behind the tip) growing along +x: the surface recedes there, it faces more to +x.
+    a = a + np.array([slope_x, slope_y, 0.0]) * a[2]
+    a /= np.linalg.norm(a)
+    c, s = np.cos(roll), np.sin(roll)
+    cam = np.array([c * a[0] - s * a[1], -(s * a[0] + c * a[1]), -a[2]])
+    return tuple(float(x) for x in cam / np.linalg.norm(cam))
