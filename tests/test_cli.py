@@ -131,6 +131,8 @@ def test_no_calibration_at_all_fits_the_table(tmp_path, uncalibrated_recording):
     ev = json.loads((tmp_path / "e.json").read_text())
     assert ev["calibration"] == "table plane fitted from the frames"
     assert ev["ok_share"] == 1.0 and ev["sigma_mm"] < 0.2 and abs(ev["bias_mm"]) < 1.5
+    # No start-up loss: the table fit and the first search give a reading on frame 0.
+    assert ev["first_status"] == "ok" and ev["acquisitions"] == 1
     assert (tmp_path / "e.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 

@@ -107,9 +107,13 @@ def test_tracker_follows_the_step_holds_and_then_loses(rig):
     assert [r.seq for r in out] == list(range(12))
     assert all(r.status == "ok" for r in out)
     err = np.array([r.height_mm for r in out]) - np.array(truth)
-    assert np.std(err) < 0.3                       # the step is followed, not just the level
-    assert abs(np.mean(err)) < 20
-    assert abs(out[0].z_mm - (rig.camera_height_mm - out[0].height_mm)) < 1e-6
+    assert np.std(err) < 0.2                       # the step is followed, not just the level
+    assert abs(np.mean(err)) < 1.5                 # and it is the tip's height, not the region's
+    # z_mm is the tip's depth: against the rendered tip's own depth, not derived from height.
+    _, _, z_tip = rig.nose_tip_pixel(HeadPose())
+    assert abs(out[0].z_mm - z_tip) < 1.5, (out[0].z_mm, z_tip)
+    # The paper's region mean lies behind the tip.
+    assert all(r.height_mm - r.region_height_mm > 3.0 for r in out)
     zero = np.zeros((480, 640), np.uint16)
     held = tr.process(Frame(12, 12 / 30, zero))
     assert held.status == "held" and held.height_mm == out[-1].height_mm
@@ -121,7 +125,7 @@ def test_tracker_follows_the_step_holds_and_then_loses(rig):
     depth, _, t = rig.render(HeadPose(lift_mm=8.1))
     for i in range(15, 15 + TrackerConfig().reacquire_after + 1):
         r = tr.process(Frame(i, i / 30 + 0.1, depth))
-    assert r.status == "ok" and abs(r.height_mm - t - np.mean(err)) < 0.5
+    assert r.status == "ok" and abs(r.height_mm - t - np.mean(err)) < 0.8
 
 
 def test_before_any_face_the_reading_is_lost():

@@ -19,7 +19,7 @@ class NoseConfig:
     min_region_px: int = 700           # ... widened on a far camera to hold this many pixels,
     max_region_radius_mm: float = 20.0  # ... but never beyond the nose (its half-width)
     min_valid_fraction: float = 0.5    # fewer readings than this in the disc: a missing reading
-    max_jump_mm: float = 25.0          # a height jump beyond this between frames is not the nose
+    max_jump_mm: float = 15.0          # a jump beyond this from the held height is not this nose
 
 
 @dataclass

@@ -81,7 +81,6 @@ class HeightTracker:
         self._face_score: float | None = None
         self._anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
         self._tip_height = TipHeight(self.cfg.tip)
-        self._track_height: float | None = None   # last ok height of the current track
         self._held: tuple[float, float, float] | None = None   # height, z, region height
         self._last_ok_t: float | None = None
         self.debug = FrameDebug()
@@ -106,7 +105,6 @@ class HeightTracker:
         if got is not None:
             region, fix, height, z = got
             if self._plausible(height):
-                self._track_height = height
                 self._held = (height, z, region.height_mm)
                 self._last_ok_t = frame.t_s
                 self.counts["ok"] += 1
@@ -119,19 +117,21 @@ class HeightTracker:
             return Measurement(seq, frame.t_s, "held", *self._held, **extra)
         self.counts["lost"] += 1
         # Lost: a head that comes back is followed wherever it is, not compared with the past.
-        self._track_height = None
+        self._held = None
         return Measurement(seq, frame.t_s, "lost", None, None, None, **extra)
 
     def _plausible(self, height_mm: float) -> bool:
+        """Finite, and no jump from the last good height while it is still held (a head
+        does not move that far within `lost_after_s`; a face found again somewhere else
+        then is not this head). After `lost` any height is taken: the head was moved."""
         if not math.isfinite(height_mm):
             return False
-        if self._track_height is None:
+        if self._held is None:
             return True
-        return abs(height_mm - self._track_height) <= self.cfg.nose.max_jump_mm
+        return abs(height_mm - self._held[0]) <= self.cfg.nose.max_jump_mm
 
     def _drop_track(self) -> None:
         self._tip = None
-        self._track_height = None
         self._face_score = None
         self._tip_height.reset()
 
@@ -148,7 +148,6 @@ class HeightTracker:
         self._anterior = best.fit.anterior
         self._misses = self._since_verify = 0
         self._smooth = False
-        self._track_height = None
         self._tip_height.reset()
         return True
 

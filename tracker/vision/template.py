@@ -33,12 +33,14 @@ class VerifyConfig:
     min_coverage: float = 0.45        # share of the template's samples known and fitted
     max_rms_mm: float = 4.0           # RMS residual of the fitted (inlier) samples
     min_explained: float = 0.55       # 1 - SSR(face) / SSR(plane) over the same samples
-    min_score: float = 0.5            # the face score needed to accept a candidate
+    min_score: float = 0.55           # the face score needed to accept a candidate
     trim_mm: float = 6.0              # residuals beyond max(this, 3 robust sigmas) are outliers
     roll_step_deg: float = 30.0       # coarse roll steps (the robust fit tries +-half a step)
     min_scale: float = 0.5            # the template's relief may be scaled between these
     max_scale: float = 2.0
-    min_nose_scale: float = 0.4       # ... and its nose's (the templates' noses stand ~20 mm out)
+    # ... and its nose's: the templates' noses stand ~20 mm out, a real one 12-30 mm; a brow
+    # or a lip taken for a nose fits one of well under half that.
+    min_nose_scale: float = 0.55
     max_nose_scale: float = 2.0
     # The fitted face's tip lies this close behind the candidate (mm); a face whose tip would
     # stand in front of the candidate has its nose elsewhere: the candidate is a cheek or chin.
