@@ -12,7 +12,7 @@ from tracker.synth import HeadPose, KinectRig, synthesize
 from tracker.synth.meshes import make_head, make_param_head
 from tracker.synth.rig import BLANKET, HAIR, HAIR_SPARSE, HAND, SKIN, TORSO, _scene_of
 from tracker.synth.scan import SCAN_PATH, make_scan_head
-from tracker.synth.scenes import SCENES, scene_kind
+from tracker.synth.scenes import FACE_KINDS, NO_FACE_KINDS, SCENES, scene_kind
 
 from .util import run_cli
 
@@ -252,7 +252,7 @@ def test_the_registry_covers_the_scene_kinds_asked_for():
         assert any(k.get("motion") == motion for k in kinds), motion
     assert any(k.get("pillow") is False for k in kinds)
     assert any(k.get("distractor") for k in kinds) and any(k.get("calib") == "none" for k in kinds)
-    assert {k.get("face", "mannequin") for k in kinds} == {"mannequin", "scan", "param"}
+    assert {k.get("face", "mannequin") for k in kinds} == {"mannequin", "scan", "param", "none"}
     noses = [k["nose_mm"] for k in kinds if "nose_mm" in k]
     assert min(noses) == 12.0 and max(noses) == 30.0
     assert len({k.get("face_width_mm") for k in kinds if k.get("face") == "param"}) >= 3
@@ -266,7 +266,7 @@ def test_the_registry_covers_the_scene_kinds_asked_for():
         scene_kind("moon")
 
 
-@pytest.mark.parametrize("name", list(SCENES))
+@pytest.mark.parametrize("name", FACE_KINDS)
 def test_every_scene_kind_renders_with_its_truth(tmp_path, name):
     opts = scene_kind(name)
     motion = opts.pop("motion", "still")
@@ -351,7 +351,7 @@ def test_cli_makes_every_scene_kind(tmp_path):
         assert res.returncode == 0, (name, res.stderr)
         with RecordingReader(tmp_path / f"{name}.npz") as rec:
             assert rec.header.meta["kind"] == name
-            assert rec.header.truth_camera_from_head is not None
+            assert (rec.header.truth_camera_from_head is None) == (name in NO_FACE_KINDS)
 
 
 def test_the_kind_helper_writes_a_kind(tmp_path):
@@ -362,3 +362,45 @@ def test_the_kind_helper_writes_a_kind(tmp_path):
     with RecordingReader(path) as rec:
         assert rec.header.meta["kind"] == "seated" and rec.header.meta["motion"] == "six"
         assert rec.header.meta["scene"] == "seated" and not rec.header.has_rgb
+
+
+@pytest.mark.parametrize("name", NO_FACE_KINDS)
+def test_the_no_face_kinds_have_no_face_and_no_truth(tmp_path, name):
+    opts = scene_kind(name)
+    out = tmp_path / f"{name}.npz"
+    synthesize(out, 0.1, opts.pop("motion"), width=160, height=120, rgb=False, drop_rate=0.0,
+               zero_rate=0.0, kind=name, **opts)
+    with RecordingReader(out) as rec:
+        assert rec.header.truth_height_mm is None and rec.header.truth_camera_from_head is None
+        frames = list(rec.frames())
+    assert all(f.depth_mm.any() for f in frames)
+    rig = KinectRig(width=160, height=120, **opts)
+    _, labels = rig.render_ideal(HeadPose())
+    assert not np.any((labels == SKIN) | (labels == HAIR) | (labels == HAIR_SPARSE))
+    if opts.get("ball_mm") or opts.get("fist") or opts.get("hand_near_face"):
+        assert np.count_nonzero(labels == HAND) > 20
+
+
+def test_the_ball_is_the_size_of_a_nose_and_stands_out_of_the_pillow():
+    rig = KinectRig(face="none", ball_mm=35.0, seed=2)
+    z, labels = rig.render_ideal(HeadPose())
+    ball = labels == HAND
+    heights = rig.camera_height_mm - z  # untilted: height above the table
+    pillow_top = np.median(heights[labels == 3])  # PILLOW
+    assert heights[ball].max() - pillow_top == pytest.approx(35.0, abs=4.0)
+    v, u = np.nonzero(ball)
+    width_mm = np.ptp(u) * z[ball].mean() / rig.intrinsics.fx
+    assert width_mm == pytest.approx(35.0, abs=5.0)
+
+
+@pytest.mark.timeout(120)
+def test_cli_makes_a_scene_without_a_face(tmp_path):
+    res = run_cli("synth", "--out", "n.npz", "--seconds", "0.1", "--size", "160x120", "--no-rgb",
+                  "--quiet", "--face", "none", "--ball-mm", "35", "--fist", "--no-body",
+                  "--motion", "still", cwd=tmp_path, timeout=100)
+    assert res.returncode == 0, res.stderr
+    with RecordingReader(tmp_path / "n.npz") as rec:
+        hd = rec.header
+        assert hd.truth_height_mm is None and hd.truth_camera_from_head is None
+        assert hd.meta["face"] == "none" and hd.meta["rig_options"]["body"] is False
+        assert hd.meta["rig_options"]["ball_mm"] == 35.0 and hd.meta["rig_options"]["fist"] is True

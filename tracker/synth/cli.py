@@ -66,7 +66,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "the camera, the reference plane vertical behind the head")
     g.add_argument("--face", choices=FACES, default=None,
                    help="mannequin (procedural, default), scan (Lee Perry-Smith's scanned head), "
-                        "param (anthropometric: --nose-mm, --face-width-mm)")
+                        "param (anthropometric: --nose-mm, --face-width-mm), none (no head: "
+                        "no truth; for scenes that must give no height)")
     g.add_argument("--nose-mm", type=float, default=None,
                    help="param face: nose protrusion 12-30 mm (default 22)")
     g.add_argument("--face-width-mm", type=float, default=None,
@@ -87,12 +88,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         "seated: raised to the cheek)")
     g.add_argument("--blanket", action="store_true", default=None,
                    help="supine: a blanket over the body up to the chin")
+    g.add_argument("--no-body", dest="body", action="store_false", default=None,
+                   help="no torso, arms or neck (an empty couch, a bare pillow)")
+    g.add_argument("--ball-mm", type=float, default=None,
+                   help="a ball of this diameter where the nose would be (on the pillow when "
+                        "supine, held up when seated), mm")
+    g.add_argument("--fist", action="store_true", default=None,
+                   help="a fist where the nose would be (beside the ball if both)")
 
 
 # Options a --kind may set; the parser leaves them None (or False) when not given.
 _KIND_OPTIONS = ("motion", "camera_height_mm", "tilt_deg", "tilt_axis_deg", "calib", "scene", "face",
                  "nose_mm", "face_width_mm", "head_pitch_deg", "head_yaw_deg", "head_roll_deg",
-                 "camera_distance_mm", "clip_mm", "hand_near_face", "blanket")
+                 "camera_distance_mm", "clip_mm", "hand_near_face", "blanket", "body", "ball_mm",
+                 "fist")
 
 
 def synth_options(args: argparse.Namespace) -> dict:
@@ -124,7 +133,7 @@ def synth_options(args: argparse.Namespace) -> dict:
 def run(args: argparse.Namespace) -> int:
     for name in ("seconds", "camera_height_mm", "tilt_deg", "tilt_axis_deg", "fps", "jitter_ms",
                  "drop_rate", "zero_rate", "noise_px", "nose_mm", "face_width_mm", "head_pitch_deg",
-                 "head_yaw_deg", "head_roll_deg", "camera_distance_mm", "clip_mm"):
+                 "head_yaw_deg", "head_roll_deg", "camera_distance_mm", "clip_mm", "ball_mm"):
         if getattr(args, name) is not None and not math.isfinite(getattr(args, name)):
             raise InputError(f"--{name.replace('_', '-')} must be a finite number")
     if args.seconds > 24 * 3600:

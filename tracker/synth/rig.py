@@ -114,7 +114,7 @@ def _rays(origin: np.ndarray, dirs: np.ndarray) -> o3d.core.Tensor:
     return o3d.core.Tensor.from_numpy(r)
 
 
-FACES = ("mannequin", "scan", "param")
+FACES = ("mannequin", "scan", "param", "none")
 SCENE_KINDS = ("supine", "seated")
 SEATED_TIP_Y_MM = 30.0       # seated: the nose tip this far above the optical axis at rest
 HAIR_SPARSE_DROP = 0.55      # share of sparse-hair pixels with no reading, per frame
@@ -138,6 +138,23 @@ def make_face(face: str = "mannequin", *, hair: bool = True, nose_mm: float | No
         return make_scan_head(hair=hair, breadth_mm=face_width_mm or HEAD_BREADTH_MM, seed=seed)
     kw = {k: v for k, v in (("nose_mm", nose_mm), ("face_width_mm", face_width_mm)) if v is not None}
     return make_param_head(hair=hair, seed=seed, **kw)
+
+
+def make_fist(centre_mm, knuckles_toward) -> list[tuple[np.ndarray, np.ndarray]]:
+    """A closed fist (~80 x 90 x 70 mm) as rounded-box meshes, mm, centred at `centre_mm`, the
+    knuckles facing `knuckles_toward` (a unit vector; the fingers curl the other way)."""
+    k = np.asarray(knuckles_toward, float)
+    k /= np.linalg.norm(k)
+    a = np.cross(k, [0.0, 1.0, 0.0] if abs(k[1]) < 0.9 else [1.0, 0.0, 0.0])
+    a /= np.linalg.norm(a)
+    frame = np.stack([a, np.cross(k, a), k], axis=1)  # local (across, up, toward) -> world
+    c = np.asarray(centre_mm, float)
+    parts = [rounded_box((0, 0, 0), (40, 45, 30), 0.7, 0.8, n_alpha=16, n_beta=32)]
+    for i in (-1.5, -0.5, 0.5, 1.5):  # the knuckles and the curled fingers' backs
+        parts.append(rounded_box((i * 19.0, 12.0, 24.0), (10.5, 28.0, 11.0), 0.9, 0.9,
+                                 n_alpha=12, n_beta=24))
+    parts.append(rounded_box((44, -8, 8), (10, 26, 11), 0.9, 0.9, n_alpha=12, n_beta=24))  # thumb
+    return [(v @ frame.T + c, t) for v, t in parts]
 
 
 def make_hand(centre_mm, fingers_toward, palm_normal) -> list[tuple[np.ndarray, np.ndarray]]:
@@ -195,7 +212,8 @@ class KinectRig:
                  nose_mm: float | None = None, face_width_mm: float | None = None,
                  head_pitch_deg: float = 0.0, head_yaw_deg: float = 0.0, head_roll_deg: float = 0.0,
                  scene: str = "supine", camera_distance_mm: float | None = None,
-                 clip_mm: float | None = None, hand_near_face: bool = False, blanket: bool = False):
+                 clip_mm: float | None = None, hand_near_face: bool = False, blanket: bool = False,
+                 body: bool = True, ball_mm: float | None = None, fist: bool = False):
         if scene not in SCENE_KINDS:
             raise InputError(f"unknown scene {scene!r}: expected one of {', '.join(SCENE_KINDS)}")
         for name, val in (("head pitch", head_pitch_deg), ("head yaw", head_yaw_deg),
@@ -206,13 +224,17 @@ class KinectRig:
             raise InputError(f"clip distance {clip_mm} mm must be beyond {MIN_RANGE_MM:.0f} mm")
         if blanket and scene != "supine":
             raise InputError("a blanket is for the supine scene only")
-        if scene == "seated" and (pillow is False or distractor):
-            pass  # no couch, pillow or chest-hand when seated: those options do not apply
+        if ball_mm is not None and not (np.isfinite(ball_mm) and 10.0 <= ball_mm <= 300.0):
+            raise InputError(f"ball diameter {ball_mm} mm is outside 10-300 mm")
         self.scene = scene
         self.face = face
         self._seed = int(seed)
         self.clip_mm = None if clip_mm is None else float(clip_mm)
-        self.head: HeadMesh = make_face(face, hair=hair, nose_mm=nose_mm,
+        # face "none": a scene without a head (the bad-input cases); the head that would be
+        # there still places the pillow, body and objects.
+        self.has_head = face != "none"
+        placement = face if self.has_head else ("scan" if scene == "seated" else "mannequin")
+        self.head: HeadMesh = make_face(placement, hair=hair, nose_mm=nose_mm,
                                         face_width_mm=face_width_mm, seed=seed)
         # A static head orientation, anatomical, about the neck point a: pitch about the head's
         # x (positive lifts the chin), yaw about its y (positive turns the face toward +x),
@@ -300,9 +322,10 @@ class KinectRig:
                                        for z in (lo[2], hi[2])])
 
         if scene == "supine":
-            parts = self._supine_parts(pillow, distractor, hand_near_face, blanket)
+            parts = self._supine_parts(pillow, distractor, hand_near_face, blanket, body)
         else:
-            parts = self._seated_parts(hand_near_face)
+            parts = self._seated_parts(hand_near_face, body)
+        parts += self._objects(ball_mm, fist, pillow)
         self._build_static(parts)
 
     # -- the static scene --------------------------------------------------------------------
@@ -310,7 +333,33 @@ class KinectRig:
         """World point of head-frame point(s) `p_head` (..., 3) at rest, without the head's turn."""
         return np.asarray(p_head, float) + self._head_rest_t
 
-    def _supine_parts(self, pillow: bool, distractor: bool, hand_near_face: bool, blanket: bool):
+    def _objects(self, ball_mm: float | None, fist: bool, pillow: bool):
+        """Things a tracker must not take for a nose, where the face would be: a ball, a fist."""
+        parts = []
+        tip = self._rest_tip_w
+        if self.scene == "supine":
+            # Resting on the pillow (or the table) under where the nose would be.
+            support = (self._head_rest_t[2] + self.head.bounds_mm[0][2] + 38.0) if pillow else 0.0
+            if ball_mm is not None:
+                r = 0.5 * ball_mm
+                parts.append((HAND, rounded_box((tip[0], tip[1], support + r), (r, r, r), 1.0,
+                                                n_alpha=24, n_beta=48)))
+            if fist:
+                parts += [(HAND, m) for m in make_fist((tip[0] + (60.0 if ball_mm else 0.0), tip[1],
+                                                        support + 30.0), (0.0, 0.0, 1.0))]
+        else:
+            # Held up where the face would be, in front of the chest.
+            if ball_mm is not None:
+                r = 0.5 * ball_mm
+                parts.append((HAND, rounded_box((tip[0], tip[1], tip[2] - r), (r, r, r), 1.0,
+                                                n_alpha=24, n_beta=48)))
+            if fist:
+                parts += [(HAND, m) for m in make_fist((tip[0] + (60.0 if ball_mm else 0.0), tip[1] - 30.0,
+                                                        tip[2] - 30.0), (0.0, 0.0, 1.0))]
+        return parts
+
+    def _supine_parts(self, pillow: bool, distractor: bool, hand_near_face: bool, blanket: bool,
+                      body: bool = True):
         hc = self._head_rest_t  # head centre at rest (the head frame's origin), world mm
         tip = self._rest_tip_w
         parts: list[tuple[int, tuple[np.ndarray, np.ndarray]]] = []
@@ -321,10 +370,12 @@ class KinectRig:
             top = back_z + 38.0  # the head sinks ~38 mm into the pillow
             parts.append((PILLOW, rounded_box((0, hc[1] + 25, top / 2), (240, 150, top / 2), 0.35, 0.6)))
         y_sup = hc[1] - 175.0  # the shoulders' crown-ward edge
-        parts.append((TORSO, rounded_box((0, y_sup - 190, 130), (205, 190, 128), 0.45, 0.85)))
-        for s in (-1, 1):
-            parts.append((ARM, rounded_box((s * 245, y_sup - 300, 62), (48, 290, 48), 0.9, 0.9)))
-        parts.append((NECK, rounded_box((0, hc[1] - 110, hc[2] - 25), (52, 70, 62), 0.9, 0.9)))
+        if body:
+            parts.append((TORSO, rounded_box((0, y_sup - 190, 130), (205, 190, 128), 0.45, 0.85)))
+            for s in (-1, 1):
+                parts.append((ARM, rounded_box((s * 245, y_sup - 300, 62), (48, 290, 48), 0.9, 0.9)))
+            if self.has_head:
+                parts.append((NECK, rounded_box((0, hc[1] - 110, hc[2] - 25), (52, 70, 62), 0.9, 0.9)))
         if distractor:
             parts.append((HAND, rounded_box((75, y_sup - 95, 262), (42, 88, 17), 0.7, 0.8)))
         if hand_near_face:
@@ -343,13 +394,15 @@ class KinectRig:
             parts.append((BLANKET, folded(neck, 4.0, self._seed + 22)))
         return parts
 
-    def _seated_parts(self, hand_near_face: bool):
+    def _seated_parts(self, hand_near_face: bool, body: bool = True):
         hc = self._head_rest_t
         tip = self._rest_tip_w
         parts: list[tuple[int, tuple[np.ndarray, np.ndarray]]] = []
         # The room behind: a wall 1.5 m behind the head (a real pipeline clips it away).
         parts.append((FLOOR, rounded_box((0, 0, -1500), (4000, 4000, 10), 0.1, 0.1)))
-        if self.head.body is not None:
+        if not body:
+            pass
+        elif self.head.body is not None:
             bv, bt = self.head.body
             bv = self._rest_point(bv)
             parts.append((NECK, (bv, bt)))
@@ -364,14 +417,15 @@ class KinectRig:
             parts.append((NECK, rounded_box((0, hc[1] - 110, hc[2] - 15), (52, 70, 55), 0.9, 0.9)))
             centre, semi = (0.0, hc[1] - 520, hc[2] - 30), (200.0, 360.0, 95.0)
             shoulder_y = hc[1] - 175.0
-        # The clothed torso, with folds, and the upper arms hanging beside it, both running
-        # out of the bottom of the image.
-        torso = rounded_box(centre, semi, 0.5, 0.7, n_alpha=96, n_beta=192)
-        parts.append((TORSO, folded(torso, 5.0, self._seed + 23)))
-        for s in (-1.0, 1.0):
-            arm = rounded_box((centre[0] + s * (semi[0] + 30.0), shoulder_y - 330.0, centre[2]),
-                              (48.0, 340.0, 52.0), 0.9, 0.9, n_alpha=48, n_beta=96)
-            parts.append((ARM, folded(arm, 3.0, self._seed + 24 + int(s))))
+        if body:
+            # The clothed torso, with folds, and the upper arms hanging beside it, both running
+            # out of the bottom of the image.
+            torso = rounded_box(centre, semi, 0.5, 0.7, n_alpha=96, n_beta=192)
+            parts.append((TORSO, folded(torso, 5.0, self._seed + 23)))
+            for s in (-1.0, 1.0):
+                arm = rounded_box((centre[0] + s * (semi[0] + 30.0), shoulder_y - 330.0, centre[2]),
+                                  (48.0, 340.0, 52.0), 0.9, 0.9, n_alpha=48, n_beta=96)
+                parts.append((ARM, folded(arm, 3.0, self._seed + 24 + int(s))))
         if hand_near_face:
             # Raised to the cheek, fingers up, the back of the hand toward the camera.
             half = 0.5 * (self.head.bounds_mm[1][0] - self.head.bounds_mm[0][0])
@@ -481,16 +535,22 @@ class KinectRig:
         m[:3, 3] = -self.world_from_camera_rot.T @ self.camera_centre_w
         return m
 
-    def camera_from_head(self, pose: HeadPose) -> np.ndarray:
+    def camera_from_head(self, pose: HeadPose) -> np.ndarray | None:
         """(4, 4) float64 rigid motion for `pose`: head-model points (`self.head`, mm) -> camera
-        frame mm, so a model point p is seen at R p + t (spec truth_camera_from_head)."""
+        frame mm, so a model point p is seen at R p + t (spec truth_camera_from_head); None in
+        a scene without a head."""
+        if not self.has_head:
+            return None
         r, t = self.head_transform(pose)
         world_from_head = np.eye(4)
         world_from_head[:3, :3], world_from_head[:3, 3] = r, t
         return self.camera_from_world @ world_from_head
 
     def truth_height_mm(self, pose: HeadPose) -> float:
-        """Height of the anatomical nose-tip point above the table for `pose`, mm."""
+        """Height of the anatomical nose-tip point above the table for `pose`, mm (NaN in a
+        scene without a head)."""
+        if not self.has_head:
+            return float("nan")
         r, t = self.head_transform(pose)
         return float((r @ self.head.nose_tip_mm + t)[2])
 
@@ -543,7 +603,7 @@ class KinectRig:
         cos = self._static_cos.copy()
         shadow = self._static_shadow.copy()
         u0, u1, v0, v1, z_near = self._head_window(r, t)
-        if u1 <= u0 or v1 <= v0:
+        if u1 <= u0 or v1 <= v0 or not self.has_head:
             return z, label, cos, shadow, None
         w_img = self.width
         z_f, label_f, cos_f, shadow_f = z.ravel(), label.ravel(), cos.ravel(), shadow.ravel()

@@ -84,11 +84,12 @@ def synthesize(out_path: str | os.PathLike, seconds: float = 10.0, motion: str =
                             "rest; heights are distances toward the camera"),
         "disparity_noise_px": rig.disparity_noise_px, "dropout_rate": rig.dropout_rate,
         "rig_options": {k: v for k, v in rig_options.items() if isinstance(v, (bool, int, float, str))},
-        "nose_tip_pixel_at_rest": [round(c, 2) for c in rig.nose_tip_pixel(HeadPose())],
+        "nose_tip_pixel_at_rest": ([round(c, 2) for c in rig.nose_tip_pixel(HeadPose())]
+                                   if rig.has_head else None),
         "notes": "truth_height_mm is the nose-tip point's plane distance above the table; "
                  "truth_camera_from_head maps head-model points (head_nose_tip_mm is the tip) "
                  "to the camera frame",
-        "head_nose_tip_mm": [float(c) for c in rig.head.nose_tip_mm],
+        "head_nose_tip_mm": [float(c) for c in rig.head.nose_tip_mm] if rig.has_head else None,
     }
     writer = RecordingWriter(
         out_path, rig.intrinsics,
