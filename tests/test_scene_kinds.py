@@ -1,0 +1,62 @@
+"""Every scene kind of `tracker synth --kind`, rendered and tracked from the command line.
+
+For each kind: a short recording is rendered by `tracker synth`, played by `tracker --fast`,
+and every `ok` height is compared with the nose tip's true height in the file. No kind may
+give a height from anything but the nose tip; all but two give one on every non-empty frame,
+the first included.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from tracker.recording import RecordingReader
+from tracker.synth.scenes import SCENES
+
+from .util import run_cli
+
+QUICK = {"supine", "seated"}
+# Kinds the tracker does not yet follow on every frame (see the README): the nose 345-355 mm
+# from a camera 600 mm above the table is inside the Kinect v1's minimum range, and a head
+# turned 30 deg about all three axes at once is found only on some frames. They must still
+# never give a wrong height.
+PARTIAL = {"supine-near": 0.3, "param-turned": 0.3}
+
+
+def _kinds():
+    for name in SCENES:
+        marks = [pytest.mark.timeout(240)]
+        if name not in QUICK:
+            marks.append(pytest.mark.slow)
+        yield pytest.param(name, marks=marks, id=name)
+
+
+@pytest.mark.parametrize("kind", list(_kinds()))
+def test_scene_kind_from_the_cli(tmp_path, kind):
+    proc = run_cli("synth", "--kind", kind, "--seconds", "0.6", "--no-rgb", "--quiet",
+                   "--out", "k.npz", cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
+                   cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    with RecordingReader(tmp_path / "k.npz") as r:
+        truth = r.header.truth_height_mm
+        empty = np.array([not f.depth_mm.any() for f in r.frames()])
+    lines = (tmp_path / "h.csv").read_text().splitlines()
+    assert lines[0] == "seq,t,height_mm,status,z_mm,region_height_mm"
+    rows = [line.split(",") for line in lines[1:]]
+    assert len(rows) == len(truth)
+    status = np.array([row[3] for row in rows])
+    ok = status == "ok"
+    h = np.array([float(row[2]) if row[2] else np.nan for row in rows])
+    err = h[ok] - truth[ok]
+    # Never a height from something else: every ok reading is the tip's, within 2.5 mm.
+    assert np.all(np.abs(err) < 2.5), (kind, np.round(err, 2))
+    share = ok[~empty].mean()
+    if kind in PARTIAL:
+        assert share >= PARTIAL[kind], (kind, share)
+    else:
+        assert status[np.flatnonzero(~empty)[0]] == "ok", (kind, status[:5])
+        assert share == 1.0, (kind, status)
+        assert abs(np.mean(err)) < 1.5, (kind, np.mean(err))
