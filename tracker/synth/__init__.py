@@ -1,7 +1,9 @@
-"""A synthetic Kinect v1: a ray-cast supine mannequin with ground-truth nose height."""
+"""A synthetic Kinect v1: ray-cast heads (mannequin, scanned, parametric), supine or seated, with truth."""
 
 from .motion import MOTIONS, get_motion
-from .rig import REST_NOSE_HEIGHT_MM, HeadPose, KinectRig
+from .rig import REST_NOSE_HEIGHT_MM, HeadPose, KinectRig, make_face
+from .scenes import FACE_KINDS, NO_FACE_KINDS, SCENES, scene_kind
 from .writer import synthesize
 
-__all__ = ["HeadPose", "KinectRig", "MOTIONS", "REST_NOSE_HEIGHT_MM", "get_motion", "synthesize"]
+__all__ = ["FACE_KINDS", "HeadPose", "KinectRig", "MOTIONS", "NO_FACE_KINDS", "REST_NOSE_HEIGHT_MM",
+           "SCENES", "get_motion", "make_face", "scene_kind", "synthesize"]

@@ -1,4 +1,4 @@
-"""A ray-cast Kinect v1 over a supine mannequin: disparity noise, quantisation, shadows, holes."""
+"""A ray-cast Kinect v1 over a head, supine or seated: disparity noise, quantisation, shadows, holes."""
 
 from __future__ import annotations
 
@@ -125,8 +125,8 @@ def make_face(face: str = "mannequin", *, hair: bool = True, nose_mm: float | No
     """The head model called `face`: mannequin (procedural, clean hair cap), scan (Lee
     Perry-Smith's scanned head, 150 mm broad; `face_width_mm` rescales it), or param (the
     anthropometric parametric face: `nose_mm` 12-30, `face_width_mm` 120-170)."""
-    if face not in FACES:
-        raise InputError(f"unknown face {face!r}: expected one of {', '.join(FACES)}")
+    if face not in FACES or face == "none":
+        raise InputError(f"unknown face {face!r}: expected one of {', '.join(FACES[:-1])}")
     if face != "param" and nose_mm is not None:
         raise InputError("a nose protrusion can be set only for the parametric face (param)")
     if face == "mannequin":
@@ -386,8 +386,8 @@ class KinectRig:
         if blanket:
             # Over the torso and arms, and up the neck to the chin.
             chin_y = hc[1] + self.head.bounds_mm[0][1]
-            body = rounded_box((0, y_sup - 330, 140), (320, 350, 140), 0.3, 0.6, n_alpha=96, n_beta=192)
-            parts.append((BLANKET, folded(body, 6.0, self._seed + 21)))
+            cover = rounded_box((0, y_sup - 330, 140), (320, 350, 140), 0.3, 0.6, n_alpha=96, n_beta=192)
+            parts.append((BLANKET, folded(cover, 6.0, self._seed + 21)))
             span = 0.5 * (chin_y - (y_sup - 40.0))
             neck = rounded_box((0, y_sup - 40.0 + span, 0.5 * (tip[2] - 75.0)),
                                (150, span + 15.0, 0.5 * (tip[2] - 75.0)), 0.5, 0.7, n_alpha=64, n_beta=128)
