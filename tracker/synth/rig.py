@@ -41,12 +41,12 @@ ALBEDO = np.array([
 class HeadPose:
     """Pose of the head relative to its rest pose, in the rig's world (table) frame.
 
-    World frame (see KinectRig): x lateral (image right), y along the body toward the
-    crown, z the table's normal toward the camera. For an untilted camera it is the
-    table frame of spec/messages.md.
+    World frame (see KinectRig): x lateral (image right), y toward the crown (supine: along
+    the body; seated: up), z the reference plane's normal toward the camera (supine: the
+    table's). For an untilted camera it is the table frame of spec/messages.md.
 
-    - `lift_mm` moves the head along z (the air bladder), `slide_mm` along y (along the
-      pillow, positive toward the crown), `tx_mm` along x.
+    - `lift_mm` moves the head along z (supine: the air bladder), `slide_mm` along y
+      (supine: along the pillow, positive toward the crown), `tx_mm` along x.
     - `flexion_deg` rotates it about the lateral neck axis (positive: chin toward the chest).
     - `roll_deg`, `pitch_deg`, `yaw_deg` rotate it about the rest nose tip, about the world
       x, y and z axes, right-handed, as R = Rz(yaw) Ry(pitch) Rx(roll) (spec/messages.md's
