@@ -25,7 +25,7 @@ class FaceConfig:
     peak_radius_mm: float = 25.0       # ring on which the nose tip stands out toward the camera
     min_peak_mm: float = 6.0           # a nose stands at least this much out of that ring
     min_ring_known: int = 6            # of 8 ring samples; unknown ones are no evidence
-    max_ring_drop_mm: float = 60.0     # a ring sample further behind than this is off the face
+    max_ring_drop_mm: float = 60.0     # a ring sample further behind is off the face (falls away)
     min_depth_mm: float = 350.0        # a Kinect v1 sees 0.4-3.5 m
     max_depth_mm: float = 3500.0
     max_candidates: int = 6            # the strongest few are verified by the face fit
@@ -128,14 +128,16 @@ def ring_peak(drops: np.ndarray) -> np.ndarray:
     return np.where(np.isfinite(third), third, np.nan)
 
 
-def detrend_ring(drops: np.ndarray) -> np.ndarray:
+def detrend_ring(drops: np.ndarray, max_drop_mm: float = 60.0) -> np.ndarray:
     """Ring drops (..., 8) less the tilt of the plane through the known ones.
 
     A face turned or pitched toward the camera tilts its surroundings: the chin side comes
     nearer, the forehead side goes away. Protrusion is measured from the plane that the ring
     itself lies on, so that a nose stands out along the face's own normal, not the camera's.
+    A sample more than `max_drop_mm` behind (past a turned face's outline, the pillow) is
+    known to fall away but does not tilt the plane. NaN (no reading) stays unknown.
     """
-    w = np.isfinite(drops)
+    w = np.isfinite(drops) & (drops <= max_drop_mm)
     d = np.where(w, drops, 0.0)
     cx, cy = _DIRS[:, 0], _DIRS[:, 1]
     wf = w.astype(np.float64)
@@ -147,8 +149,10 @@ def detrend_ring(drops: np.ndarray) -> np.ndarray:
     h = np.stack([(d * b).sum(-1) for b in basis], -1)
     g += np.eye(3) * 1e-6
     p = np.linalg.solve(g, h[..., None])[..., 0]
+    # Too few samples on the face to tell a tilt: none.
+    p = np.where((w.sum(-1) >= 4)[..., None], p, 0.0)
     tilt = p[..., 1:2] * cx + p[..., 2:3] * cy
-    return np.where(w, drops - tilt, np.nan)
+    return np.where(w, drops - tilt, np.where(np.isfinite(drops), np.inf, np.nan))
 
 
 def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrinsics,
@@ -176,10 +180,8 @@ def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrin
     ring = np.full(ry.shape, np.nan, np.float32)
     ring[inside] = z[ry[inside], rx[inside]]
     drops = ring - zc[:, None]
-    # What lies far behind (the pillow beside a turned face's edge) is not the face's ring.
-    drops[drops > cfg.max_ring_drop_mm] = np.nan
     n_known = np.isfinite(drops).sum(1)
-    peak = ring_peak(detrend_ring(drops))
+    peak = ring_peak(detrend_ring(drops, cfg.max_ring_drop_mm))
     # Far away, noise alone makes bumps of several mm: a nose must stand out of the noise too,
     # and the candidates are ranked by how far they do.
     noise = cfg.depth_noise_at_1m_mm * (zc / 1000.0) ** 2
@@ -231,16 +233,32 @@ def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
     return None
 
 
+_EYE3 = 1e-6 * np.eye(3)
+
+
 def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
                max_drop_mm: float = 60.0) -> tuple[float, int]:
     """`ring_peak` of the detrended drops from (iy, ix) to a ring of radius_px in a smoothed
     depth crop (positive: it stands out), and how many ring points were known."""
     hh, ww = z_smooth.shape
-    c = z_smooth[iy, ix]
-    drops = np.full(8, np.nan)
-    for i, (cx, cy) in enumerate(_DIRS):
+    c = float(z_smooth[iy, ix])
+    pts, n_far = [], 0
+    for cx, cy in _DIRS:
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
         if 0 <= y < hh and 0 <= x < ww:
-            drops[i] = z_smooth[y, x] - c
-    drops[drops > max_drop_mm] = np.nan
-    return float(ring_peak(detrend_ring(drops))), int(np.isfinite(drops).sum())
+            d = float(z_smooth[y, x]) - c
+            if d > max_drop_mm:
+                n_far += 1          # past the face's outline: falls away, tilts nothing
+            elif d == d:
+                pts.append((d, cx, cy))
+    n = len(pts) + n_far
+    if n < 3:
+        return float("nan"), n
+    d = np.array([p[0] for p in pts])
+    if len(pts) >= 4:
+        # The ring's own plane (least squares over the known points), as detrend_ring does.
+        a = np.array([[1.0, cx, cy] for _, cx, cy in pts])
+        coef = np.linalg.solve(a.T @ a + _EYE3, a.T @ d)
+        d = d - a[:, 1:] @ coef[1:]
+    rest = np.sort(np.concatenate([d, np.full(n_far, np.inf)]))
+    return float(rest[2]), n

@@ -14,7 +14,8 @@ from .face import HeightField, nan_box_mean, peak_check
 @dataclass(frozen=True)
 class NoseConfig:
     search_radius_mm: float = 20.0     # how far the tip may move between two frames
-    tip_fit_radius_mm: float = 8.0     # the quadratic of the tip is fitted over this disc
+    tip_fit_radius_mm: float = 8.0     # the quadratic of the tip is fitted over this disc,
+    turned_fit_share: float = 0.625    # ... and this share of it on a face turned 20 deg or more
     region_radius_mm: float = 14.0     # the nose region: a disc around the tip ...
     min_region_px: int = 700           # ... widened on a far camera to hold this many pixels,
     max_region_radius_mm: float = 20.0  # ... but never beyond the nose (its half-width)
@@ -30,36 +31,53 @@ class TipFix:
     peak_mm: float      # how far it stands out of the 25 mm ring (`ring_peak`), NaN when unknown
 
 
+_EYE6 = 1e-9 * np.eye(6)
+
+
+TIP_WEIGHT_SIGMA = 0.5   # of the fit radius: the apex counts most (a turned nose's side is steep)
+
+
+@lru_cache(maxsize=32)
+def _quad_design(ri: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Integer offsets (P,) dy, dx of a (2 ri + 1)^2 window, its quadratic design (P, 6) and
+    Gaussian weights (P,) that favour the centre."""
+    dy, dx = np.mgrid[-ri:ri + 1, -ri:ri + 1]
+    dy, dx = dy.ravel().astype(np.float64), dx.ravel().astype(np.float64)
+    x, y = dx / ri, dy / ri
+    w = np.exp(-0.5 * (x * x + y * y) / TIP_WEIGHT_SIGMA ** 2)
+    return dy, dx, np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y]), w
+
+
 def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
                    r: float, valid: np.ndarray | None = None) -> tuple[float, float, float] | None:
     """Fit z = quadratic(u, v) to the valid pixels within r of (u0, v0); its minimum (u, v, z).
 
     `raw` is a depth crop (0: no reading) whose pixel [0, 0] is image pixel (x0, y0). None
     when the surface there is not a cap facing the camera (no minimum inside the disc)."""
-    ri = int(np.ceil(r))
+    ri = max(2, int(round(r)))
     iu, iv = int(round(u0)) - x0, int(round(v0)) - y0
-    ya, yb = max(0, iv - ri), min(raw.shape[0], iv + ri + 1)
-    xa, xb = max(0, iu - ri), min(raw.shape[1], iu + ri + 1)
-    win = raw[ya:yb, xa:xb]
-    dy = (np.arange(ya, yb, dtype=np.float64) + y0 - v0)[:, None] / r
-    dx = (np.arange(xa, xb, dtype=np.float64) + x0 - u0)[None, :] / r
-    ok = (win > 0) if valid is None else valid[ya:yb, xa:xb]
-    m = (dx * dx + dy * dy <= 1.0) & ok
+    hh, ww = raw.shape
+    if iv - ri < 0 or iu - ri < 0 or iv + ri >= hh or iu + ri >= ww:
+        return None   # too near the crop's edge to fit (the crop reaches well beyond the tip)
+    win = raw[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
+    ok = (win > 0) if valid is None else valid[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
+    dy, dx, a, wt = _quad_design(ri)
+    m = ok & (dx * dx + dy * dy <= ri * ri)
     if m.sum() < 12:
         return None
-    x = np.broadcast_to(dx, m.shape)[m]
-    y = np.broadcast_to(dy, m.shape)[m]
-    a = np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
-    c = np.linalg.solve(a.T @ a + 1e-9 * np.eye(6), a.T @ win[m].astype(np.float64))
-    hess = np.array([[2 * c[3], c[4]], [c[4], 2 * c[5]]])
-    det = hess[0, 0] * hess[1, 1] - hess[0, 1] ** 2
-    if not (hess[0, 0] > 0 and det > 0):
+    am = a[m]
+    aw = am * wt[m][:, None]
+    c = np.linalg.solve(aw.T @ am + _EYE6, aw.T @ win[m].astype(np.float64)).tolist()
+    h00, h01, h11 = 2 * c[3], c[4], 2 * c[5]
+    det = h00 * h11 - h01 * h01
+    if not (h00 > 0 and det > 0):
         return None
-    s = np.linalg.solve(hess, -c[1:3])
-    if s @ s > 1.0:
+    sx = (-c[1] * h11 + c[2] * h01) / det
+    sy = (c[1] * h01 - c[2] * h00) / det
+    if sx * sx + sy * sy > 1.0:
         return None
-    zmin = c[0] + 0.5 * (c[1] * s[0] + c[2] * s[1])   # at a quadratic's stationary point
-    return u0 + s[0] * r, v0 + s[1] * r, float(zmin)
+    zmin = c[0] + 0.5 * (c[1] * sx + c[2] * sy)   # at a quadratic's stationary point
+    return x0 + iu + sx * ri, y0 + iv + sy * ri, zmin
 
 
 def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg: NoseConfig,
@@ -75,6 +93,7 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     r = max(3, int(np.ceil(cfg.search_radius_mm * px_per_mm)))
     ring = int(np.ceil(peak_radius_mm * px_per_mm)) + 2
     reach = max(r, ring) + 2
+    u0, v0 = float(u0), float(v0)
     iu, iv = int(round(u0)), int(round(v0))
     y0, y1 = max(0, iv - reach), min(H, iv + reach + 1)
     x0, x1 = max(0, iu - reach), min(W, iu + reach + 1)
@@ -101,17 +120,30 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
         return None
     jy, jx = divmod(j, cand.shape[1])
     u, v = float(x0 + jx), float(y0 + jy)
-    rf = max(2.5, cfg.tip_fit_radius_mm * px_per_mm)
+    rf_mm = cfg.tip_fit_radius_mm
+    if k is not None:
+        # A face turned from the line of sight shows its nose's steep side within the fit's
+        # disc: a smaller disc there (8 mm facing the camera, 5 mm from 20 deg of turn on).
+        ray = np.array([(u0 - k.cx) / k.fx, (v0 - k.cy) / k.fy, 1.0])
+        cos_turn = -float(np.dot(n, ray)) / float(np.linalg.norm(ray))
+        turn = np.degrees(np.arccos(min(1.0, max(-1.0, cos_turn))))
+        rf_mm *= 1.0 - (1.0 - cfg.turned_fit_share) * min(1.0, max(0.0, (turn - 10.0) / 10.0))
     back = np.where(raw > 0, raw * w, 0.0)
+    u_s, v_s = u, v
     q = None
-    for _ in range(2):   # re-centred once: the fit is best balanced around its own minimum
-        q2 = _quadratic_min(back, x0, y0, u, v, rf, valid=raw > 0)
-        if q2 is None:
-            break
-        moved = abs(q2[0] - u) + abs(q2[1] - v)
-        q = q2
-        u, v = q[0], q[1]
-        if moved < 0.5:
+    for radius_mm in dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm)):   # the full disc if need be
+        rf = max(2.5, radius_mm * px_per_mm)
+        u, v = u_s, v_s
+        for _ in range(2):   # re-centred once: the fit is best balanced around its own minimum
+            q2 = _quadratic_min(back, x0, y0, u, v, rf, valid=raw > 0)
+            if q2 is None:
+                break
+            moved = abs(q2[0] - u) + abs(q2[1] - v)
+            q = q2
+            u, v = q[0], q[1]
+            if moved < 0.5:
+                break
+        if q is not None:
             break
     if q is None:
         return None
