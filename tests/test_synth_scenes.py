@@ -12,7 +12,7 @@ from tracker.synth import HeadPose, KinectRig, synthesize
 from tracker.synth.meshes import make_head, make_param_head
 from tracker.synth.rig import BLANKET, HAIR, HAIR_SPARSE, HAND, SKIN, TORSO, _scene_of
 from tracker.synth.scan import SCAN_PATH, make_scan_head
-from tracker.synth.scenes import FACE_KINDS, NO_FACE_KINDS, SCENES, scene_kind
+from tracker.synth.scenes import COVERED_KINDS, FACE_KINDS, NO_FACE_KINDS, SCENES, scene_kind
 
 from .util import run_cli
 
@@ -404,3 +404,22 @@ def test_cli_makes_a_scene_without_a_face(tmp_path):
         assert hd.truth_height_mm is None and hd.truth_camera_from_head is None
         assert hd.meta["face"] == "none" and hd.meta["rig_options"]["body"] is False
         assert hd.meta["rig_options"]["ball_mm"] == 35.0 and hd.meta["rig_options"]["fist"] is True
+
+
+@pytest.mark.parametrize("name", COVERED_KINDS)
+def test_a_hand_over_the_face_covers_the_nose_and_keeps_the_truth(tmp_path, name):
+    opts = scene_kind(name)
+    out = tmp_path / f"{name}.npz"
+    synthesize(out, 0.1, opts.pop("motion"), width=320, height=240, rgb=False, drop_rate=0.0,
+               zero_rate=0.0, kind=name, **opts)
+    rig = KinectRig(width=320, height=240, **opts)
+    with RecordingReader(out) as rec:
+        assert np.all(np.isfinite(rec.header.truth_height_mm))
+        assert rec.header.truth_camera_from_head is not None
+        depth = next(rec.frames()).depth_mm
+    z, labels = rig.render_ideal(HeadPose())
+    u, v, z_tip = rig.nose_tip_pixel(HeadPose())
+    iu, iv = int(round(u)), int(round(v))
+    assert np.all(labels[iv - 3:iv + 4, iu - 3:iu + 4] == HAND)
+    patch = depth[iv - 1:iv + 2, iu - 1:iu + 2]
+    assert np.median(patch[patch > 0]) < z_tip - 25.0  # the camera sees the hand, not the nose

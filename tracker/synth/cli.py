@@ -86,6 +86,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     g.add_argument("--hand-near-face", action="store_true", default=None,
                    help="a hand beside the face (supine: on the pillow, fingers at the cheek; "
                         "seated: raised to the cheek)")
+    g.add_argument("--hand-over-face", action="store_true", default=None,
+                   help="a hand held over the face, 45 mm in front of the nose, covering it")
     g.add_argument("--blanket", action="store_true", default=None,
                    help="supine: a blanket over the body up to the chin")
     g.add_argument("--no-body", dest="body", action="store_false", default=None,
@@ -100,7 +102,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 # Options a --kind may set; the parser leaves them None (or False) when not given.
 _KIND_OPTIONS = ("motion", "camera_height_mm", "tilt_deg", "tilt_axis_deg", "calib", "scene", "face",
                  "nose_mm", "face_width_mm", "head_pitch_deg", "head_yaw_deg", "head_roll_deg",
-                 "camera_distance_mm", "clip_mm", "hand_near_face", "blanket", "body", "ball_mm",
+                 "camera_distance_mm", "clip_mm", "hand_near_face", "hand_over_face", "blanket", "body", "ball_mm",
                  "fist")
 
 

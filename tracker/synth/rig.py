@@ -213,7 +213,8 @@ class KinectRig:
                  head_pitch_deg: float = 0.0, head_yaw_deg: float = 0.0, head_roll_deg: float = 0.0,
                  scene: str = "supine", camera_distance_mm: float | None = None,
                  clip_mm: float | None = None, hand_near_face: bool = False, blanket: bool = False,
-                 body: bool = True, ball_mm: float | None = None, fist: bool = False):
+                 body: bool = True, ball_mm: float | None = None, fist: bool = False,
+                 hand_over_face: bool = False):
         if scene not in SCENE_KINDS:
             raise InputError(f"unknown scene {scene!r}: expected one of {', '.join(SCENE_KINDS)}")
         for name, val in (("head pitch", head_pitch_deg), ("head yaw", head_yaw_deg),
@@ -325,7 +326,7 @@ class KinectRig:
             parts = self._supine_parts(pillow, distractor, hand_near_face, blanket, body)
         else:
             parts = self._seated_parts(hand_near_face, body)
-        parts += self._objects(ball_mm, fist, pillow)
+        parts += self._objects(ball_mm, fist, pillow, hand_over_face)
         self._build_static(parts)
 
     # -- the static scene --------------------------------------------------------------------
@@ -333,10 +334,15 @@ class KinectRig:
         """World point of head-frame point(s) `p_head` (..., 3) at rest, without the head's turn."""
         return np.asarray(p_head, float) + self._head_rest_t
 
-    def _objects(self, ball_mm: float | None, fist: bool, pillow: bool):
-        """Things a tracker must not take for a nose, where the face would be: a ball, a fist."""
+    def _objects(self, ball_mm: float | None, fist: bool, pillow: bool, hand_over_face: bool = False):
+        """Things a tracker must not take for a nose, where the face would be: a ball, a fist;
+        and a hand held over the face, covering the nose."""
         parts = []
         tip = self._rest_tip_w
+        if hand_over_face:
+            # The palm 45 mm in front of the nose tip (toward the camera), fingers toward the crown.
+            parts += [(HAND, m) for m in make_hand((tip[0], tip[1] - 10.0, tip[2] + 45.0),
+                                                   (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))]
         if self.scene == "supine":
             # Resting on the pillow (or the table) under where the nose would be.
             support = (self._head_rest_t[2] + self.head.bounds_mm[0][2] + 38.0) if pillow else 0.0

@@ -47,17 +47,23 @@ SCENES: dict[str, dict] = {
                   "tilt_deg": 4.0},
     "six-seated": {"motion": "six", "scene": "seated", "face": "scan", "camera_distance_mm": 850.0,
                    "clip_mm": 1100.0},
-    # No face at all: a tracker must give no height (held, then lost). No truth is written.
+    # No face to see: a tracker must give no height (held, then lost). No truth is written
+    # without a face; a covered face keeps its truth.
     "empty-couch": {"face": "none", "pillow": False, "body": False, "motion": "still"},
     "bare-pillow": {"face": "none", "body": False, "motion": "still"},
     "hand-alone": {"face": "none", "body": False, "hand_near_face": True, "motion": "still"},
     "nose-size-ball": {"face": "none", "ball_mm": 35.0, "motion": "still"},
     "fist": {"face": "none", "fist": True, "motion": "still"},
+    "hand-over-face": {"face": "scan", "hand_over_face": True, "motion": "still"},
+    "seated-hand-over-face": {"scene": "seated", "face": "scan", "camera_distance_mm": 850.0,
+                              "clip_mm": 1100.0, "hand_over_face": True, "motion": "still"},
     "shoulders-alone": {"scene": "seated", "face": "none", "camera_distance_mm": 850.0,
                         "clip_mm": 1100.0, "motion": "still"},
 }
+# The face is there (and its truth written) but covered: no height may come from the hand.
+COVERED_KINDS = tuple(name for name, kw in SCENES.items() if kw.get("hand_over_face"))
 NO_FACE_KINDS = tuple(name for name, kw in SCENES.items() if kw.get("face") == "none")
-FACE_KINDS = tuple(name for name in SCENES if name not in NO_FACE_KINDS)
+FACE_KINDS = tuple(name for name in SCENES if name not in NO_FACE_KINDS + COVERED_KINDS)
 
 
 def scene_kind(name: str) -> dict:
