@@ -20,6 +20,8 @@ import zlib
 from pathlib import Path
 from types import SimpleNamespace
 
+import numpy as np
+
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
@@ -73,7 +75,7 @@ def main() -> int:
     print(f"scenes of {seconds:g} s at 30 Hz, 640x480, Kinect v1 noise, 2 % dropped and 1 % empty "
           "frames; error against the nose tip's true height")
     print(f"{'scene':20} {'motion':8} {'bias':>8} {'sigma':>7} {'maxdev':>7} {'ok %':>7} {'1st':>4} "
-          f"{'p50 ms':>7} {'p99 ms':>7}  {'acq ms':>6}")
+          f"{'p50 ms':>7} {'p99 ms':>7}  {'acq ms':>6}  {'sigma>1s':>8} {'maxdev>1s':>9}")
     worst = {"sigma_mm": 0.0, "max_dev_mm": 0.0, "abs_bias_mm": 0.0, "ok_share": 1.0, "p50_ms": 0.0}
     first_path = None
     for name in kinds:
@@ -84,9 +86,16 @@ def main() -> int:
         ev, series = evaluate(str(path), eval_args())
         first_ok = ev.first_status
         acq = float("nan") if ev.acquire_max_ms is None else ev.acquire_max_ms
+        # The same figures from one second into the recording on: the tip's place in the
+        # region is a track average, so the first frames carry one frame's tip noise.
+        t = series["t_s"] - series["t_s"][0]
+        sel = (series["status"] == "ok") & (t >= 1.0) & np.isfinite(series["truth_mm"])
+        e = (series["measured_mm"] - series["truth_mm"])[sel]
+        sd1 = float(e.std(ddof=1)) if e.size > 1 else float("nan")
+        md1 = float(np.max(np.abs(e - e.mean()))) if e.size else float("nan")
         print(f"{name:20} {motion:8} {ev.bias_mm:+8.3f} {ev.sigma_mm:7.3f} {ev.max_dev_mm:7.3f} "
               f"{100 * ev.ok_share:7.2f} {first_ok:>4} {ev.process_p50_ms:7.3f} "
-              f"{ev.process_p99_ms:7.3f}  {acq:6.1f}", flush=True)
+              f"{ev.process_p99_ms:7.3f}  {acq:6.1f}  {sd1:8.3f} {md1:9.3f}", flush=True)
         worst["sigma_mm"] = max(worst["sigma_mm"], ev.sigma_mm)
         worst["max_dev_mm"] = max(worst["max_dev_mm"], ev.max_dev_mm)
         worst["abs_bias_mm"] = max(worst["abs_bias_mm"], abs(ev.bias_mm))

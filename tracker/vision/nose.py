@@ -34,18 +34,13 @@ class TipFix:
 _EYE6 = 1e-9 * np.eye(6)
 
 
-TIP_WEIGHT_SIGMA = 0.5   # of the fit radius: the apex counts most (a turned nose's side is steep)
-
-
 @lru_cache(maxsize=32)
-def _quad_design(ri: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Integer offsets (P,) dy, dx of a (2 ri + 1)^2 window, its quadratic design (P, 6) and
-    Gaussian weights (P,) that favour the centre."""
+def _quad_design(ri: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Integer offsets (P,) dy, dx of a (2 ri + 1)^2 window and its quadratic design (P, 6)."""
     dy, dx = np.mgrid[-ri:ri + 1, -ri:ri + 1]
     dy, dx = dy.ravel().astype(np.float64), dx.ravel().astype(np.float64)
     x, y = dx / ri, dy / ri
-    w = np.exp(-0.5 * (x * x + y * y) / TIP_WEIGHT_SIGMA ** 2)
-    return dy, dx, np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y]), w
+    return dy, dx, np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
 
 
 def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
@@ -61,13 +56,12 @@ def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
         return None   # too near the crop's edge to fit (the crop reaches well beyond the tip)
     win = raw[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
     ok = (win > 0) if valid is None else valid[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
-    dy, dx, a, wt = _quad_design(ri)
+    dy, dx, a = _quad_design(ri)
     m = ok & (dx * dx + dy * dy <= ri * ri)
     if m.sum() < 12:
         return None
     am = a[m]
-    aw = am * wt[m][:, None]
-    c = np.linalg.solve(aw.T @ am + _EYE6, aw.T @ win[m].astype(np.float64)).tolist()
+    c = np.linalg.solve(am.T @ am + _EYE6, am.T @ win[m].astype(np.float64)).tolist()
     h00, h01, h11 = 2 * c[3], c[4], 2 * c[5]
     det = h00 * h11 - h01 * h01
     if not (h00 > 0 and det > 0):
