@@ -31,7 +31,8 @@ class FaceConfig:
     max_candidates: int = 6            # the strongest few are verified by the face fit
     depth_noise_at_1m_mm: float = 1.6  # Kinect v1: one depth reading's sigma at 1 m (grows as Z^2)
     noise_sigmas: float = 3.0          # a nose stands out of its ring by this many of them
-    head_radius_mm: float = 90.0       # half the face box shown in the view
+    head_radius_mm: float = 90.0       # half the face box shown in the view, and a face's reach
+    max_ahead_mm: float = 5.0          # no candidate of the same face stands further forward
     coarse_step: int = 2               # detection runs on every 2nd pixel
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
@@ -214,8 +215,28 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
     cands = find_candidates(z, s, origin, k, cfg)
     for c in cands:
         c.fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, cfg.verify, origin=origin)
+    _not_behind(cands, k, cfg)
     cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
     return cands
+
+
+def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:
+    """Refuse a face whose tip has another candidate on the same face in front of it.
+
+    The nose tip is the face's most forward point: when a chin, a lip or a brow fits the face
+    (the real tip missed, or seen edge-on on a turned head), another candidate within the
+    face lies ahead of it along the fitted face's own forward direction.
+    """
+    pts = {id(c): c.z_mm * np.array([(c.u - k.cx) / k.fx, (c.v - k.cy) / k.fy, 1.0]) for c in cands}
+    for c in cands:
+        if not c.fit.accepted:
+            continue
+        a = np.array(c.fit.anterior)
+        for o in cands:
+            d = pts[id(o)] - pts[id(c)]
+            if o is not c and np.linalg.norm(d) < cfg.head_radius_mm and d @ a > cfg.max_ahead_mm:
+                c.fit.accepted = False
+                break
 
 
 def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,

@@ -23,6 +23,7 @@ class TrackerConfig:
     reacquire_after: int = 3           # frames in a row without a nose-like tip: search again
     tip_smoothing: float = 0.5         # weight of the new tip position (the head moves slowly)
     verify_every: int = 15             # while tracking, re-fit the face every N frames
+    reacquire_jump_mm: float = 6.0     # a face found again while held must be this near it
     tip: TipHeightConfig = field(default_factory=TipHeightConfig)
 
 
@@ -80,6 +81,7 @@ class HeightTracker:
         self._since_verify = 0
         self._face_score: float | None = None
         self._anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
+        self._track_ok = False
         self._tip_height = TipHeight(self.cfg.tip)
         self._held: tuple[float, float, float] | None = None   # height, z, region height
         self._last_ok_t: float | None = None
@@ -105,6 +107,7 @@ class HeightTracker:
         if got is not None:
             region, fix, height, z = got
             if self._plausible(height):
+                self._track_ok = True
                 self._held = (height, z, region.height_mm)
                 self._last_ok_t = frame.t_s
                 self.counts["ok"] += 1
@@ -128,11 +131,15 @@ class HeightTracker:
             return False
         if self._held is None:
             return True
-        return abs(height_mm - self._held[0]) <= self.cfg.nose.max_jump_mm
+        # A face found again while the last height is still held is the same head only if it
+        # is where that head was: tighter than a tracked frame-to-frame jump.
+        limit = self.cfg.nose.max_jump_mm if self._track_ok else self.cfg.reacquire_jump_mm
+        return abs(height_mm - self._held[0]) <= limit
 
     def _drop_track(self) -> None:
         self._tip = None
         self._face_score = None
+        self._track_ok = False
         self._tip_height.reset()
 
     def _acquire(self, depth: np.ndarray, dbg: FrameDebug) -> bool:
@@ -148,6 +155,7 @@ class HeightTracker:
         self._anterior = best.fit.anterior
         self._misses = self._since_verify = 0
         self._smooth = False
+        self._track_ok = False   # no good frame on this new track yet
         self._tip_height.reset()
         return True
 
