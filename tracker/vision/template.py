@@ -34,6 +34,7 @@ class VerifyConfig:
     max_rms_mm: float = 4.0           # RMS residual of the fitted (inlier) samples
     min_explained: float = 0.55       # 1 - SSR(face) / SSR(plane) over the same samples
     min_score: float = 0.55           # the face score needed to accept a candidate
+    good_score: float = 0.8           # ... and one that needs no second opinion
     trim_mm: float = 6.0              # residuals beyond max(this, 3 robust sigmas) are outliers
     roll_step_deg: float = 30.0       # coarse roll steps (the robust fit tries +-half a step)
     min_scale: float = 0.5            # the template's relief may be scaled between these
@@ -227,7 +228,9 @@ def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx
         fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, int(m), float(rolls[r]), cfg, origin)
         if better(fit):
             best, best_rm = fit, (float(rolls[r]), int(m))
-    if best_rm is not None:
+        if best.accepted and best.score >= cfg.good_score:
+            break   # a clear face: the other coarse picks cannot change the verdict
+    if best_rm is not None and not (best.accepted and best.score >= cfg.good_score):
         half = np.radians(cfg.roll_step_deg) / 2
         for roll in (best_rm[0] - half, best_rm[0] + half):
             fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, best_rm[1], roll, cfg, origin)
