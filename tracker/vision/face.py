@@ -221,11 +221,13 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
 
 
 def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:
-    """Refuse a face whose tip has another candidate on the same face in front of it.
+    """Refuse a face whose tip has another candidate on the same face in front of it, or one
+    that stands out of its ring far more.
 
-    The nose tip is the face's most forward point: when a chin, a lip or a brow fits the face
-    (the real tip missed, or seen edge-on on a turned head), another candidate within the
-    face lies ahead of it along the fitted face's own forward direction.
+    The nose tip is the face's most forward and most prominent point: when a chin, a lip, a
+    cheek or a brow fits the face (the real tip missed, or seen edge-on on a turned head),
+    another candidate within the face lies ahead of it along the fitted face's own forward
+    direction, or is a much stronger peak.
     """
     pts = {id(c): c.z_mm * np.array([(c.u - k.cx) / k.fx, (c.v - k.cy) / k.fy, 1.0]) for c in cands}
     for c in cands:
@@ -234,7 +236,11 @@ def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:
         a = np.array(c.fit.anterior)
         for o in cands:
             d = pts[id(o)] - pts[id(c)]
-            if o is not c and np.linalg.norm(d) < cfg.head_radius_mm and d @ a > cfg.max_ahead_mm:
+            if o is c or np.linalg.norm(d) >= cfg.head_radius_mm:
+                continue
+            # Ahead of it along the face's forward direction, or standing out of its ring far
+            # more (the nose is the face's most prominent feature): this is not the nose.
+            if d @ a > cfg.max_ahead_mm or o.peak_mm > max(2.0 * c.peak_mm, c.peak_mm + 10.0):
                 c.fit.accepted = False
                 break
 
