@@ -39,6 +39,8 @@ SCENES: dict[str, dict] = {
                           "clip_mm": 1100.0, "head_pitch_deg": 20.0},
     "seated-large-head": {"scene": "seated", "face": "scan", "face_width_mm": 165.0,
                           "camera_distance_mm": 820.0, "clip_mm": 1100.0},
+    "seated-tilted": {"scene": "seated", "face": "scan", "camera_distance_mm": 870.0,
+                      "clip_mm": 1100.0, "tilt_deg": 5.0},
     "seated-param": {"scene": "seated", "face": "param", "nose_mm": 16.0, "face_width_mm": 145.0,
                      "camera_distance_mm": 900.0, "clip_mm": 1150.0, "head_yaw_deg": 15.0},
     # Six degrees of freedom (+-12 mm, +-5 deg on every axis), for the head-pose registration.
