@@ -68,7 +68,7 @@ def main() -> None:
         for w, h in ((640, 480), (320, 240)):
             t0 = time.perf_counter()
             ms, cpu_ms = bench_render(w, h, args.frames, motion, **opts)
-            print(f"render kind {name:18s} {w}x{h}: p50 {np.percentile(ms, 50):5.1f} ms, p99 "
+            print(f"render kind {name:22s} {w}x{h}: p50 {np.percentile(ms, 50):5.1f} ms, p99 "
                   f"{np.percentile(ms, 99):5.1f} ms wall per frame; CPU {cpu_ms:5.1f} ms "
                   f"({time.perf_counter() - t0:.1f} s with the rig's construction)", flush=True)
     if args.kinds_only:
