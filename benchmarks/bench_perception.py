@@ -26,6 +26,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from tracker.evaluate import evaluate  # noqa: E402
+from tracker.vision.face import FaceConfig  # noqa: E402
 from tracker.recording import RecordingReader, RecordingWriter  # noqa: E402
 from tracker.synth.scenes import SCENES, scene_kind  # noqa: E402
 from tracker.synth.writer import synthesize  # noqa: E402
@@ -37,7 +38,7 @@ QUICK = ("supine", "supine-far-tilted", "scan", "seated", "param-turned", "no-ca
 
 
 def eval_args() -> SimpleNamespace:
-    return SimpleNamespace(calib=None, roi=None, lost_after_s=1.0, min_nose_mm=6.0)
+    return SimpleNamespace(calib=None, roi=None, lost_after_s=1.0, min_nose_mm=FaceConfig.min_peak_mm)
 
 
 def peak_rss_mb(cmd: list[str]) -> float:

@@ -1,9 +1,11 @@
 """Every scene kind of `tracker synth --kind`, rendered and tracked from the command line.
 
-For each kind: a short recording is rendered by `tracker synth`, played by `tracker --fast`,
-and every `ok` height is compared with the nose tip's true height in the file. No kind may
-give a height from anything but the nose tip; all but two give one on every non-empty frame,
-the first included.
+For each kind: a short recording is rendered by `tracker synth`, played by `tracker --fast`.
+With a face, every `ok` height is compared with the nose tip's true height in the file: no
+kind may give a height from anything but the nose tip, and all but two give one on every
+non-empty frame, the first included. Without a face (an empty couch, a bare pillow, a hand,
+a ball or a fist the size of a nose, shoulders alone) no frame may be `ok`; with a hand held
+over the face, no `ok` height may be the hand's.
 """
 
 from __future__ import annotations
@@ -12,7 +14,7 @@ import numpy as np
 import pytest
 
 from tracker.recording import RecordingReader
-from tracker.synth.scenes import SCENES
+from tracker.synth.scenes import COVERED_KINDS, NO_FACE_KINDS, SCENES
 
 from .util import run_cli
 
@@ -46,8 +48,11 @@ def test_scene_kind_from_the_cli(tmp_path, kind):
     lines = (tmp_path / "h.csv").read_text().splitlines()
     assert lines[0] == "seq,t,height_mm,status,z_mm,region_height_mm"
     rows = [line.split(",") for line in lines[1:]]
-    assert len(rows) == len(truth)
+    assert len(rows) == len(empty)
     status = np.array([row[3] for row in rows])
+    if kind in NO_FACE_KINDS:
+        assert truth is None and set(status) == {"lost"}, (kind, status)
+        return
     ok = status == "ok"
     h = np.array([float(row[2]) if row[2] else np.nan for row in rows])
     err = h[ok] - truth[ok]
@@ -55,6 +60,8 @@ def test_scene_kind_from_the_cli(tmp_path, kind):
     # on the head turned about all three axes, whose tip is seen almost edge-on).
     assert np.all(np.abs(err) < (4.0 if kind in PARTIAL else 2.5)), (kind, np.round(err, 2))
     share = ok[~empty].mean()
+    if kind in COVERED_KINDS:
+        return   # the nose is under the hand: no reading is right, but none may be wrong
     if kind in PARTIAL:
         assert share >= PARTIAL[kind], (kind, share)
     else:

@@ -23,7 +23,7 @@ class FaceConfig:
     """Shape limits of a face, mm. Defaults fit adult faces, supine or seated."""
 
     peak_radius_mm: float = 25.0       # ring on which the nose tip stands out toward the camera
-    min_peak_mm: float = 6.0           # a nose stands at least this much out of that ring
+    min_peak_mm: float = 8.0           # a nose stands at least this much out of that ring
     min_ring_known: int = 6            # of 8 ring samples; unknown ones are no evidence
     max_ring_drop_mm: float = 60.0     # a ring sample further behind is off the face (falls away)
     min_depth_mm: float = 350.0        # a Kinect v1 sees 0.4-3.5 m

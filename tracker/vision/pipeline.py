@@ -79,6 +79,7 @@ class HeightTracker:
         self._smooth = False   # blend new tip positions with the last (not right after a search)
         self._misses = 0
         self._since_verify = 0
+        self._failed_verify = 0
         self._face_score: float | None = None
         self._anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
         self._track_ok = False
@@ -153,7 +154,7 @@ class HeightTracker:
         self._tip, self._tip_z = (best.u, best.v), best.z_mm
         self._face_score = best.fit.score
         self._anterior = best.fit.anterior
-        self._misses = self._since_verify = 0
+        self._misses = self._since_verify = self._failed_verify = 0
         self._smooth = False
         self._track_ok = False   # no good frame on this new track yet
         self._tip_height.reset()
@@ -197,9 +198,15 @@ class HeightTracker:
         self._since_verify += 1
         if self._since_verify >= cfg.verify_every:
             self._since_verify = 0
-            if not self._verify(depth, u, v, fix.z_mm):
-                self._drop_track()
-                return None
+            if self._verify(depth, u, v, fix.z_mm):
+                self._failed_verify = 0
+            else:
+                # One poor fit in noise is not a lost face; two in a row (3 frames apart) are.
+                self._failed_verify += 1
+                self._since_verify = cfg.verify_every - 3
+                if self._failed_verify >= 2:
+                    self._drop_track()
+                    return None
         ppm = self._px_per_mm(fix.z_mm)
         dbg.tip_uv = (u, v)
         half = int(cfg.face.head_radius_mm * ppm)
