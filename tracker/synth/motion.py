@@ -1,4 +1,4 @@
-"""Head motions over time: the paper's step, sines, flexion, sliding, still, and a mix."""
+"""Head motions over time: the paper's step, sines, flexion, sliding, still, a mix, and 6-DoF."""
 
 from __future__ import annotations
 
@@ -54,8 +54,46 @@ def mix(t_s: float, duration_s: float) -> HeadPose:
                     slide_mm=8.0 * math.sin(2.0 * math.pi * t_s / 7.0 + 1.0))
 
 
+SIX_TRANSLATION_MM = 12.0
+SIX_ROTATION_DEG = 5.0
+# Periods, s, with no small common multiple, so the six axes never move in lock-step and a
+# recording visits many combinations of signs.
+SIX_PERIODS_S = {"tx_mm": 7.7, "slide_mm": 10.3, "lift_mm": 6.1,
+                 "roll_deg": 5.3, "pitch_deg": 16.1, "yaw_deg": 4.3}
+
+
+def six(t_s: float, duration_s: float) -> HeadPose:
+    """All six degrees of freedom at once: +-12 mm on x, y (slide) and z (lift), +-5 deg of
+    roll, pitch and yaw about the rest nose tip; sines of incommensurate periods 4.3-16.1 s,
+    at rest at t = 0."""
+    amp = {k: SIX_TRANSLATION_MM if k.endswith("_mm") else SIX_ROTATION_DEG for k in SIX_PERIODS_S}
+    return HeadPose(**{k: amp[k] * math.sin(2.0 * math.pi * t_s / p) for k, p in SIX_PERIODS_S.items()})
+
+
+SNAP_DEG = 30.0
+AWAY_MM = 700.0   # far enough sideways to leave the view of any of the rig's cameras
+BACK_SLIDE_MM = 30.0
+
+
+def snap(t_s: float, duration_s: float) -> HeadPose:
+    """At rest, then at half-time the head turns 30 deg about the body axis (the spec's pitch:
+    the face turns to a side) from one frame to the next, and stays there."""
+    return HeadPose(pitch_deg=SNAP_DEG if t_s >= 0.5 * duration_s else 0.0)
+
+
+def away(t_s: float, duration_s: float) -> HeadPose:
+    """At rest; from 30 % to 60 % of the recording the head is out of view (700 mm sideways);
+    then it is back, 30 mm crown-ward of where it was and 5 mm higher."""
+    if t_s < 0.3 * duration_s:
+        return HeadPose()
+    if t_s < 0.6 * duration_s:
+        return HeadPose(tx_mm=AWAY_MM)
+    return HeadPose(slide_mm=BACK_SLIDE_MM, lift_mm=5.0)
+
+
 MOTIONS: dict[str, Motion] = {"step": step, "sine": sine, "flexion": flexion, "slide": slide,
-                              "still": still, "mix": mix}
+                              "still": still, "mix": mix, "six": six, "snap": snap, "away": away}
+PAPER_MOTIONS = ("step", "sine", "flexion", "slide", "still", "mix")  # within the paper's ranges
 
 
 def get_motion(name: str) -> Motion:

@@ -1,4 +1,4 @@
-"""Depth-constrained face finding: the nose tip as the head-sized surface's sharpest peak.
+"""Face finding in depth: candidate tips that stand out toward the camera, verified by the face.
 
 Pure functions on arrays. Heights come from `HeightField`: for every pixel, height above
 the table = Z * g(u, v) + d, so a tilted camera and a straight-down one share one path.
@@ -6,12 +6,13 @@ the table = Z * g(u, v) + d, so a tilted camera and a straight-down one share on
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import cv2
 import numpy as np
 
 from ..recording import Intrinsics
+from .template import FaceFit, VerifyConfig, verify_face
 
 # Eight unit directions for the ring tests.
 _DIRS = np.array([(np.cos(a), np.sin(a)) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
@@ -19,16 +20,21 @@ _DIRS = np.array([(np.cos(a), np.sin(a)) for a in np.linspace(0, 2 * np.pi, 8, e
 
 @dataclass(frozen=True)
 class FaceConfig:
-    """Shape limits of a supine face, mm. Defaults fit adult faces and our mannequin."""
+    """Shape limits of a face, mm. Defaults fit adult faces, supine or seated."""
 
-    peak_radius_mm: float = 25.0       # ring on which the nose tip stands out in every direction
-    min_peak_mm: float = 6.0           # a nose rises at least this much above that ring
-    head_radius_mm: float = 90.0       # beyond the face: cheeks fall away to the pillow
-    head_drop_mm: float = 30.0         # ... by at least this much
-    min_head_dirs: int = 3             # ... in at least this many of 8 directions
-    min_height_mm: float = 60.0        # a nose tip lies at least this high above the table
-    max_height_mm: float = 600.0
-    coarse_step: int = 4               # detection runs on every 4th pixel
+    peak_radius_mm: float = 25.0       # ring on which the nose tip stands out toward the camera
+    min_peak_mm: float = 8.0           # a nose stands at least this much out of that ring
+    min_ring_known: int = 6            # of 8 ring samples; unknown ones are no evidence
+    max_ring_drop_mm: float = 60.0     # a ring sample further behind is off the face (falls away)
+    min_depth_mm: float = 350.0        # a Kinect v1 sees 0.4-3.5 m
+    max_depth_mm: float = 3500.0
+    max_candidates: int = 6            # the strongest few are verified by the face fit
+    depth_noise_at_1m_mm: float = 1.6  # Kinect v1: one depth reading's sigma at 1 m (grows as Z^2)
+    noise_sigmas: float = 3.0          # a nose stands out of its ring by this many of them
+    head_radius_mm: float = 90.0       # half the face box shown in the view, and a face's reach
+    max_ahead_mm: float = 5.0          # no candidate of the same face stands further forward
+    coarse_step: int = 2               # detection runs on every 2nd pixel
+    verify: VerifyConfig = field(default_factory=VerifyConfig)
 
 
 @dataclass(frozen=True)
@@ -90,85 +96,196 @@ def nan_box_mean(a: np.ndarray, size: int) -> np.ndarray:
     return out
 
 
-def _shift(a: np.ndarray, dx: int, dy: int) -> np.ndarray:
-    """a[y + dy, x + dx], NaN outside."""
-    out = np.full_like(a, np.nan)
-    h, w = a.shape
-    ys, yd = (slice(dy, h), slice(0, h - dy)) if dy >= 0 else (slice(0, h + dy), slice(-dy, h))
-    xs, xd = (slice(dx, w), slice(0, w - dx)) if dx >= 0 else (slice(0, w + dx), slice(-dx, w))
-    out[yd, xd] = a[ys, xs]
-    return out
-
-
-def ring_drops(h: np.ndarray, radius_px: float) -> np.ndarray:
-    """For every pixel, h minus h at 8 points on a ring: (8, H, W), NaN where unknown."""
-    drops = np.empty((8,) + h.shape, np.float32)
-    for i, (cx, cy) in enumerate(_DIRS):
-        drops[i] = h - _shift(h, int(round(cx * radius_px)), int(round(cy * radius_px)))
-    return drops
+def depth_map(depth_mm: np.ndarray, rows: slice, cols: slice, step: int, box: int = 3) -> np.ndarray:
+    """Depth of a crop every `step` pixels, float32 mm, smoothed over `box` samples; NaN unknown."""
+    z = depth_mm[rows, cols][::step, ::step].astype(np.float32)
+    z[z == 0] = np.nan
+    return nan_box_mean(z, box) if box > 1 else z
 
 
 @dataclass
 class Candidate:
-    u: float           # full-resolution pixel column
+    u: float            # full-resolution pixel column of the candidate tip
     v: float
-    height_mm: float   # smoothed height of the peak
-    peak_mm: float     # how far it stands above its 25 mm ring (smallest of 8 directions)
-    head_dirs: int     # directions in which the surface falls away like a head's
+    z_mm: float         # its (smoothed) depth
+    peak_mm: float      # how far it stands out toward the camera of its ring (`ring_peak`)
+    n_known: int        # ring samples that were known (unknown ones are no evidence)
+    fit: FaceFit | None = None   # the face-template fit, when verified
+
+    @property
+    def face_score(self) -> float:
+        return float("nan") if self.fit is None else self.fit.score
 
 
-def detect_nose(depth_mm: np.ndarray, field: HeightField, cfg: FaceConfig,
-                roi: Roi | None = None) -> Candidate | None:
-    """Find the nose tip in a whole frame (or a hand-set ROI); None when no face fits.
+def ring_peak(drops: np.ndarray) -> np.ndarray:
+    """How far a point stands out of its ring: the third smallest of the known drops (..., 8).
 
-    The nearest thing to the camera is often not the nose (a chest, a shoulder, a hand):
-    the tip is picked as the point that rises most above a 25 mm ring in *every*
-    direction, on a surface that falls away like a head's at 90 mm, and whose size in
-    pixels fits its depth because both radii are converted at the candidate's own depth.
+    A nose tip stands out in every direction of a face seen from the front; with the head
+    pitched or turned by 30 deg, the direction toward the chin (or the far cheek) drops
+    little, so two directions are let off. Unknown samples are never counted as drops.
     """
+    d = np.where(np.isfinite(drops), drops, np.inf)
+    third = np.partition(d, 2, axis=-1)[..., 2]
+    return np.where(np.isfinite(third), third, np.nan)
+
+
+def detrend_ring(drops: np.ndarray, max_drop_mm: float = 60.0) -> np.ndarray:
+    """Ring drops (..., 8) less the tilt of the plane through the known ones.
+
+    A face turned or pitched toward the camera tilts its surroundings: the chin side comes
+    nearer, the forehead side goes away. Protrusion is measured from the plane that the ring
+    itself lies on, so that a nose stands out along the face's own normal, not the camera's.
+    A sample more than `max_drop_mm` behind (past a turned face's outline, the pillow) is
+    known to fall away but does not tilt the plane. NaN (no reading) stays unknown.
+    """
+    w = np.isfinite(drops) & (drops <= max_drop_mm)
+    d = np.where(w, drops, 0.0)
+    cx, cy = _DIRS[:, 0], _DIRS[:, 1]
+    wf = w.astype(np.float64)
+    g = np.empty(drops.shape[:-1] + (3, 3))
+    basis = (np.ones(8), cx, cy)
+    for i in range(3):
+        for j in range(3):
+            g[..., i, j] = (wf * basis[i] * basis[j]).sum(-1)
+    h = np.stack([(d * b).sum(-1) for b in basis], -1)
+    g += np.eye(3) * 1e-6
+    p = np.linalg.solve(g, h[..., None])[..., 0]
+    # Too few samples on the face to tell a tilt: none.
+    p = np.where((w.sum(-1) >= 4)[..., None], p, 0.0)
+    tilt = p[..., 1:2] * cx + p[..., 2:3] * cy
+    return np.where(w, drops - tilt, np.where(np.isfinite(drops), np.inf, np.nan))
+
+
+def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrinsics,
+                    cfg: FaceConfig) -> list[Candidate]:
+    """Points that stand out toward the camera of a ring of `peak_radius_mm` around them.
+
+    `z` is a smoothed depth map sampled every `step` pixels from full-resolution `origin`.
+    Protrusion toward the camera is what a nose tip has whether the person lies under the
+    camera or sits facing it; no table plane is needed. A ring sample outside the image or
+    without depth is unknown: a candidate needs `min_ring_known` of 8 known samples, and all
+    but two of the known ones must lie at least `min_peak_mm` behind it (`ring_peak`).
+    """
+    filled = np.where(np.isfinite(z), z, np.float32(1e6))
+    local_min = filled <= cv2.erode(filled, np.ones((5, 5), np.uint8))
+    ok = local_min & (z > cfg.min_depth_mm) & (z < cfg.max_depth_mm)
+    iy, ix = np.nonzero(ok)
+    if iy.size == 0:
+        return []
+    zc = z[iy, ix]
+    r_px = cfg.peak_radius_mm * k.fx / zc / step                       # per-candidate ring
+    hh, ww = z.shape
+    ry = np.rint(iy[:, None] + _DIRS[None, :, 1] * r_px[:, None]).astype(np.int64)
+    rx = np.rint(ix[:, None] + _DIRS[None, :, 0] * r_px[:, None]).astype(np.int64)
+    inside = (ry >= 0) & (ry < hh) & (rx >= 0) & (rx < ww)
+    ring = np.full(ry.shape, np.nan, np.float32)
+    ring[inside] = z[ry[inside], rx[inside]]
+    drops = ring - zc[:, None]
+    n_known = np.isfinite(drops).sum(1)
+    peak = ring_peak(detrend_ring(drops, cfg.max_ring_drop_mm))
+    # Far away, noise alone makes bumps of several mm: a nose must stand out of the noise too,
+    # and the candidates are ranked by how far they do.
+    noise = cfg.depth_noise_at_1m_mm * (zc / 1000.0) ** 2
+    good = ((n_known >= cfg.min_ring_known) & (peak >= cfg.min_peak_mm)
+            & (peak >= cfg.noise_sigmas * noise))
+    strength = peak / np.maximum(noise, 1.0)
+    order = np.flatnonzero(good)[np.argsort(-strength[good])]
+    out: list[Candidate] = []
+    for i in order:
+        u = origin[0] + ix[i] * step
+        v = origin[1] + iy[i] * step
+        # One candidate per nose: suppress weaker ones within a nose's length of a kept one.
+        sep = cfg.peak_radius_mm * k.fx / zc[i]
+        if any((c.u - u) ** 2 + (c.v - v) ** 2 < sep * sep for c in out):
+            continue
+        out.append(Candidate(float(u), float(v), float(zc[i]), float(peak[i]), int(n_known[i])))
+        if len(out) >= cfg.max_candidates:
+            break
+    return out
+
+
+def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
+                 roi: Roi | None = None) -> list[Candidate]:
+    """Every candidate tip of a whole frame (or a hand-set ROI), each with its face fit,
+    best face score first."""
     s = cfg.coarse_step
     rows, cols = roi.slices() if roi else (slice(0, depth_mm.shape[0]), slice(0, depth_mm.shape[1]))
-    h = nan_box_mean(field.heights(depth_mm, rows, cols, s), 3)
-    raised = (h > cfg.min_height_mm) & (h < cfg.max_height_mm)
-    if not np.any(raised):
-        return None
-    z = depth_mm[rows, cols][::s, ::s].astype(np.float32)
-    k = field.k
-    best: Candidate | None = None
-    # Faces are searched at the depths the raised surface actually has, in bands, so that a
-    # 25 mm ring is 25 mm at that depth (a 700 mm and a 1000 mm camera both work).
-    zr = z[raised & (z > 0)]
-    if zr.size == 0:
-        return None
-    for z_band in np.unique(np.round(np.percentile(zr, [5, 50]) / 100) * 100):
-        px_per_mm = k.fx / max(float(z_band), 300.0) / s
-        drops = ring_drops(h, cfg.peak_radius_mm * px_per_mm)
-        n_known = np.sum(np.isfinite(drops), axis=0)
-        with np.errstate(invalid="ignore"):
-            peak = np.nanmin(np.where(np.isfinite(drops), drops, np.inf), axis=0)
-        peak[n_known < 5] = np.nan
-        far = ring_drops(h, cfg.head_radius_mm * px_per_mm)
-        # Unknown beyond the face (hair, shadow, off the image) counts as falling away.
-        head_dirs = np.sum(~(far < cfg.head_drop_mm), axis=0)
-        ok = raised & (peak >= cfg.min_peak_mm) & (head_dirs >= cfg.min_head_dirs)
-        if not np.any(ok):
+    z = depth_map(depth_mm, rows, cols, s)
+    origin = (cols.start, rows.start)
+    cands = find_candidates(z, s, origin, k, cfg)
+    for c in cands:
+        c.fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, cfg.verify, origin=origin)
+    _not_behind(cands, k, cfg)
+    cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
+    return cands
+
+
+def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:
+    """Refuse a face whose tip has another candidate on the same face in front of it, or one
+    that stands out of its ring far more.
+
+    The nose tip is the face's most forward and most prominent point: when a chin, a lip, a
+    cheek or a brow fits the face (the real tip missed, or seen edge-on on a turned head),
+    another candidate within the face lies ahead of it along the fitted face's own forward
+    direction, or is a much stronger peak.
+    """
+    pts = {id(c): c.z_mm * np.array([(c.u - k.cx) / k.fx, (c.v - k.cy) / k.fy, 1.0]) for c in cands}
+    for c in cands:
+        if not c.fit.accepted:
             continue
-        score = np.where(ok, peak, -np.inf)
-        iy, ix = np.unravel_index(int(np.argmax(score)), score.shape)
-        cand = Candidate(cols.start + ix * s, rows.start + iy * s, float(h[iy, ix]),
-                         float(peak[iy, ix]), int(head_dirs[iy, ix]))
-        if best is None or cand.peak_mm > best.peak_mm:
-            best = cand
-    return best
+        a = np.array(c.fit.anterior)
+        for o in cands:
+            d = pts[id(o)] - pts[id(c)]
+            if o is c or np.linalg.norm(d) >= cfg.head_radius_mm:
+                continue
+            # Ahead of it along the face's forward direction, or standing out of its ring far
+            # more (the nose is the face's most prominent feature): this is not the nose.
+            if d @ a > cfg.max_ahead_mm or o.peak_mm > max(2.0 * c.peak_mm, c.peak_mm + 10.0):
+                c.fit.accepted = False
+                break
 
 
-def peak_check(h_smooth: np.ndarray, iy: int, ix: int, radius_px: float) -> tuple[float, int]:
-    """Smallest drop from (iy, ix) to 8 ring points of radius_px, and how many were known."""
-    hh, ww = h_smooth.shape
-    c = h_smooth[iy, ix]
-    drops = []
+def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
+                roi: Roi | None = None) -> Candidate | None:
+    """The candidate tip whose surroundings fit a face best; None when no face fits.
+
+    The nearest thing to the camera is often not the nose (a chest, a shoulder, a hand, the
+    edge of a torso cut by the image border): candidates that stand out of their ring are
+    kept only when the whole face around them fits a face template at their depth.
+    """
+    k = field_or_k.k if isinstance(field_or_k, HeightField) else field_or_k
+    cands = detect_faces(depth_mm, k, cfg, roi)
+    if cands and cands[0].fit.accepted:
+        return cands[0]
+    return None
+
+
+_EYE3 = 1e-6 * np.eye(3)
+
+
+def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
+               max_drop_mm: float = 60.0) -> tuple[float, int]:
+    """`ring_peak` of the detrended drops from (iy, ix) to a ring of radius_px in a smoothed
+    depth crop (positive: it stands out), and how many ring points were known."""
+    hh, ww = z_smooth.shape
+    c = float(z_smooth[iy, ix])
+    pts, n_far = [], 0
     for cx, cy in _DIRS:
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
-        if 0 <= y < hh and 0 <= x < ww and np.isfinite(h_smooth[y, x]):
-            drops.append(c - h_smooth[y, x])
-    return (min(drops) if drops else float("nan")), len(drops)
+        if 0 <= y < hh and 0 <= x < ww:
+            d = float(z_smooth[y, x]) - c
+            if d > max_drop_mm:
+                n_far += 1          # past the face's outline: falls away, tilts nothing
+            elif d == d:
+                pts.append((d, cx, cy))
+    n = len(pts) + n_far
+    if n < 3:
+        return float("nan"), n
+    d = np.array([p[0] for p in pts])
+    if len(pts) >= 4:
+        # The ring's own plane (least squares over the known points), as detrend_ring does.
+        a = np.array([[1.0, cx, cy] for _, cx, cy in pts])
+        coef = np.linalg.solve(a.T @ a + _EYE3, a.T @ d)
+        d = d - a[:, 1:] @ coef[1:]
+    rest = np.sort(np.concatenate([d, np.full(n_far, np.inf)]))
+    return float(rest[2]), n
