@@ -376,7 +376,7 @@ def test_record_cli_from_dummy(tmp_path):
                        "--calib", str(calib))
     assert play.returncode == 0, play.stderr
     rows = (tmp_path / "h.csv").read_text().splitlines()
-    assert rows[0] == "seq,t,height_mm,status,z_mm" and len(rows) == 11
+    assert rows[0] == "seq,t,height_mm,status,z_mm,region_height_mm" and len(rows) == 11
     assert [r.split(",")[3] for r in rows[1:]] == ["lost"] * 10
     nocal = run_tracker(tmp_path, "--source", "x.npz", "--fast", "--no-zenoh")
     assert nocal.returncode == 2 and "table" in one_error_line(nocal)

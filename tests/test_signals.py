@@ -76,7 +76,7 @@ def test_service_closes_its_csv_on_sigterm(tmp_path):
     text = (tmp_path / "h.csv").read_text()
     assert text.endswith("\n")
     rows = text.splitlines()[1:]
-    assert len(rows) > 8 and all(r.count(",") == 4 for r in rows)
+    assert len(rows) > 8 and all(r.count(",") == 5 for r in rows)
     assert [int(r.split(",")[0]) for r in rows] == list(range(len(rows)))
 
 
