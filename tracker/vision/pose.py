@@ -1,0 +1,480 @@
+"""Head pose by surface registration: robust point-to-plane ICP of the live face on a reference."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from ..recording import Intrinsics
+
+# Kinect v1 disparity: focal length x baseline, px mm, and the disparity noise, px. Only used to
+# judge a fit's residual against the noise a correct fit would show at that depth.
+_FB_PX_MM = 580.0 * 75.0
+_DISPARITY_SIGMA_PX = 0.09
+
+
+@dataclass(frozen=True)
+class PoseConfig:
+    """Limits of the registration. Distances mm, angles deg."""
+
+    face_radius_mm: float = 95.0       # the face: surface within this of the nose tip ...
+    face_depth_mm: float = 70.0        # ... and at most this far behind it along the view
+    target_points: int = 3500          # live points per frame (the crop is subsampled to this)
+    max_iterations: int = 12
+    converged_mm: float = 0.002        # an update smaller than this (and the angle below): done
+    converged_deg: float = 0.0005
+    outlier_mm: float = 8.0            # a residual beyond this is never the face (hand, hair)
+    tukey_sigmas: float = 4.0          # Tukey's biweight cut-off, in robust sigmas
+    min_overlap: float = 0.55          # share of the reference face matched by inliers
+    max_rms_sigmas: float = 2.2        # inlier RMS beyond this many times the expected noise
+    min_rms_limit_mm: float = 1.2      # ... (never stricter than this): a poor fit
+    max_step_mm: float = 20.0          # a frame-to-frame move beyond this is not the head
+    max_step_deg: float = 12.0
+    start_deg: float = 9.0             # acquisition also starts from +-this about each axis
+    lost_after_s: float = 1.0          # no good fit for this long: `lost`
+
+
+# -- rigid motions -----------------------------------------------------------------------------
+
+def rotation_rpy_deg(roll_deg: float, pitch_deg: float, yaw_deg: float) -> np.ndarray:
+    """R = Rz(yaw) Ry(pitch) Rx(roll) (3, 3), right-handed, degrees."""
+    r, p, y = np.radians([roll_deg, pitch_deg, yaw_deg])
+    cr, sr, cp, sp, cy, sy = math.cos(r), math.sin(r), math.cos(p), math.sin(p), math.cos(y), math.sin(y)
+    rx = np.array([[1, 0, 0], [0, cr, -sr], [0, sr, cr]])
+    ry = np.array([[cp, 0, sp], [0, 1, 0], [-sp, 0, cp]])
+    rz = np.array([[cy, -sy, 0], [sy, cy, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def rpy_deg(r: np.ndarray) -> tuple[float, float, float]:
+    """(roll, pitch, yaw) deg of R = Rz(yaw) Ry(pitch) Rx(roll)."""
+    pitch = math.asin(max(-1.0, min(1.0, -float(r[2, 0]))))
+    roll = math.atan2(float(r[2, 1]), float(r[2, 2]))
+    yaw = math.atan2(float(r[1, 0]), float(r[0, 0]))
+    return math.degrees(roll), math.degrees(pitch), math.degrees(yaw)
+
+
+def exp_so3(w: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) of the rotation vector w (3,), rad."""
+    a = float(np.linalg.norm(w))
+    if a < 1e-12:
+        return np.eye(3)
+    k = w / a
+    kx = np.array([[0, -k[2], k[1]], [k[2], 0, -k[0]], [-k[1], k[0], 0]])
+    return np.eye(3) + math.sin(a) * kx + (1 - math.cos(a)) * (kx @ kx)
+
+
+def rotation_angle_deg(r: np.ndarray) -> float:
+    return math.degrees(math.acos(max(-1.0, min(1.0, (float(np.trace(r)) - 1.0) / 2.0))))
+
+
+def rigid(r: np.ndarray, t: np.ndarray) -> np.ndarray:
+    m = np.eye(4)
+    m[:3, :3], m[:3, 3] = r, t
+    return m
+
+
+def inverse(m: np.ndarray) -> np.ndarray:
+    r, t = m[:3, :3], m[:3, 3]
+    return rigid(r.T, -r.T @ t)
+
+
+def table_from_camera(table_plane: np.ndarray) -> np.ndarray:
+    """Rotation (3, 3) taking camera-frame vectors into the table frame of spec/messages.md:
+    z the table's normal toward the camera, x the camera's X projected on the table, y = z x x."""
+    z = np.asarray(table_plane[:3], dtype=np.float64)
+    z = z / np.linalg.norm(z)
+    x = np.array([1.0, 0.0, 0.0]) - z[0] * z
+    x /= np.linalg.norm(x)
+    return np.stack([x, np.cross(z, x), z])
+
+
+@dataclass(frozen=True)
+class PoseValues:
+    """The six numbers of spec/messages.md: tip displacement mm, rotation deg (table frame)."""
+
+    tx_mm: float
+    ty_mm: float
+    tz_mm: float
+    roll_deg: float
+    pitch_deg: float
+    yaw_deg: float
+
+    def as_array(self) -> np.ndarray:
+        return np.array([self.tx_mm, self.ty_mm, self.tz_mm, self.roll_deg, self.pitch_deg, self.yaw_deg])
+
+
+def motion_to_table(motion_camera: np.ndarray, tip_camera_mm: np.ndarray,
+                    table_plane: np.ndarray) -> PoseValues:
+    """Express a rigid motion of the head in the camera frame (4, 4: reference head points ->
+    live ones) as the spec's pose: the reference tip's displacement and the rotation
+    Rz(yaw) Ry(pitch) Rx(roll) of the table frame about that tip."""
+    c = table_from_camera(table_plane)
+    r, t = motion_camera[:3, :3], motion_camera[:3, 3]
+    tip = np.asarray(tip_camera_mm, dtype=np.float64)
+    disp = c @ (r @ tip + t - tip)
+    roll, pitch, yaw = rpy_deg(c @ r @ c.T)
+    return PoseValues(float(disp[0]), float(disp[1]), float(disp[2]), roll, pitch, yaw)
+
+
+def table_to_motion(values: PoseValues, tip_camera_mm: np.ndarray, table_plane: np.ndarray) -> np.ndarray:
+    """The inverse of motion_to_table: the camera-frame motion (4, 4) of a pose."""
+    c = table_from_camera(table_plane)
+    r = c.T @ rotation_rpy_deg(values.roll_deg, values.pitch_deg, values.yaw_deg) @ c
+    tip = np.asarray(tip_camera_mm, dtype=np.float64)
+    disp = c.T @ np.array([values.tx_mm, values.ty_mm, values.tz_mm])
+    return rigid(r, tip + disp - r @ tip)
+
+
+# -- the reference surface ---------------------------------------------------------------------
+
+def expected_sigma_mm(z_mm: float) -> float:
+    """Kinect v1 depth noise (disparity noise and 1/8 px steps) at depth z_mm, mm."""
+    step = z_mm * z_mm / _FB_PX_MM
+    return math.hypot(_DISPARITY_SIGMA_PX * step, step / 8.0 / math.sqrt(12.0))
+
+
+def face_mask(depth_mm: np.ndarray, k: Intrinsics, tip_camera_mm: np.ndarray,
+              cfg: PoseConfig) -> np.ndarray:
+    """Pixels (H, W) bool of the face around the tip: within `face_radius_mm` of it in 3D and
+    at most `face_depth_mm` behind it along the optical axis (not the pillow, neck or chest)."""
+    z = depth_mm.astype(np.float64)
+    u = (np.arange(k.width) - k.cx) / k.fx
+    v = (np.arange(k.height) - k.cy) / k.fy
+    tx, ty, tz = (float(c) for c in tip_camera_mm)
+    d2 = (u[None, :] * z - tx) ** 2 + (v[:, None] * z - ty) ** 2 + (z - tz) ** 2
+    return (z > 0) & (d2 <= cfg.face_radius_mm ** 2) & (z - tz <= cfg.face_depth_mm) & (z - tz >= -30.0)
+
+
+class ReferenceSurface:
+    """The reference face: depth (H, W) mm of the face pixels (NaN elsewhere), its normals,
+    the nose tip (3,) camera mm, the intrinsics and table plane it was taken under."""
+
+    def __init__(self, depth_mm: np.ndarray, k: Intrinsics, tip_camera_mm: np.ndarray,
+                 table_plane: np.ndarray):
+        z = np.asarray(depth_mm, dtype=np.float32).copy()
+        z[~(z > 0)] = np.nan
+        self.k = k
+        self.depth_mm = z
+        self.tip_camera_mm = np.asarray(tip_camera_mm, dtype=np.float64)
+        self.table_plane = np.asarray(table_plane, dtype=np.float64)
+        self.n_face_px = int(np.isfinite(z).sum())
+        self.normals = _normals(z, k)
+        # Flat, padded lookups for the bilinear gather: row stride W + 1, a NaN column and row.
+        h, w = z.shape
+        zp = np.full((h + 1, w + 1), np.nan, np.float32)
+        zp[:h, :w] = z
+        ok = np.isfinite(self.normals[..., 0])
+        zp[:h, :w][~ok] = np.nan
+        self._zflat = zp.ravel()
+        self._stride = w + 1
+        npad = np.zeros((h + 1, w + 1, 3), np.float32)
+        npad[:h, :w] = np.where(ok[..., None], self.normals, 0.0)
+        self._nflat = npad.reshape(-1, 3)
+        self.n_face_px = int(ok.sum())
+
+    def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """For camera points q (N, 3): the reference depth (N,) along each one's ray (NaN where
+        none), the reference normal (N, 3) there, and the projected flat index (N,)."""
+        k = self.k
+        qz = q[:, 2]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = k.fx * q[:, 0] / qz + k.cx
+            v = k.fy * q[:, 1] / qz + k.cy
+        inside = (u >= 0) & (v >= 0) & (u < k.width - 1) & (v < k.height - 1) & (qz > 0)
+        u = np.where(inside, u, 0.0)
+        v = np.where(inside, v, 0.0)
+        u0 = u.astype(np.intp)
+        v0 = v.astype(np.intp)
+        fu = (u - u0).astype(np.float32)
+        fv = (v - v0).astype(np.float32)
+        i = v0 * self._stride + u0
+        zf = self._zflat
+        z00, z01 = zf[i], zf[i + 1]
+        z10, z11 = zf[i + self._stride], zf[i + self._stride + 1]
+        top = z00 + fu * (z01 - z00)
+        bot = z10 + fu * (z11 - z10)
+        zr = top + fv * (bot - top)
+        # A bilinear sample across a depth edge is neither surface.
+        spread = np.maximum(np.maximum(z00, z01), np.maximum(z10, z11)) - np.minimum(
+            np.minimum(z00, z01), np.minimum(z10, z11))
+        zr = np.where(inside & (spread < 0.03 * qz), zr, np.nan)
+        near = i + np.where(fv >= 0.5, self._stride, 0) + np.where(fu >= 0.5, 1, 0)
+        return zr, self._nflat[near], near
+
+
+def _normals(z: np.ndarray, k: Intrinsics, r: int = 2) -> np.ndarray:
+    """Unit normals (H, W, 3) float32 of a depth map (NaN = none), toward the camera; NaN where
+    a neighbour is missing or across a depth edge. Central differences over +-r px of a
+    lightly smoothed surface."""
+    valid = np.isfinite(z)
+    zf = np.where(valid, z, 0).astype(np.float32)
+    wsum = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), 1.2)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        zs = cv2.GaussianBlur(zf, (0, 0), 1.2) / wsum
+    zs[~valid] = np.nan
+    h, w = z.shape
+    u = ((np.arange(w) - k.cx) / k.fx).astype(np.float32)
+    v = ((np.arange(h) - k.cy) / k.fy).astype(np.float32)
+    p = np.stack([u[None, :] * zs, v[:, None] * zs, zs], axis=-1)
+    du = np.full_like(p, np.nan)
+    dv = np.full_like(p, np.nan)
+    du[:, r:-r] = p[:, 2 * r:] - p[:, :-2 * r]
+    dv[r:-r] = p[2 * r:] - p[:-2 * r]
+    n = np.cross(du, dv)
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        n = n / norm
+    # Toward the camera: n . p < 0.
+    flip = np.sum(n * p, axis=-1) > 0
+    n[flip] *= -1
+    # Steps across a depth edge make nonsense normals: more than 4 % of the depth over 2r px.
+    edge = (np.abs(du[..., 2]) > 0.04 * zs) | (np.abs(dv[..., 2]) > 0.04 * zs)
+    n[edge | ~valid] = np.nan
+    return n.astype(np.float32)
+
+
+# -- registration ------------------------------------------------------------------------------
+
+@dataclass
+class Fit:
+    """One registration: `ref_from_live` (4, 4) maps live camera points onto the reference."""
+
+    ref_from_live: np.ndarray
+    rms_mm: float          # RMS of the inliers' point-to-plane residuals
+    sigma_mm: float        # robust (MAD) sigma of all matched residuals
+    overlap: float         # inliers, as a share of the reference face (same sampling)
+    n_inliers: int
+    iterations: int
+    score: float = 0.0     # sum of robust weights: how much of the face agrees
+
+
+@dataclass
+class LivePoints:
+    """Live face points (N, 3) camera mm, and the pixel step they were sampled at."""
+
+    points: np.ndarray
+    step: int
+    pixels: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int32))  # (N, 2) u, v
+
+
+def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float], tip_z_mm: float,
+                cfg: PoseConfig, box_mm: float | None = None) -> LivePoints:
+    """Sample the live face around a tip pixel: a box of side 2 `face_radius_mm` (at the tip's
+    depth), every `step`-th pixel so that about `target_points` remain, cut to the face."""
+    half_mm = box_mm if box_mm is not None else cfg.face_radius_mm * 1.1
+    half = int(math.ceil(half_mm * k.fx / max(tip_z_mm, 300.0)))
+    u0, v0 = int(round(tip_uv[0])), int(round(tip_uv[1]))
+    x0, x1 = max(0, u0 - half), min(k.width, u0 + half + 1)
+    y0, y1 = max(0, v0 - half), min(k.height, v0 + half + 1)
+    if x1 - x0 < 4 or y1 - y0 < 4:
+        return LivePoints(np.zeros((0, 3)), 1)
+    area = (x1 - x0) * (y1 - y0) * 0.6  # the face fills about 60 % of its box
+    step = max(1, int(round(math.sqrt(area / cfg.target_points))))
+    z = depth_mm[y0:y1:step, x0:x1:step].astype(np.float64)
+    vv, uu = np.nonzero((z > 0) & (z < tip_z_mm + cfg.face_depth_mm + 20.0) & (z > tip_z_mm - 60.0))
+    zz = z[vv, uu]
+    uu = uu * step + x0
+    vv = vv * step + y0
+    pts = np.empty((zz.size, 3))
+    pts[:, 0] = (uu - k.cx) / k.fx * zz
+    pts[:, 1] = (vv - k.cy) / k.fy * zz
+    pts[:, 2] = zz
+    return LivePoints(pts, step, np.stack([uu, vv], axis=1).astype(np.int32))
+
+
+def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray, cfg: PoseConfig,
+             max_iterations: int | None = None, subsample: int = 1) -> Fit:
+    """Robust point-to-plane Gauss-Newton from `ref_from_live` (4, 4), with projective data
+    association: each live point, moved by the current estimate, is projected into the
+    reference depth image and compared with the surface there, along its normal. O(N) numpy,
+    no search tree. Tukey weights drop hands, hair and a moving mouth."""
+    p = live.points[::subsample]
+    r = ref_from_live[:3, :3].copy()
+    t = ref_from_live[:3, 3].copy()
+    n_iter = max_iterations or cfg.max_iterations
+    conv_rad = math.radians(cfg.converged_deg)
+    zsig = expected_sigma_mm(float(ref.tip_camera_mm[2]))
+    it = 0
+    d = w = np.zeros(0)
+    sigma = float("nan")
+    for it in range(1, n_iter + 1):
+        q = p @ r.T + t
+        zr, nrm, _ = ref.lookup(q)
+        m = np.isfinite(zr)
+        if m.sum() < 30:
+            return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
+        q, zr, nrm = q[m], zr[m], nrm[m]
+        # q - (zr / qz) q is the reference point on q's own ray; its normal component is the
+        # point-to-plane residual.
+        qz = q[:, 2]
+        nq = np.einsum("ij,ij->i", nrm, q)
+        d = nq * (1.0 - zr / qz)
+        ad = np.abs(d)
+        sigma = max(1.4826 * float(np.median(ad)), 0.5 * zsig)
+        c = min(cfg.tukey_sigmas * sigma, cfg.outlier_mm)
+        w = np.clip(1.0 - (d / c) ** 2, 0.0, None) ** 2
+        j = np.empty((q.shape[0], 6))
+        j[:, :3] = np.cross(q, nrm)
+        j[:, 3:] = nrm
+        jw = j * w[:, None]
+        h = jw.T @ j
+        g = jw.T @ d
+        try:
+            delta = -np.linalg.solve(h + 1e-9 * np.eye(6), g)
+        except np.linalg.LinAlgError:
+            return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
+        dr = exp_so3(delta[:3])
+        r = dr @ r
+        t = dr @ t + delta[3:]
+        if np.linalg.norm(delta[:3]) < conv_rad and np.linalg.norm(delta[3:]) < cfg.converged_mm:
+            break
+    inl = w > 0
+    n_in = int(inl.sum())
+    rms = float(np.sqrt(np.sum(w * d * d) / max(float(w.sum()), 1e-9))) if n_in else float("inf")
+    per_px = (live.step * subsample) ** 2 / subsample if subsample > 1 else live.step ** 2
+    overlap = n_in * per_px / max(ref.n_face_px, 1)
+    return Fit(rigid(r, t), rms, sigma, float(overlap), n_in, it, float(w.sum()) * per_px)
+
+
+# -- the pose tracker --------------------------------------------------------------------------
+
+@dataclass
+class PoseResult:
+    """One frame's pose: status `ok` / `held` / `lost`, the values (None when lost), the fit."""
+
+    status: str
+    values: PoseValues | None
+    rms_mm: float | None
+    fit: Fit | None = None
+    reason: str = ""                 # why a fit was refused ("" when ok)
+    camera_from_ref_motion: np.ndarray | None = None   # (4, 4) reference head -> live head
+
+
+class PoseTracker:
+    """Frames -> poses against a reference: tracked from the last pose, re-acquired from the
+    nose tip with a few rotated starts; a poor or implausible fit is not `ok` (held, then lost)."""
+
+    def __init__(self, reference: ReferenceSurface, config: PoseConfig | None = None):
+        self.ref = reference
+        self.cfg = config or PoseConfig()
+        self._last: np.ndarray | None = None      # ref_from_live of the last ok fit
+        self._last_ok_t: float | None = None
+        self._held: PoseResult | None = None
+        self.counts = {"ok": 0, "held": 0, "lost": 0, "acquisitions": 0}
+        self.last_fit: Fit | None = None
+        self.last_live: LivePoints | None = None
+
+    def reset(self, reference: ReferenceSurface) -> None:
+        """A new reference: forget the track."""
+        self.ref = reference
+        self._last = None
+        self._last_ok_t = None
+        self._held = None
+
+    def _expected_rms(self) -> float:
+        cfg = self.cfg
+        return max(cfg.min_rms_limit_mm,
+                   cfg.max_rms_sigmas * expected_sigma_mm(float(self.ref.tip_camera_mm[2])))
+
+    def _judge(self, fit: Fit, start: np.ndarray | None) -> str:
+        """Why `fit` is not a pose ("" when it is)."""
+        cfg = self.cfg
+        if fit.overlap < cfg.min_overlap:
+            return f"overlap {fit.overlap:.2f} < {cfg.min_overlap}"
+        limit = self._expected_rms()
+        if not fit.rms_mm <= limit:
+            return f"rms {fit.rms_mm:.2f} mm > {limit:.2f} mm"
+        if not fit.sigma_mm <= limit:
+            return f"residual sigma {fit.sigma_mm:.2f} mm > {limit:.2f} mm"
+        if start is not None:
+            step = fit.ref_from_live @ inverse(start)
+            if (rotation_angle_deg(step[:3, :3]) > cfg.max_step_deg
+                    or np.linalg.norm(step[:3, :3] @ self.ref.tip_camera_mm + step[:3, 3]
+                                      - self.ref.tip_camera_mm) > cfg.max_step_mm):
+                return "implausible jump from the last pose"
+        return ""
+
+    def _starts(self, live_tip: np.ndarray | None) -> list[np.ndarray]:
+        """Acquisition starts: the tip on the reference tip, unrotated and turned +-start_deg
+        about each table axis (about the tip)."""
+        tip = self.ref.tip_camera_mm
+        base = np.eye(4)
+        if live_tip is not None:
+            base = rigid(np.eye(3), tip - live_tip)
+        out = [base]
+        c = table_from_camera(self.ref.table_plane)
+        for axis in range(3):
+            for sgn in (-1.0, 1.0):
+                wv = np.zeros(3)
+                wv[axis] = sgn * math.radians(self.cfg.start_deg)
+                rc = c.T @ exp_so3(wv) @ c
+                turn = rigid(rc, tip - rc @ tip)
+                out.append(turn @ base)
+        return out
+
+    def _acquire(self, live: LivePoints, live_tip: np.ndarray | None) -> Fit:
+        """Coarse fits from every start on a quarter of the points, the best refined fully."""
+        self.counts["acquisitions"] += 1
+        starts = self._starts(live_tip)
+        if self._last is not None:
+            starts.insert(0, self._last)
+        coarse = [register(self.ref, live, s, self.cfg, max_iterations=8, subsample=4) for s in starts]
+        best = max(coarse, key=lambda f: f.score if np.isfinite(f.rms_mm) else -1.0)
+        return register(self.ref, live, best.ref_from_live, self.cfg)
+
+    def process(self, depth_mm: np.ndarray, t_s: float, tip_uv: tuple[float, float] | None) -> PoseResult:
+        """One frame (H, W) uint16 mm at t_s; `tip_uv` is the perception core's nose tip pixel
+        (None: predicted from the last pose)."""
+        k = self.ref.k
+        cfg = self.cfg
+        live_tip = None
+        uv = tip_uv
+        if uv is not None:
+            iu, iv = int(round(uv[0])), int(round(uv[1]))
+            if 0 <= iu < k.width and 0 <= iv < k.height:
+                patch = depth_mm[max(0, iv - 2):iv + 3, max(0, iu - 2):iu + 3]
+                zt = float(np.median(patch[patch > 0])) if np.any(patch > 0) else 0.0
+                if zt > 0:
+                    live_tip = np.array([(uv[0] - k.cx) / k.fx * zt, (uv[1] - k.cy) / k.fy * zt, zt])
+        if live_tip is None and self._last is not None:
+            live_tip = inverse(self._last)[:3, :3] @ self.ref.tip_camera_mm + inverse(self._last)[:3, 3]
+            uv = (k.fx * live_tip[0] / live_tip[2] + k.cx, k.fy * live_tip[1] / live_tip[2] + k.cy)
+        fit, reason = None, "no face"
+        if live_tip is not None and uv is not None:
+            live = live_points(depth_mm, k, uv, float(live_tip[2]), cfg)
+            self.last_live = live
+            if live.points.shape[0] >= 50:
+                tracking = self._last is not None and self._last_ok_t is not None
+                fit = register(self.ref, live, self._last, cfg) if tracking else None
+                reason = self._judge(fit, self._last) if fit is not None else "not tracking"
+                if reason:
+                    fit = self._acquire(live, live_tip)
+                    reason = self._judge(fit, self._last if tracking else None)
+                    if reason and tracking:
+                        # A failed re-acquisition that ran far from the track: judge it freely
+                        # only once the track is lost.
+                        pass
+        self.last_fit = fit
+        if fit is not None and not reason:
+            self._last = fit.ref_from_live
+            self._last_ok_t = t_s
+            motion = inverse(fit.ref_from_live)
+            values = motion_to_table(motion, self.ref.tip_camera_mm, self.ref.table_plane)
+            res = PoseResult("ok", values, fit.rms_mm, fit, "", motion)
+            self._held = res
+            self.counts["ok"] += 1
+            return res
+        if self._held is not None and self._last_ok_t is not None and t_s - self._last_ok_t <= cfg.lost_after_s:
+            self.counts["held"] += 1
+            return PoseResult("held", self._held.values, self._held.rms_mm, fit, reason,
+                              self._held.camera_from_ref_motion)
+        # Lost: the next fit starts afresh from the tip, wherever the head is now.
+        self._last_ok_t = None
+        self._held = None
+        self._last = None
+        self.counts["lost"] += 1
+        return PoseResult("lost", None, None, fit, reason)
