@@ -24,13 +24,14 @@ class PoseConfig:
     face_depth_mm: float = 70.0        # ... and at most this far behind it along the view
     target_points: int = 3500          # live points per frame (the crop is subsampled to this)
     max_iterations: int = 12
-    converged_mm: float = 0.002        # an update smaller than this (and the angle below): done
-    converged_deg: float = 0.0005
+    converged_mm: float = 0.005        # an update smaller than this (and the angle below): done
+    converged_deg: float = 0.002
     outlier_mm: float = 8.0            # a residual beyond this is never the face (hand, hair)
     tukey_sigmas: float = 4.0          # Tukey's biweight cut-off, in robust sigmas
-    min_overlap: float = 0.55          # share of the reference face matched by inliers
-    max_rms_sigmas: float = 2.2        # inlier RMS beyond this many times the expected noise
-    min_rms_limit_mm: float = 1.2      # ... (never stricter than this): a poor fit
+    min_cos: float = 0.3               # surfaces seen more edge-on than this are not used
+    min_overlap: float = 0.6           # share of the reference face matched by inliers
+    max_noise_ratio: float = 1.5       # residual sigma beyond this times a correct fit's: poor
+    min_sigma_limit_mm: float = 0.3    # ... (never stricter than this)
     max_step_mm: float = 20.0          # a frame-to-frame move beyond this is not the head
     max_step_deg: float = 12.0
     start_deg: float = 9.0             # acquisition also starts from +-this about each axis
@@ -154,56 +155,59 @@ class ReferenceSurface:
     the nose tip (3,) camera mm, the intrinsics and table plane it was taken under."""
 
     def __init__(self, depth_mm: np.ndarray, k: Intrinsics, tip_camera_mm: np.ndarray,
-                 table_plane: np.ndarray):
+                 table_plane: np.ndarray, noise_mm: float | None = None, n_frames: int = 1):
         z = np.asarray(depth_mm, dtype=np.float32).copy()
         z[~(z > 0)] = np.nan
         self.k = k
         self.depth_mm = z
         self.tip_camera_mm = np.asarray(tip_camera_mm, dtype=np.float64)
         self.table_plane = np.asarray(table_plane, dtype=np.float64)
-        self.n_face_px = int(np.isfinite(z).sum())
+        # One frame's depth noise on the face, mm (measured over the capture, else the Kinect
+        # model's); a correct fit's residual sigma is that of a frame against the average.
+        self.n_frames = int(n_frames)
+        self.noise_mm = float(noise_mm) if noise_mm else expected_sigma_mm(float(self.tip_camera_mm[2]))
+        self.fit_sigma_mm = self.noise_mm * math.sqrt(1.0 + 1.0 / max(self.n_frames, 1))
         self.normals = _normals(z, k)
-        # Flat, padded lookups for the bilinear gather: row stride W + 1, a NaN column and row.
+        # Bilinear gathers read one row of a (H*W, 4) table: the 2x2 block's depths from each
+        # pixel, NaN where a corner is missing or the block straddles a depth edge.
         h, w = z.shape
-        zp = np.full((h + 1, w + 1), np.nan, np.float32)
-        zp[:h, :w] = z
         ok = np.isfinite(self.normals[..., 0])
-        zp[:h, :w][~ok] = np.nan
-        self._zflat = zp.ravel()
-        self._stride = w + 1
-        npad = np.zeros((h + 1, w + 1, 3), np.float32)
-        npad[:h, :w] = np.where(ok[..., None], self.normals, 0.0)
-        self._nflat = npad.reshape(-1, 3)
+        zn = np.where(ok, z, np.nan).astype(np.float32)
+        zp = np.full((h + 1, w + 1), np.nan, np.float32)
+        zp[:h, :w] = zn
+        blocks = np.stack([zp[:h, :w], zp[:h, 1:], zp[1:, :w], zp[1:, 1:]], axis=-1).reshape(-1, 4)
+        with np.errstate(invalid="ignore"):
+            spread = blocks.max(axis=1) - blocks.min(axis=1)
+            bad = ~(spread < 0.03 * blocks[:, 0])
+        blocks[bad] = np.nan
+        # The image border stays empty: points projected off the image are clipped onto it.
+        edge = np.zeros((h, w), bool)
+        edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = True
+        blocks[edge.ravel()] = np.nan
+        self._blocks = np.ascontiguousarray(blocks)
+        self._nflat = np.where(ok[..., None], self.normals, 0.0).astype(np.float32).reshape(-1, 3)
         self.n_face_px = int(ok.sum())
+        self._kmat = np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy]], dtype=np.float32)
 
-    def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """For camera points q (N, 3): the reference depth (N,) along each one's ray (NaN where
-        none), the reference normal (N, 3) there, and the projected flat index (N,)."""
+    def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """For camera points q (N, 3) float32: the reference depth (N,) along each one's ray
+        (NaN where there is none) and the reference normal (N, 3) at the nearest pixel."""
         k = self.k
         qz = q[:, 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            u = k.fx * q[:, 0] / qz + k.cx
-            v = k.fy * q[:, 1] / qz + k.cy
-        inside = (u >= 0) & (v >= 0) & (u < k.width - 1) & (v < k.height - 1) & (qz > 0)
-        u = np.where(inside, u, 0.0)
-        v = np.where(inside, v, 0.0)
-        u0 = u.astype(np.intp)
-        v0 = v.astype(np.intp)
-        fu = (u - u0).astype(np.float32)
-        fv = (v - v0).astype(np.float32)
-        i = v0 * self._stride + u0
-        zf = self._zflat
-        z00, z01 = zf[i], zf[i + 1]
-        z10, z11 = zf[i + self._stride], zf[i + self._stride + 1]
-        top = z00 + fu * (z01 - z00)
-        bot = z10 + fu * (z11 - z10)
+        uv = np.nan_to_num((q @ self._kmat.T) / qz[:, None], nan=0.0, posinf=0.0, neginf=0.0)
+        # Outside the image: clipped onto the NaN border of the padded table.
+        np.clip(uv[:, 0], 0.0, k.width - 1.001, out=uv[:, 0])
+        np.clip(uv[:, 1], 0.0, k.height - 1.001, out=uv[:, 1])
+        i0 = uv.astype(np.intp)
+        f = uv - i0
+        flat = i0[:, 1] * k.width + i0[:, 0]
+        b = self._blocks[flat]
+        fu, fv = f[:, 0], f[:, 1]
+        top = b[:, 0] + fu * (b[:, 1] - b[:, 0])
+        bot = b[:, 2] + fu * (b[:, 3] - b[:, 2])
         zr = top + fv * (bot - top)
-        # A bilinear sample across a depth edge is neither surface.
-        spread = np.maximum(np.maximum(z00, z01), np.maximum(z10, z11)) - np.minimum(
-            np.minimum(z00, z01), np.minimum(z10, z11))
-        zr = np.where(inside & (spread < 0.03 * qz), zr, np.nan)
-        near = i + np.where(fv >= 0.5, self._stride, 0) + np.where(fu >= 0.5, 1, 0)
-        return zr, self._nflat[near], near
+        near = flat + (fv >= 0.5) * k.width + (fu >= 0.5)
+        return zr, self._nflat[np.minimum(near, self._nflat.shape[0] - 1)]
 
 
 def _normals(z: np.ndarray, k: Intrinsics, r: int = 2) -> np.ndarray:
@@ -292,39 +296,59 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
     association: each live point, moved by the current estimate, is projected into the
     reference depth image and compared with the surface there, along its normal. O(N) numpy,
     no search tree. Tukey weights drop hands, hair and a moving mouth."""
-    p = live.points[::subsample]
+    p = np.ascontiguousarray(live.points[::subsample], dtype=np.float32)
     r = ref_from_live[:3, :3].copy()
     t = ref_from_live[:3, 3].copy()
     n_iter = max_iterations or cfg.max_iterations
     conv_rad = math.radians(cfg.converged_deg)
     zsig = expected_sigma_mm(float(ref.tip_camera_mm[2]))
     it = 0
-    d = w = np.zeros(0)
+    d = w = np.zeros(0, np.float32)
     sigma = float("nan")
+    j = np.empty((p.shape[0], 6), np.float32)
     for it in range(1, n_iter + 1):
-        q = p @ r.T + t
-        zr, nrm, _ = ref.lookup(q)
-        m = np.isfinite(zr)
-        if m.sum() < 30:
+        q = p @ r.T.astype(np.float32) + t.astype(np.float32)
+        zr, nrm = ref.lookup(q)
+        valid = np.isfinite(zr)
+        n_valid = int(np.count_nonzero(valid))
+        if n_valid < 30:
             return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
-        q, zr, nrm = q[m], zr[m], nrm[m]
-        # q - (zr / qz) q is the reference point on q's own ray; its normal component is the
-        # point-to-plane residual.
-        qz = q[:, 2]
-        nq = np.einsum("ij,ij->i", nrm, q)
-        d = nq * (1.0 - zr / qz)
+        # The reference point on q's own ray is (zr / qz) q: the residual is the depth
+        # difference along the ray, where the Kinect's noise lies, linearised through the
+        # point-to-plane distance n . (q - (zr / qz) q) = c (qz - zr), c = n . q / qz. Steep
+        # surfaces (nose sides, cheeks) thus keep the lateral information that plain
+        # point-to-plane weights down by c^2.
+        qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
+        nx, ny, nz = nrm[:, 0], nrm[:, 1], nrm[:, 2]
+        cos = np.abs(nx * qx + ny * qy + nz * qz) / qz
+        valid &= cos >= cfg.min_cos
+        d = qz - zr
+        d[~valid] = 0.0
         ad = np.abs(d)
-        sigma = max(1.4826 * float(np.median(ad)), 0.5 * zsig)
-        c = min(cfg.tukey_sigmas * sigma, cfg.outlier_mm)
-        w = np.clip(1.0 - (d / c) ** 2, 0.0, None) ** 2
-        j = np.empty((q.shape[0], 6))
-        j[:, :3] = np.cross(q, nrm)
-        j[:, 3:] = nrm
+        ad[~valid] = np.inf
+        n_valid = int(np.count_nonzero(valid))
+        if n_valid < 30:
+            return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
+        med = float(np.partition(ad, n_valid // 2)[n_valid // 2])
+        sigma = max(1.4826 * med, 0.25 * zsig)
+        # Graduated: wide at first so that a start off the optimum is pulled back by the whole
+        # face, not locked in by the points that happen to agree with it; then Tukey's.
+        c = min(max(cfg.tukey_sigmas * sigma, cfg.outlier_mm / 2 ** (it - 1)), cfg.outlier_mm)
+        w = 1.0 - (d * np.float32(1.0 / c)) ** 2
+        np.maximum(w, 0.0, out=w)
+        w *= w
+        w[~valid] = 0.0
+        # d(qz - zr) / d(pose) = (point-to-plane Jacobian) / c, signed by n . q < 0.
+        s = np.where(valid, -1.0 / np.maximum(cos, cfg.min_cos), 0.0).astype(np.float32)
+        j[:, 0] = (qy * nz - qz * ny) * s
+        j[:, 1] = (qz * nx - qx * nz) * s
+        j[:, 2] = (qx * ny - qy * nx) * s
+        j[:, 3], j[:, 4], j[:, 5] = nx * s, ny * s, nz * s
         jw = j * w[:, None]
-        h = jw.T @ j
-        g = jw.T @ d
+        h = (jw.T @ j).astype(np.float64)
+        g = (jw.T @ d).astype(np.float64)
         try:
-            delta = -np.linalg.solve(h + 1e-9 * np.eye(6), g)
+            delta = -np.linalg.solve(h + 1e-6 * np.eye(6), g)
         except np.linalg.LinAlgError:
             return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
         dr = exp_so3(delta[:3])
@@ -333,11 +357,12 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
         if np.linalg.norm(delta[:3]) < conv_rad and np.linalg.norm(delta[3:]) < cfg.converged_mm:
             break
     inl = w > 0
-    n_in = int(inl.sum())
-    rms = float(np.sqrt(np.sum(w * d * d) / max(float(w.sum()), 1e-9))) if n_in else float("inf")
-    per_px = (live.step * subsample) ** 2 / subsample if subsample > 1 else live.step ** 2
-    overlap = n_in * per_px / max(ref.n_face_px, 1)
-    return Fit(rigid(r, t), rms, sigma, float(overlap), n_in, it, float(w.sum()) * per_px)
+    n_in = int(np.count_nonzero(inl))
+    sw = float(w.sum())
+    rms = float(np.sqrt(float(np.dot(w, d * d)) / max(sw, 1e-9))) if n_in else float("inf")
+    per_px = float(live.step ** 2 * subsample)
+    overlap = min(1.0, n_in * per_px / max(ref.n_face_px, 1))
+    return Fit(rigid(r, t), rms, sigma, float(overlap), n_in, it, sw * per_px)
 
 
 # -- the pose tracker --------------------------------------------------------------------------
@@ -375,19 +400,15 @@ class PoseTracker:
         self._last_ok_t = None
         self._held = None
 
-    def _expected_rms(self) -> float:
-        cfg = self.cfg
-        return max(cfg.min_rms_limit_mm,
-                   cfg.max_rms_sigmas * expected_sigma_mm(float(self.ref.tip_camera_mm[2])))
+    def _sigma_limit(self) -> float:
+        return max(self.cfg.min_sigma_limit_mm, self.cfg.max_noise_ratio * self.ref.fit_sigma_mm)
 
     def _judge(self, fit: Fit, start: np.ndarray | None) -> str:
         """Why `fit` is not a pose ("" when it is)."""
         cfg = self.cfg
         if fit.overlap < cfg.min_overlap:
             return f"overlap {fit.overlap:.2f} < {cfg.min_overlap}"
-        limit = self._expected_rms()
-        if not fit.rms_mm <= limit:
-            return f"rms {fit.rms_mm:.2f} mm > {limit:.2f} mm"
+        limit = self._sigma_limit()
         if not fit.sigma_mm <= limit:
             return f"residual sigma {fit.sigma_mm:.2f} mm > {limit:.2f} mm"
         if start is not None:
@@ -478,3 +499,52 @@ class PoseTracker:
         self._last = None
         self.counts["lost"] += 1
         return PoseResult("lost", None, None, fit, reason)
+
+
+def average_surface(depth_frames: list[np.ndarray], k: Intrinsics, tips_uv: list[tuple[float, float]],
+                    table_plane: np.ndarray, cfg: PoseConfig | None = None,
+                    min_valid_share: float = 0.5) -> ReferenceSurface:
+    """The reference from a still head: per pixel, the mean of the frames' readings (where at
+    least `min_valid_share` of them read), cut to the face around the mean tip pixel.
+
+    `depth_frames` (H, W) uint16 mm and `tips_uv` (the perception core's tip per frame) pair up.
+    """
+    cfg = cfg or PoseConfig()
+    if not depth_frames:
+        raise ValueError("no frames to average")
+    s = np.zeros(depth_frames[0].shape, np.float64)
+    n = np.zeros(depth_frames[0].shape, np.int32)
+    for d in depth_frames:
+        valid = d > 0
+        s += np.where(valid, d, 0)
+        n += valid
+    with np.errstate(invalid="ignore", divide="ignore"):
+        mean = np.where(n >= max(1, math.ceil(min_valid_share * len(depth_frames))), s / n, 0.0)
+    tips = [tp for tp in tips_uv if tp is not None]
+    if not tips:
+        raise ValueError("no nose tip was found in the frames")
+    u, v = np.mean(np.asarray(tips, dtype=np.float64), axis=0)
+    tip = surface_point(mean, k, float(u), float(v))
+    if tip is None:
+        raise ValueError("no surface at the nose tip")
+    mask = face_mask(mean, k, tip, cfg)
+    noise = None
+    if len(depth_frames) >= 3:
+        # A frame's noise from its spread about the mean (robust: MAD), corrected for the
+        # mean's own share of it.
+        devs = [1.4826 * float(np.median(np.abs(d[mask & (d > 0)] - mean[mask & (d > 0)])))
+                for d in depth_frames]
+        noise = float(np.median(devs)) * math.sqrt(len(depth_frames) / (len(depth_frames) - 1))
+    return ReferenceSurface(np.where(mask, mean, 0.0).astype(np.float32), k, tip, table_plane,
+                            noise, len(depth_frames))
+
+
+def surface_point(depth_mm: np.ndarray, k: Intrinsics, u: float, v: float, r: int = 2) -> np.ndarray | None:
+    """The camera point (3,) mm at pixel (u, v): the median depth of the (2r+1)^2 pixels there."""
+    iu, iv = int(round(u)), int(round(v))
+    patch = depth_mm[max(0, iv - r):iv + r + 1, max(0, iu - r):iu + r + 1]
+    vals = patch[patch > 0]
+    if vals.size == 0:
+        return None
+    z = float(np.median(vals))
+    return np.array([(u - k.cx) / k.fx * z, (v - k.cy) / k.fy * z, z])
