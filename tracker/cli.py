@@ -18,6 +18,7 @@ SUBCOMMANDS: dict[str, tuple[str, str]] = {
     "synth": ("tracker.synth.cli", "render a synthetic Kinect v1 recording with ground truth"),
     "evaluate": ("tracker.evaluate", "accuracy against truth, and speed, of a recording"),
     "calibrate": ("tracker.calibrate", "fit the table plane from a source's frames"),
+    "reference": ("tracker.reference", "capture the reference face surface for head-pose reports"),
     "loop": ("tracker.control.loop", "twin, Kinect, tracker and controller on a virtual clock"),
     "controller": ("tracker.control.service", "the controller subscriber process"),
     "twin": ("tracker.control.twin_service", "the soft-robot digital twin process"),
