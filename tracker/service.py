@@ -10,7 +10,7 @@ from contextlib import ExitStack, closing
 from pathlib import Path
 from typing import Iterator
 
-from .calibration import fit_table_plane, resolve
+from .calibration import Calibration, fit_table_plane, resolve
 from .errors import InputError
 from .recording import Frame
 from .sources import open_source
@@ -73,6 +73,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--quiet", action="store_true", help="no progress lines on stderr")
     zenoh_io.add_zenoh_arguments(parser, publisher=True)
     viz.add_rerun_arguments(parser)
+    from .pose_service import add_pose_arguments
+    add_pose_arguments(parser)
 
 
 class SigTerm(KeyboardInterrupt):
@@ -106,14 +108,16 @@ def check_common(args: argparse.Namespace) -> None:
             raise InputError(f"--{name.replace('_', '-')} {path}: folder does not exist")
 
 
-def open_tracker(args: argparse.Namespace, source: Source,
-                 frames: Iterator[Frame]) -> tuple[HeightTracker, Iterator[Frame]]:
+def open_tracker(args: argparse.Namespace, source: Source, frames: Iterator[Frame],
+                 fallback: Calibration | None = None) -> tuple[HeightTracker, Iterator[Frame]]:
     """Resolve calibration (spec precedence), fitting the table from the first frames if needed.
 
     Returns the tracker and the frame stream, with any frames read for the fit put back in
     front so that `seq = i` still belongs to frame `i`.
     """
     calib = resolve(args.calib, source.table_plane, source.camera_height_mm)
+    if calib is None and fallback is not None:
+        calib = fallback   # e.g. the reference's: its poses are in that table frame
     k = source.intrinsics
     if calib is not None and calib.intrinsics is not None:
         ck = calib.intrinsics
@@ -241,7 +245,8 @@ class Progress:
               file=sys.stderr, flush=True)
 
 
-def open_sinks(args: argparse.Namespace, stack: ExitStack, live: bool) -> list:
+def open_sinks(args: argparse.Namespace, stack: ExitStack, live: bool,
+               opened: dict | None = None) -> list:
     """CSV, Zenoh and UDP outputs, each closed by `stack` on any exit.
 
     The CSV is written in the frame loop (no row may be lost); the network transports go
@@ -257,6 +262,8 @@ def open_sinks(args: argparse.Namespace, stack: ExitStack, live: bool) -> list:
         session = stack.enter_context(closing(zenoh_io.open_session(
             zenoh_io.config_from_args(args, publisher=True))))
         network["zenoh"] = zenoh_io.ZenohPublisher(session, args.key)
+        if opened is not None:
+            opened["session"] = session
     if args.udp:
         from .transport import udp_io
         network["udp"] = udp_io.UdpPublisher([udp_io.parse_hostport(t) for t in args.udp])
@@ -269,13 +276,19 @@ def run(args: argparse.Namespace) -> int:
     check_common(args)
     viz.check_args(args)
     install_sigterm()
+    from .pose_service import PoseOutput, open_reference
+    reference = open_reference(args.reference) if args.reference else None
     n = 0
     with ExitStack() as stack:
         source = stack.enter_context(
             open_source(args.source, **source_options(args)))
         frames = iter(source.frames())
-        tracker, frames = open_tracker(args, source, frames)
-        sinks = open_sinks(args, stack, source.live)
+        tracker, frames = open_tracker(args, source, frames, reference and Calibration(
+            reference.table_plane, f"the reference's ({reference.calibration_origin})"))
+        opened: dict = {}
+        sinks = open_sinks(args, stack, source.live, opened)
+        poses = PoseOutput(args, stack, tracker.k, tracker.calibration, source.meta, source.live,
+                           opened.get("session"), reference)
         rerun_log = None
         if viz.wanted(args):
             rerun_log = stack.enter_context(viz.RerunLog.from_args(args))
@@ -295,6 +308,7 @@ def run(args: argparse.Namespace) -> int:
                 reading = to_reading(m)
                 for sink in sinks:
                     sink.publish(reading)
+                poses.process(frame, m)
                 if debug_csv is not None:
                     dbg = tracker.debug
                     debug_csv.write(m, sum(c.fit.accepted for c in dbg.candidates)
@@ -310,4 +324,6 @@ def run(args: argparse.Namespace) -> int:
                 c = tracker.counts
                 print(f"tracker: {n} frames: {c['ok']} ok, {c['held']} held, {c['lost']} lost",
                       file=sys.stderr, flush=True)
+                if poses.summary():
+                    print(f"tracker: {poses.summary()}", file=sys.stderr, flush=True)
     return 0

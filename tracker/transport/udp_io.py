@@ -72,7 +72,10 @@ class UdpPublisher:
         self.target_counts = {t: {"sent": 0, "dropped": 0, "error": 0} for t in self.targets}
 
     def publish(self, reading: Reading) -> None:
-        datagram = encode_udp(reading)
+        self.send_datagram(encode_udp(reading))
+
+    def send_datagram(self, datagram: bytes) -> None:
+        """Send one encoded datagram (a reading's, or a pose's HHP1) to every target."""
         for target, sock, sockaddr in self._dest:
             per = self.target_counts[target]
             try:
