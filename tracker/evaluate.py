@@ -54,16 +54,31 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "in the current folder)")
     parser.add_argument("--no-plot", action="store_true", help="write no plot")
     parser.add_argument("--json", metavar="PATH", help="also write the figures as JSON")
+    parser.add_argument("--reference", metavar="PATH",
+                        help="head-pose errors against this reference (default, when the recording "
+                             "has truth_camera_from_head: a reference from its first "
+                             "--reference-seconds)")
+    parser.add_argument("--reference-seconds", type=float, default=1.0, metavar="S",
+                        help="the window of that default reference (default %(default)s s)")
 
 
 def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
+    from .pose_eval import PoseEvaluation
+    from .reference import load as load_reference
+    reference = load_reference(args.reference) if getattr(args, "reference", None) else None
     with NpzSource(path) as source:
         tracker, frames = open_tracker(args, source, iter(source.frames()))
+        poses = None
+        if source.reader.header.truth_camera_from_head is not None or reference is not None:
+            poses = PoseEvaluation(tracker.k, tracker.calibration, reference,
+                                   getattr(args, "reference_seconds", 1.0), path, source.meta)
         t, meas, truth, status, dt_ms, empty = [], [], [], [], [], []
         for frame in frames:
             t0 = time.perf_counter()
             r = tracker.process(frame)
             dt_ms.append(1e3 * (time.perf_counter() - t0))
+            if poses is not None:
+                poses.feed(frame, r)
             t.append(frame.t_s)
             meas.append(np.nan if r.height_mm is None else r.height_mm)
             truth.append(frame.truth_height_mm)
@@ -84,7 +99,8 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
                     float((ok & non_empty).sum() / max(1, non_empty.sum())), bias, sigma, max_dev,
                     float(np.percentile(dt_ms, 50)), float(np.percentile(dt_ms, 99)),
                     tracker.calibration.origin)
-    series = {"t_s": t_a, "measured_mm": m_a, "truth_mm": tr_a, "status": st}
+    series = {"t_s": t_a, "measured_mm": m_a, "truth_mm": tr_a, "status": st,
+              "pose": poses.figures() if poses is not None else None}
     return ev, series
 
 
@@ -130,11 +146,18 @@ def run(args: argparse.Namespace) -> int:
     for p in (out, args.json):
         if p and not Path(p).resolve().parent.is_dir():
             raise InputError(f"{p}: folder does not exist")
+    if not (args.reference_seconds > 0):
+        raise InputError(f"--reference-seconds must be positive, got {args.reference_seconds}")
     ev, series = evaluate(args.recording, args)
     print("\n".join(ev.lines()))
+    if series["pose"] is not None:
+        print("\n".join(series["pose"].lines()))
     if out:
         plot(series, ev, out, Path(args.recording).name)
         print(f"plot                 {out}")
     if args.json:
-        Path(args.json).write_text(json.dumps(asdict(ev), indent=2) + "\n")
+        figures = asdict(ev)
+        if series["pose"] is not None:
+            figures["pose"] = asdict(series["pose"])
+        Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
     return 0
