@@ -1,0 +1,158 @@
+"""Head pose by registration: the table-frame pose, the fit on Kinect frames, poor fits refused."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from tracker.calibration import Calibration
+from tracker.recording import Frame, RecordingReader
+from tracker.synth import HeadPose, KinectRig
+from tracker.vision import pose as P
+from tracker.vision.pipeline import HeightTracker
+
+from .pose_recordings import hand_over_face, write_pose_recording
+from .util import run_cli
+
+
+def test_rpy_and_table_frame_round_trip():
+    r = P.rotation_rpy_deg(3.0, -4.0, 5.0)
+    np.testing.assert_allclose(P.rpy_deg(r), (3.0, -4.0, 5.0), atol=1e-9)
+    plane = np.array([0.05, -0.1, -0.99373, 700.0])
+    plane[:3] /= np.linalg.norm(plane[:3])
+    c = P.table_from_camera(plane)
+    np.testing.assert_allclose(c @ c.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(c[2], plane[:3], atol=1e-12)        # z: the table normal
+    # x: the camera's X projected on the table (in the plane of X and the normal, toward X).
+    assert abs(c[0] @ np.cross(plane[:3], [1.0, 0.0, 0.0])) < 1e-12 and c[0, 0] > 0
+    tip = np.array([10.0, -30.0, 480.0])
+    v = P.PoseValues(1.5, -2.0, 8.0, 2.0, -3.0, 4.5)
+    m = P.table_to_motion(v, tip, plane)
+    np.testing.assert_allclose(P.motion_to_table(m, tip, plane).as_array(), v.as_array(), atol=1e-9)
+    # The translation is the tip's displacement in the table frame: tz is the change in height.
+    moved_tip = m[:3, :3] @ tip + m[:3, 3]
+    height = lambda p: plane[:3] @ p + plane[3]  # noqa: E731
+    assert abs(height(moved_tip) - height(tip) - 8.0) < 1e-9
+
+
+@pytest.fixture(scope="module")
+def rig_and_reference():
+    rig = KinectRig(seed=4)
+    k = rig.intrinsics
+    ht = HeightTracker(k, Calibration(rig.table_plane, "rig"))
+    depths, tips = [], []
+    for i in range(8):
+        d, _, _ = rig.render(HeadPose(), colour=False)
+        m = ht.process(Frame(i, i / 30, d))
+        depths.append(d)
+        tips.append(m.tip_uv)
+    ref = P.average_surface(depths, k, tips, rig.table_plane)
+    return rig, ref
+
+
+@pytest.mark.timeout(120)
+def test_registration_follows_six_degrees_of_freedom(rig_and_reference):
+    rig, ref = rig_and_reference
+    rest = rig.camera_from_head(HeadPose())
+    tracker = P.PoseTracker(ref)
+    target = HeadPose(lift_mm=6.0, slide_mm=-8.0, tx_mm=5.0, roll_deg=3.0, pitch_deg=-4.0, yaw_deg=4.0)
+    ht = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "rig"))
+    for i, a in enumerate(np.linspace(0.0, 1.0, 12)):
+        pose = HeadPose(**{f: a * getattr(target, f) for f in ("lift_mm", "slide_mm", "tx_mm",
+                                                                "roll_deg", "pitch_deg", "yaw_deg")})
+        d, _, _ = rig.render(pose, colour=False)
+        m = ht.process(Frame(i, i / 30, d))
+        res = tracker.process(d, i / 30, m.tip_uv)
+        assert res.status == "ok", res.reason
+        truth = P.motion_to_table(rig.camera_from_head(pose) @ P.inverse(rest), ref.tip_camera_mm,
+                                  ref.table_plane).as_array()
+        err = res.values.as_array() - truth
+        assert np.all(np.abs(err[:3]) < 0.5) and np.all(np.abs(err[3:]) < 0.4), (i, err)
+    # The rig's world frame is the table frame here (no tilt): the pose reads as set.
+    np.testing.assert_allclose(res.values.as_array(), [5.0, -8.0, 6.0, 3.0, -4.0, 4.0], atol=0.5)
+
+
+def _pose_rows(path):
+    with open(path, newline="") as fp:
+        return list(csv.DictReader(fp))
+
+
+@pytest.fixture(scope="module")
+def still_reference(tmp_path_factory):
+    """A reference file taken by `tracker reference` from a still head (another noise seed)."""
+    folder = tmp_path_factory.mktemp("poseref")
+    rec = write_pose_recording(folder / "still.npz", [HeadPose()] * 12, seed=3)
+    ref = folder / "rest-ref.npz"
+    proc = run_cli("reference", "--source", str(rec), "--out", str(ref), "--seconds", "0.35",
+                   "--quiet", timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return ref
+
+
+def _errors(rec, rows, ref):
+    """Per row: measured - true (6,) against reference `ref` (taken at rest), NaN when not ok."""
+    with RecordingReader(rec) as r:
+        truth = r.header.truth_camera_from_head
+    out = []
+    for row in rows:
+        if row["status"] != "ok":
+            out.append(np.full(6, np.nan))
+            continue
+        motion = truth[int(row["seq"])] @ P.inverse(truth[0])
+        t = P.motion_to_table(motion, ref.surface.tip_camera_mm, ref.table_plane).as_array()
+        out.append(np.array([float(row[f]) for f in ("tx_mm", "ty_mm", "tz_mm", "roll_deg",
+                                                        "pitch_deg", "yaw_deg")]) - t)
+    return np.array(out)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("axis", ["roll_deg", "pitch_deg"])
+def test_a_30_degree_turn_in_one_frame_is_never_an_ok_wrong_pose(tmp_path, still_reference, axis):
+    from tracker import reference
+    ref = reference.load(still_reference)
+    poses = [HeadPose()] * 8 + [HeadPose(**{axis: 30.0})] * 40
+    rec = write_pose_recording(tmp_path / "jump.npz", poses)
+    proc = run_cli("--source", str(rec), "--reference", str(still_reference), "--pose-csv", "p.csv",
+                   "--fast", "--no-zenoh", "--quiet", "--lost-after-s", "0.5", cwd=tmp_path,
+                   timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    rows = _pose_rows(tmp_path / "p.csv")
+    assert len(rows) == len(poses)
+    status = [r["status"] for r in rows]
+    assert status[:8] == ["ok"] * 8
+    # Right after the turn: the last pose is held (the jump is not the head's), then lost.
+    assert status[8] == "held"
+    first_lost = status.index("lost")
+    assert set(status[8:first_lost]) == {"held"} and 0.45 <= (first_lost - 7) / 30 <= 0.6
+    # Whatever is `ok` after the turn is the true pose, never a wrong local minimum.
+    err = _errors(rec, rows, ref)
+    ok = np.array(status) == "ok"
+    assert np.all(np.abs(err[ok][:, :3]) < 1.0) and np.all(np.abs(err[ok][:, 3:]) < 1.0), err[ok]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_hand_over_the_face_is_held_then_lost_and_the_face_comes_back(tmp_path, still_reference):
+    poses = [HeadPose()] * 6 + [HeadPose(lift_mm=2.0)] * 34
+    covered = range(6, 28)
+    rec = write_pose_recording(
+        tmp_path / "hand.npz", poses,
+        paint=lambda i, d, rig, pose: hand_over_face(d, rig, pose, seed=i) if i in covered else None)
+    proc = run_cli("--source", str(rec), "--reference", str(still_reference), "--pose-csv", "p.csv",
+                   "--fast", "--no-zenoh", "--quiet", "--lost-after-s", "0.4", cwd=tmp_path,
+                   timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    status = [r["status"] for r in _pose_rows(tmp_path / "p.csv")]
+    assert status[:6] == ["ok"] * 6
+    during = status[6:28]
+    assert "ok" not in during, during
+    n_held = during.index("lost")
+    assert set(during[:n_held]) == {"held"} and 11 <= n_held <= 13, during   # 0.4 s at 30 Hz
+    assert set(during[n_held:]) == {"lost"}
+    # The hand gone, the face is found again and the lift reads as the change in height.
+    after = _pose_rows(tmp_path / "p.csv")[32:]
+    assert all(r["status"] == "ok" for r in after)
+    assert all(abs(float(r["tz_mm"]) - 2.0) < 0.4 for r in after)
