@@ -1,0 +1,167 @@
+"""Reference files: capture, round trip, and the bad ones (broken, another camera, another calibration)."""
+
+from __future__ import annotations
+
+import zipfile
+
+import numpy as np
+import pytest
+
+from tracker import reference
+from tracker.recording import RecordingReader, RecordingWriter
+from tracker.synth import HeadPose
+
+from .pose_recordings import write_pose_recording
+from .util import run_cli
+
+
+@pytest.fixture(scope="module")
+def files(tmp_path_factory):
+    folder = tmp_path_factory.mktemp("ref")
+    still = write_pose_recording(folder / "still.npz", [HeadPose()] * 10, seed=3)
+    ref = folder / "rest-ref.npz"
+    proc = run_cli("reference", "--source", str(still), "--out", str(ref), "--seconds", "0.3",
+                   "--quiet", timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return {"folder": folder, "still": still, "ref": ref}
+
+
+def one_error_line(proc) -> str:
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 2 and len(lines) == 1, proc.stderr
+    assert "Traceback" not in proc.stderr
+    return lines[0]
+
+
+def test_a_reference_keeps_its_surface_calibration_and_truth(files):
+    ref = reference.load(files["ref"])
+    with RecordingReader(files["still"]) as r:
+        hd = r.header
+        np.testing.assert_allclose(ref.table_plane, hd.table_plane)
+        np.testing.assert_allclose(ref.intrinsics.as_array(), hd.intrinsics.as_array())
+        np.testing.assert_allclose(ref.truth_camera_from_head, hd.truth_camera_from_head[0], atol=1e-9)
+    assert ref.n_frames == 9 and ref.calibration_origin == "the recording's table_plane"
+    s = ref.surface
+    assert s.n_face_px > 5000 and 0.2 < s.noise_mm < 1.0
+    # The nose tip is on the surface, ~465 mm from a camera 710 mm above a 245 mm nose.
+    assert abs(s.tip_camera_mm[2] - (710.0 - 245.1)) < 3.0
+    again = reference.save(files["folder"] / "copy.npz", ref)
+    back = reference.load(again)
+    np.testing.assert_array_equal(np.nan_to_num(back.surface.depth_mm), np.nan_to_num(s.depth_mm))
+    np.testing.assert_allclose(back.surface.tip_camera_mm, s.tip_camera_mm)
+
+
+def _rewrite(src, dst, **changes):
+    with np.load(src) as z:
+        data = {k: z[k] for k in z.files}
+    for k, v in changes.items():
+        if v is None:
+            data.pop(k)
+        else:
+            data[k] = v
+    np.savez(dst, **data)
+    return dst
+
+
+@pytest.mark.timeout(120)
+def test_a_broken_reference_is_refused_with_one_line(tmp_path, files):
+    garbage = tmp_path / "garbage.npz"
+    garbage.write_bytes(b"not a reference at all")
+    truncated = tmp_path / "truncated.npz"
+    truncated.write_bytes(files["ref"].read_bytes()[:300])
+    bad = {
+        "garbage": garbage,
+        "truncated": truncated,
+        "missing": _rewrite(files["ref"], tmp_path / "missing.npz", depth_mm=None),
+        "format": _rewrite(files["ref"], tmp_path / "format.npz", format=np.array("something")),
+        "nan": _rewrite(files["ref"], tmp_path / "nan.npz", tip_camera_mm=np.array([0.0, np.nan, 400.0])),
+        "empty face": _rewrite(files["ref"], tmp_path / "empty.npz",
+                               depth_mm=np.zeros((480, 640), np.float32)),
+        "shape": _rewrite(files["ref"], tmp_path / "shape.npz", depth_mm=np.zeros((10, 10), np.float32)),
+    }
+    with zipfile.ZipFile(tmp_path / "npz-of-nothing.npz", "w"):
+        pass
+    bad["no members"] = tmp_path / "npz-of-nothing.npz"
+    for name, path in bad.items():
+        line = one_error_line(run_cli("--source", str(files["still"]), "--reference", str(path),
+                                      "--no-zenoh", "--fast", cwd=tmp_path))
+        assert "broken reference" in line and str(path) in line, (name, line)
+    line = one_error_line(run_cli("--source", str(files["still"]), "--reference",
+                                  str(tmp_path / "none.npz"), "--no-zenoh", cwd=tmp_path))
+    assert "no such reference file" in line
+
+
+@pytest.mark.timeout(180)
+def test_a_reference_from_another_camera_is_refused(tmp_path, files):
+    small = write_pose_recording(tmp_path / "small.npz", [HeadPose()] * 3, width=320, height=240)
+    line = one_error_line(run_cli("--source", str(small), "--reference", str(files["ref"]),
+                                  "--no-zenoh", "--fast", cwd=tmp_path))
+    assert "another camera" in line and "640x480" in line and "320x240" in line
+    # Same size, other intrinsics: another camera too.
+    other = tmp_path / "other-k.npz"
+    with RecordingReader(files["still"]) as r:
+        hd = r.header
+        k = hd.intrinsics
+        from tracker.recording import Intrinsics
+        k2 = Intrinsics(k.fx + 12.0, k.fy + 12.0, k.cx, k.cy, k.width, k.height)
+        with RecordingWriter(other, k2, table_plane=hd.table_plane) as w:
+            for f in r.frames():
+                w.append(f.depth_mm, f.t_s)
+    line = one_error_line(run_cli("--source", str(other), "--reference", str(files["ref"]),
+                                  "--no-zenoh", "--fast", cwd=tmp_path))
+    assert "another camera" in line and "intrinsics" in line
+
+
+@pytest.mark.timeout(120)
+def test_a_reference_taken_under_another_calibration_is_refused(tmp_path, files):
+    # The same camera, but the table plane 2 deg off: poses would be in another frame.
+    a = np.radians(2.0)
+    plane = [0.0, -np.sin(a), -np.cos(a), 710.0]
+    calib = tmp_path / "tilted.toml"
+    calib.write_text(f"[table]\nplane = [{', '.join(repr(float(v)) for v in plane)}]\n")
+    line = one_error_line(run_cli("--source", str(files["still"]), "--reference", str(files["ref"]),
+                                  "--calib", str(calib), "--no-zenoh", "--fast", cwd=tmp_path))
+    assert "another calibration" in line and "2.00 deg" in line
+    # The same plane in the file: accepted.
+    same = tmp_path / "same.toml"
+    with RecordingReader(files["still"]) as r:
+        p = r.header.table_plane
+    same.write_text(f"[table]\nplane = [{', '.join(repr(float(v)) for v in p)}]\n")
+    proc = run_cli("--source", str(files["still"]), "--reference", str(files["ref"]), "--calib",
+                   str(same), "--no-zenoh", "--fast", "--quiet", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+
+
+@pytest.mark.timeout(120)
+def test_a_recording_without_calibration_takes_the_references(tmp_path, files):
+    bare = tmp_path / "bare.npz"
+    with RecordingReader(files["still"]) as r:
+        with RecordingWriter(bare, r.header.intrinsics) as w:
+            for f in r.frames():
+                w.append(f.depth_mm, f.t_s)
+    proc = run_cli("--source", str(bare), "--reference", str(files["ref"]), "--no-zenoh", "--fast",
+                   "--pose-csv", "p.csv", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert "calibration: the reference's" in proc.stderr
+    assert (tmp_path / "p.csv").read_text().count(",ok,") == 10
+
+
+@pytest.mark.timeout(180)
+def test_tracker_reference_refuses_no_face_a_moving_head_and_bad_options(tmp_path, files):
+    empty = tmp_path / "empty.npz"
+    with RecordingReader(files["still"]) as r:
+        hd = r.header
+        with RecordingWriter(empty, hd.intrinsics, table_plane=hd.table_plane) as w:
+            for i in range(5):
+                w.append(np.full((480, 640), 710, np.uint16), i / 30)
+    line = one_error_line(run_cli("reference", "--source", str(empty), "--out", "r.npz", cwd=tmp_path))
+    assert "no face" in line and not (tmp_path / "r.npz").exists()
+    nodding = write_pose_recording(tmp_path / "nod.npz",
+                                   [HeadPose(roll_deg=a) for a in np.linspace(0, 6, 12)])
+    line = one_error_line(run_cli("reference", "--source", str(nodding), "--out", "r.npz",
+                                  cwd=tmp_path))
+    assert "moved during the capture" in line and not (tmp_path / "r.npz").exists()
+    for opts, what in ((["--out", "r.txt"], "end in .npz"), (["--out", "nodir/r.npz"], "does not exist"),
+                       (["--out", "r.npz", "--seconds", "0"], "--seconds")):
+        line = one_error_line(run_cli("reference", "--source", str(files["still"]), *opts, cwd=tmp_path))
+        assert what in line, line
