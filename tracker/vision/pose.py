@@ -22,8 +22,10 @@ class PoseConfig:
 
     face_radius_mm: float = 95.0       # the face: surface within this of the nose tip ...
     face_depth_mm: float = 70.0        # ... and at most this far behind it along the view
-    target_points: int = 3500          # live points per frame (the crop is subsampled to this)
-    max_iterations: int = 12
+    target_points: int = 5000          # live points per frame (the crop is subsampled to this)
+    max_iterations: int = 12           # coarse iterations at most (then the fine ones)
+    coarse_subsample: int = 4          # the coarse iterations use every 4th live point
+    fine_iterations: int = 1
     converged_mm: float = 0.005        # an update smaller than this (and the angle below): done
     converged_deg: float = 0.002
     outlier_mm: float = 8.0            # a residual beyond this is never the face (hand, hair)
@@ -36,6 +38,8 @@ class PoseConfig:
     max_step_deg: float = 12.0
     start_deg: float = 9.0             # acquisition also starts from +-this about each axis
     lost_after_s: float = 1.0          # no good fit for this long: `lost`
+    filter_accel: float = 30.0         # the pose filter's head acceleration, mm/s^2 and deg/s^2
+                                       # (0: no filter, every pose is the frame's own fit)
 
 
 # -- rigid motions -----------------------------------------------------------------------------
@@ -167,6 +171,7 @@ class ReferenceSurface:
         self.n_frames = int(n_frames)
         self.noise_mm = float(noise_mm) if noise_mm else expected_sigma_mm(float(self.tip_camera_mm[2]))
         self.fit_sigma_mm = self.noise_mm * math.sqrt(1.0 + 1.0 / max(self.n_frames, 1))
+        self.model_sigma_mm = expected_sigma_mm(float(self.tip_camera_mm[2]))
         self.normals = _normals(z, k)
         # Bilinear gathers read one row of a (H*W, 4) table: the 2x2 block's depths from each
         # pixel, NaN where a corner is missing or the block straddles a depth edge.
@@ -194,7 +199,8 @@ class ReferenceSurface:
         (NaN where there is none) and the reference normal (N, 3) at the nearest pixel."""
         k = self.k
         qz = q[:, 2]
-        uv = np.nan_to_num((q @ self._kmat.T) / qz[:, None], nan=0.0, posinf=0.0, neginf=0.0)
+        # Points behind the camera (only a wild estimate puts them there) land off the image.
+        uv = (q @ self._kmat.T) / np.maximum(qz, 1e-3)[:, None]
         # Outside the image: clipped onto the NaN border of the padded table.
         np.clip(uv[:, 0], 0.0, k.width - 1.001, out=uv[:, 0])
         np.clip(uv[:, 1], 0.0, k.height - 1.001, out=uv[:, 1])
@@ -290,72 +296,90 @@ def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float]
     return LivePoints(pts, step, np.stack([uu, vv], axis=1).astype(np.int32))
 
 
+def _gn_step(ref: ReferenceSurface, p: np.ndarray, r: np.ndarray, t: np.ndarray, it: int,
+             cfg: PoseConfig, zsig: float, j: np.ndarray):
+    """One robust Gauss-Newton step from (r, t): returns the rotation vector and translation
+    of the update (6,), the residuals (N,) mm, the weights (N,) and the robust sigma, or None
+    when too few points meet the reference."""
+    q = p @ r.T.astype(np.float32) + t.astype(np.float32)
+    zr, nrm = ref.lookup(q)
+    # The reference point on q's own ray is (zr / qz) q: the residual is the depth difference
+    # along the ray, where the Kinect's noise lies, linearised through the point-to-plane
+    # distance n . (q - (zr / qz) q) = -c (qz - zr), c = |n . q| / qz. Steep surfaces (nose
+    # sides, cheeks) thus keep the lateral information that plain point-to-plane weights
+    # down by c^2.
+    qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
+    nx, ny, nz = nrm[:, 0], nrm[:, 1], nrm[:, 2]
+    cos = np.abs(nx * qx + ny * qy + nz * qz) / qz
+    valid = np.isfinite(zr) & (cos >= cfg.min_cos)
+    n_valid = int(np.count_nonzero(valid))
+    if n_valid < 30:
+        return None
+    d = qz - zr
+    d[~valid] = 0.0
+    ad = np.abs(d)
+    ad[~valid] = np.inf
+    med = float(np.partition(ad, n_valid // 2)[n_valid // 2])
+    sigma = max(1.4826 * med, 0.25 * zsig)
+    # Graduated: wide at first so that a start off the optimum is pulled back by the whole
+    # face, not locked in by the points that happen to agree with it; then Tukey's.
+    c = min(max(cfg.tukey_sigmas * sigma, cfg.outlier_mm / 2 ** (it - 1)), cfg.outlier_mm)
+    w = 1.0 - (d * np.float32(1.0 / c)) ** 2
+    np.maximum(w, 0.0, out=w)
+    w *= w
+    w[~valid] = 0.0
+    # d(qz - zr) / d(pose) = -(point-to-plane Jacobian) / c.
+    sc = np.where(valid, -1.0 / np.maximum(cos, cfg.min_cos), 0.0).astype(np.float32)
+    j[:, 0] = (qy * nz - qz * ny) * sc
+    j[:, 1] = (qz * nx - qx * nz) * sc
+    j[:, 2] = (qx * ny - qy * nx) * sc
+    j[:, 3], j[:, 4], j[:, 5] = nx * sc, ny * sc, nz * sc
+    jw = j * w[:, None]
+    h = (jw.T @ j).astype(np.float64)
+    g = (jw.T @ d).astype(np.float64)
+    try:
+        delta = -np.linalg.solve(h + 1e-6 * np.eye(6), g)
+    except np.linalg.LinAlgError:
+        return None
+    return delta, d, w, sigma
+
+
 def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray, cfg: PoseConfig,
              max_iterations: int | None = None, subsample: int = 1) -> Fit:
-    """Robust point-to-plane Gauss-Newton from `ref_from_live` (4, 4), with projective data
-    association: each live point, moved by the current estimate, is projected into the
-    reference depth image and compared with the surface there, along its normal. O(N) numpy,
-    no search tree. Tukey weights drop hands, hair and a moving mouth."""
-    p = np.ascontiguousarray(live.points[::subsample], dtype=np.float32)
+    """Robust Gauss-Newton from `ref_from_live` (4, 4), with projective data association:
+    each live point, moved by the current estimate, is projected into the reference depth
+    image and compared with the surface there, along its ray and normal. O(N) numpy, no
+    search tree. Tukey weights drop hands, hair and a moving mouth.
+
+    Coarse to fine: iterations on every `cfg.coarse_subsample`-th point until they settle,
+    then at most `cfg.fine_iterations` on all of them (`subsample` thins both)."""
+    p_all = np.ascontiguousarray(live.points[::subsample], dtype=np.float32)
     r = ref_from_live[:3, :3].copy()
     t = ref_from_live[:3, 3].copy()
     n_iter = max_iterations or cfg.max_iterations
     conv_rad = math.radians(cfg.converged_deg)
-    zsig = expected_sigma_mm(float(ref.tip_camera_mm[2]))
+    zsig = ref.model_sigma_mm
+    c_sub = max(1, cfg.coarse_subsample)
+    stages = [(p_all, n_iter, 1.0)]
+    if c_sub > 1 and p_all.shape[0] >= 30 * c_sub:
+        stages = [(p_all[::c_sub], n_iter, 4.0), (p_all, cfg.fine_iterations, 1.0)]
     it = 0
     d = w = np.zeros(0, np.float32)
     sigma = float("nan")
-    j = np.empty((p.shape[0], 6), np.float32)
-    for it in range(1, n_iter + 1):
-        q = p @ r.T.astype(np.float32) + t.astype(np.float32)
-        zr, nrm = ref.lookup(q)
-        valid = np.isfinite(zr)
-        n_valid = int(np.count_nonzero(valid))
-        if n_valid < 30:
-            return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
-        # The reference point on q's own ray is (zr / qz) q: the residual is the depth
-        # difference along the ray, where the Kinect's noise lies, linearised through the
-        # point-to-plane distance n . (q - (zr / qz) q) = c (qz - zr), c = n . q / qz. Steep
-        # surfaces (nose sides, cheeks) thus keep the lateral information that plain
-        # point-to-plane weights down by c^2.
-        qx, qy, qz = q[:, 0], q[:, 1], q[:, 2]
-        nx, ny, nz = nrm[:, 0], nrm[:, 1], nrm[:, 2]
-        cos = np.abs(nx * qx + ny * qy + nz * qz) / qz
-        valid &= cos >= cfg.min_cos
-        d = qz - zr
-        d[~valid] = 0.0
-        ad = np.abs(d)
-        ad[~valid] = np.inf
-        n_valid = int(np.count_nonzero(valid))
-        if n_valid < 30:
-            return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
-        med = float(np.partition(ad, n_valid // 2)[n_valid // 2])
-        sigma = max(1.4826 * med, 0.25 * zsig)
-        # Graduated: wide at first so that a start off the optimum is pulled back by the whole
-        # face, not locked in by the points that happen to agree with it; then Tukey's.
-        c = min(max(cfg.tukey_sigmas * sigma, cfg.outlier_mm / 2 ** (it - 1)), cfg.outlier_mm)
-        w = 1.0 - (d * np.float32(1.0 / c)) ** 2
-        np.maximum(w, 0.0, out=w)
-        w *= w
-        w[~valid] = 0.0
-        # d(qz - zr) / d(pose) = (point-to-plane Jacobian) / c, signed by n . q < 0.
-        s = np.where(valid, -1.0 / np.maximum(cos, cfg.min_cos), 0.0).astype(np.float32)
-        j[:, 0] = (qy * nz - qz * ny) * s
-        j[:, 1] = (qz * nx - qx * nz) * s
-        j[:, 2] = (qx * ny - qy * nx) * s
-        j[:, 3], j[:, 4], j[:, 5] = nx * s, ny * s, nz * s
-        jw = j * w[:, None]
-        h = (jw.T @ j).astype(np.float64)
-        g = (jw.T @ d).astype(np.float64)
-        try:
-            delta = -np.linalg.solve(h + 1e-6 * np.eye(6), g)
-        except np.linalg.LinAlgError:
-            return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
-        dr = exp_so3(delta[:3])
-        r = dr @ r
-        t = dr @ t + delta[3:]
-        if np.linalg.norm(delta[:3]) < conv_rad and np.linalg.norm(delta[3:]) < cfg.converged_mm:
-            break
+    for p, stage_iterations, loose in stages:
+        j = np.empty((p.shape[0], 6), np.float32)
+        for _ in range(stage_iterations):
+            it += 1
+            step = _gn_step(ref, p, r, t, it, cfg, zsig, j)
+            if step is None:
+                return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
+            delta, d, w, sigma = step
+            dr = exp_so3(delta[:3])
+            r = dr @ r
+            t = dr @ t + delta[3:]
+            if (np.linalg.norm(delta[:3]) < loose * conv_rad
+                    and np.linalg.norm(delta[3:]) < loose * cfg.converged_mm):
+                break
     inl = w > 0
     n_in = int(np.count_nonzero(inl))
     sw = float(w.sum())
@@ -363,6 +387,64 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
     per_px = float(live.step ** 2 * subsample)
     overlap = min(1.0, n_in * per_px / max(ref.n_face_px, 1))
     return Fit(rigid(r, t), rms, sigma, float(overlap), n_in, it, sw * per_px)
+
+
+# -- the pose filter ---------------------------------------------------------------------------
+
+class PoseFilter:
+    """A constant-velocity (alpha-beta) filter per axis of the six pose values, whose gain
+    follows each axis's own measurement noise: Kalata's tracking index from the head's
+    acceleration `accel` and the noise, estimated online from second differences of the raw
+    poses (smooth motion leaves them to the noise). A quiet axis (the height) is barely
+    smoothed, a noisy one (lateral, at a far camera) more. An innovation beyond 5 noise
+    sigmas is a real move: that axis jumps to the measurement at once."""
+
+    GATE_SIGMAS = 5.0
+    MAX_GAP_S = 0.2
+
+    def __init__(self, accel: float):
+        self.accel = float(accel)
+        self.reset()
+
+    def reset(self) -> None:
+        self._x: np.ndarray | None = None
+        self._v = np.zeros(6)
+        self._t: float | None = None
+        self._raw: list[np.ndarray] = []
+        self._abs_d2: np.ndarray | None = None
+        self._n_d2 = 0
+
+    def update(self, z: np.ndarray, t_s: float) -> np.ndarray:
+        """The filtered pose (6,) after the raw measurement z (6,) at t_s."""
+        z = np.asarray(z, dtype=np.float64)
+        if self._x is None or self._t is None or not 0 < t_s - self._t <= self.MAX_GAP_S:
+            self.reset()
+            self._x, self._t = z.copy(), t_s
+            self._raw = [z]
+            return z.copy()
+        dt = t_s - self._t
+        self._raw = (self._raw + [z])[-3:]
+        if len(self._raw) == 3:
+            d2 = np.abs(self._raw[2] - 2.0 * self._raw[1] + self._raw[0])
+            self._n_d2 = min(self._n_d2 + 1, 60)
+            self._abs_d2 = d2 if self._abs_d2 is None else self._abs_d2 + (d2 - self._abs_d2) / self._n_d2
+        if self._abs_d2 is None or self._n_d2 < 5:
+            self._x, self._t = z.copy(), t_s   # not yet a noise estimate: pass through
+            return z.copy()
+        # Mean |second difference| of white noise sigma s is sqrt(6) s sqrt(2 / pi).
+        sv = np.maximum(self._abs_d2 / (math.sqrt(6.0) * math.sqrt(2.0 / math.pi)), 1e-3)
+        lam = self.accel * dt * dt / sv
+        r = (4.0 + lam - np.sqrt(8.0 * lam + lam * lam)) / 4.0
+        alpha = 1.0 - r * r
+        beta = 2.0 * (2.0 - alpha) - 4.0 * np.sqrt(1.0 - alpha)
+        xp = self._x + self._v * dt
+        inn = z - xp
+        x = xp + alpha * inn
+        v = self._v + beta / dt * inn
+        jump = np.abs(inn) > self.GATE_SIGMAS * sv
+        x[jump], v[jump] = z[jump], 0.0
+        self._x, self._v, self._t = x, v, t_s
+        return x.copy()
 
 
 # -- the pose tracker --------------------------------------------------------------------------
@@ -377,6 +459,7 @@ class PoseResult:
     fit: Fit | None = None
     reason: str = ""                 # why a fit was refused ("" when ok)
     camera_from_ref_motion: np.ndarray | None = None   # (4, 4) reference head -> live head
+    raw: PoseValues | None = None    # this frame's own fit, before the pose filter
 
 
 class PoseTracker:
@@ -392,6 +475,7 @@ class PoseTracker:
         self.counts = {"ok": 0, "held": 0, "lost": 0, "acquisitions": 0}
         self.last_fit: Fit | None = None
         self.last_live: LivePoints | None = None
+        self.filter = PoseFilter(self.cfg.filter_accel) if self.cfg.filter_accel > 0 else None
 
     def reset(self, reference: ReferenceSurface) -> None:
         """A new reference: forget the track."""
@@ -399,6 +483,8 @@ class PoseTracker:
         self._last = None
         self._last_ok_t = None
         self._held = None
+        if self.filter is not None:
+            self.filter.reset()
 
     def _sigma_limit(self) -> float:
         return max(self.cfg.min_sigma_limit_mm, self.cfg.max_noise_ratio * self.ref.fit_sigma_mm)
@@ -485,7 +571,10 @@ class PoseTracker:
             self._last_ok_t = t_s
             motion = inverse(fit.ref_from_live)
             values = motion_to_table(motion, self.ref.tip_camera_mm, self.ref.table_plane)
-            res = PoseResult("ok", values, fit.rms_mm, fit, "", motion)
+            raw = values
+            if self.filter is not None:
+                values = PoseValues(*(float(v) for v in self.filter.update(values.as_array(), t_s)))
+            res = PoseResult("ok", values, fit.rms_mm, fit, "", motion, raw)
             self._held = res
             self.counts["ok"] += 1
             return res
@@ -494,6 +583,8 @@ class PoseTracker:
             return PoseResult("held", self._held.values, self._held.rms_mm, fit, reason,
                               self._held.camera_from_ref_motion)
         # Lost: the next fit starts afresh from the tip, wherever the head is now.
+        if self.filter is not None:
+            self.filter.reset()
         self._last_ok_t = None
         self._held = None
         self._last = None
