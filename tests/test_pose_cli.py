@@ -190,3 +190,20 @@ def test_a_sample_on_the_capture_key_takes_a_reference_live(tmp_path, recordings
     for r in table[50:]:
         assert abs(float(r["tz_mm"]) - 4.0) < 0.5, r
     assert pose_msgs and min(m["seq"] for m in pose_msgs) >= first_ok
+
+
+@pytest.mark.timeout(180)
+def test_the_rerun_view_shows_reference_live_face_residuals_and_six_series(tmp_path, recordings):
+    from .test_rerun import rrd_rows
+    proc = run_cli("--source", str(recordings["move"]), "--reference", str(recordings["ref"]),
+                   "--pose-csv", "pose.csv", "--fast", "--no-zenoh", "--rerun-save", "view.rrd",
+                   "--rerun-images-every", "10", cwd=tmp_path, timeout=150)
+    assert proc.returncode == 0, proc.stderr
+    got = rrd_rows(tmp_path / "view.rrd")
+    assert len(got["/world/reference_face"]) == 1 and len(got["/world/live_face"]) == 40
+    table = rows(tmp_path / "pose.csv")
+    for axis in AXES:
+        logged = {f: v[0] for f, v in got[f"/pose/{axis}"]}
+        assert sorted(logged) == list(range(40))
+        np.testing.assert_allclose([logged[i] for i in range(40)],
+                                   [float(r[axis]) for r in table], atol=1e-3)

@@ -121,6 +121,7 @@ class PoseOutput:
             check_compatible(reference, k, calibration, source_meta)
             self.tracker = PoseTracker(reference.surface, self.cfg)
         self.last: PoseResult | None = None
+        self._logged_reference: Reference | None = None
         self.register_ms: list[float] = []
         self._csv = None
         if args.pose_csv:
@@ -199,6 +200,14 @@ class PoseOutput:
     def _log(self, text: str) -> None:
         # Said once per event, even with --quiet: the reference changes what the pose means.
         print(f"tracker: {text}", file=sys.stderr, flush=True)
+
+    def log_rerun(self, rerun_log, pose: Pose) -> None:
+        """The reference when it is new, the six series and the live face with its residual."""
+        if self.reference is not None and self.reference is not self._logged_reference:
+            rerun_log.log_reference(self.reference.surface, pose.t_s, pose.seq)
+            self._logged_reference = self.reference
+        if self.tracker is not None:
+            rerun_log.log_pose(pose, self.last.fit if self.last is not None else None)
 
     def summary(self) -> str | None:
         if self.tracker is None:

@@ -308,13 +308,14 @@ def run(args: argparse.Namespace) -> int:
                 reading = to_reading(m)
                 for sink in sinks:
                     sink.publish(reading)
-                poses.process(frame, m)
+                pose = poses.process(frame, m)
                 if debug_csv is not None:
                     dbg = tracker.debug
                     debug_csv.write(m, sum(c.fit.accepted for c in dbg.candidates)
                                     if dbg.acquired else None)
                 if rerun_log is not None:
                     rerun_log.log_frame(frame, reading, tracker.debug)
+                    poses.log_rerun(rerun_log, pose)
                 progress.update(reading)
                 n += 1
                 if args.max_frames is not None and n >= args.max_frames:

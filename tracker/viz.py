@@ -16,6 +16,9 @@ CAMERA = "world/camera"
 NOSE_3D = "world/nose_points"
 HEIGHT = "height"
 CONTROL = "control"
+POSE = "pose"
+REFERENCE_3D = "world/reference_face"
+LIVE_3D = "world/live_face"
 
 STATUS_COLOURS = {"ok": (40, 170, 60), "held": (230, 160, 20), "lost": (220, 40, 40)}
 
@@ -72,6 +75,7 @@ def blueprint():
             ),
             rrb.Vertical(
                 rrb.TimeSeriesView(name="head height, mm", origin=HEIGHT),
+                rrb.TimeSeriesView(name="head pose, mm and deg", origin=POSE),
                 rrb.TimeSeriesView(name="controller", origin=CONTROL),
                 rrb.Horizontal(
                     rrb.Spatial3DView(name="nose region, camera frame (mm)", origin="world"),
@@ -250,6 +254,40 @@ class RerunLog:
             self.rec.log("events", rr.TextLog(f"frame {reading.seq}: {reading.status}",
                                               level="WARN" if reading.status != "ok" else "INFO"))
         self._last_status = reading.status
+
+    # -- the head pose -----------------------------------------------------------------------
+    def log_reference(self, surface, t_s: float, seq: int) -> None:
+        """The reference face (camera frame, mm), grey; logged again when a new one is taken."""
+        rr = self.rr
+        self.set_time(t_s, seq)
+        z = surface.depth_mm
+        vs, us = np.nonzero(np.isfinite(z))
+        vs, us = vs[::3], us[::3]
+        zz = z[vs, us].astype(np.float64)
+        k = surface.k
+        pts = np.column_stack([(us - k.cx) * zz / k.fx, (vs - k.cy) * zz / k.fy, zz])
+        self.rec.log(REFERENCE_3D, rr.Points3D(pts, radii=[0.5], colors=[(150, 150, 150)]))
+        self.rec.log("events", rr.TextLog(f"frame {seq}: new reference ({surface.n_face_px} face "
+                                          f"pixels)", level="INFO"))
+
+    def log_pose(self, pose, fit) -> None:
+        """The six pose series, and the live face points (camera frame) coloured by their
+        residual against the reference: green 0, red 3 sigma of a good fit or more, grey
+        unmatched."""
+        rr = self.rr
+        self.set_time(pose.t_s, pose.seq)
+        for name, v in zip(("tx_mm", "ty_mm", "tz_mm", "roll_deg", "pitch_deg", "yaw_deg"), pose.values()):
+            if v is not None:
+                self.rec.log(f"{POSE}/{name}", rr.Scalars([v]))
+        if fit is None or fit.points_mm is None:
+            self.rec.log(LIVE_3D, rr.Clear(recursive=False))
+            return
+        res = np.abs(fit.residual_mm)
+        scale = 3.0 * max(float(fit.sigma_mm), 0.3) if np.isfinite(fit.sigma_mm) else 3.0
+        a = np.clip(np.nan_to_num(res, nan=0.0) / scale, 0.0, 1.0)
+        colours = np.column_stack([255 * a, 200 * (1 - a), 40 * np.ones_like(a)]).astype(np.uint8)
+        colours[~np.isfinite(res)] = (110, 110, 110)
+        self.rec.log(LIVE_3D, rr.Points3D(fit.points_mm, radii=[0.6], colors=colours))
 
     # -- the controller ----------------------------------------------------------------------
     def log_control(self, t_s: float | None, *, setpoint_mm: float | None = None,

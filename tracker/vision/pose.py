@@ -260,6 +260,8 @@ class Fit:
     n_inliers: int
     iterations: int
     score: float = 0.0     # sum of robust weights: how much of the face agrees
+    points_mm: np.ndarray | None = None     # (N, 3) the live points of the last iteration, camera
+    residual_mm: np.ndarray | None = None   # (N,) their depth residuals, NaN where unmatched
 
 
 @dataclass
@@ -341,7 +343,7 @@ def _gn_step(ref: ReferenceSurface, p: np.ndarray, r: np.ndarray, t: np.ndarray,
         delta = -np.linalg.solve(h + 1e-6 * np.eye(6), g)
     except np.linalg.LinAlgError:
         return None
-    return delta, d, w, sigma
+    return delta, d, w, sigma, valid
 
 
 def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray, cfg: PoseConfig,
@@ -365,7 +367,9 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
         stages = [(p_all[::c_sub], n_iter, 4.0), (p_all, cfg.fine_iterations, 1.0)]
     it = 0
     d = w = np.zeros(0, np.float32)
+    valid = np.zeros(0, bool)
     sigma = float("nan")
+    p = p_all
     for p, stage_iterations, loose in stages:
         j = np.empty((p.shape[0], 6), np.float32)
         for _ in range(stage_iterations):
@@ -373,7 +377,7 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
             step = _gn_step(ref, p, r, t, it, cfg, zsig, j)
             if step is None:
                 return Fit(rigid(r, t), float("inf"), float("inf"), 0.0, 0, it)
-            delta, d, w, sigma = step
+            delta, d, w, sigma, valid = step
             dr = exp_so3(delta[:3])
             r = dr @ r
             t = dr @ t + delta[3:]
@@ -386,7 +390,8 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
     rms = float(np.sqrt(float(np.dot(w, d * d)) / max(sw, 1e-9))) if n_in else float("inf")
     per_px = float(live.step ** 2 * subsample)
     overlap = min(1.0, n_in * per_px / max(ref.n_face_px, 1))
-    return Fit(rigid(r, t), rms, sigma, float(overlap), n_in, it, sw * per_px)
+    return Fit(rigid(r, t), rms, sigma, float(overlap), n_in, it, sw * per_px,
+               p, np.where(valid, d, np.nan))
 
 
 # -- the pose filter ---------------------------------------------------------------------------
