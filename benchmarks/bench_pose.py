@@ -28,6 +28,7 @@ sys.path.insert(0, str(REPO))
 import numpy as np  # noqa: E402
 
 from tracker import reference as reference_cmd  # noqa: E402
+from tracker.errors import InputError  # noqa: E402
 from tracker.evaluate import evaluate  # noqa: E402
 from tracker.synth import HeadPose, KinectRig  # noqa: E402
 from tracker.synth.writer import synthesize  # noqa: E402
@@ -150,7 +151,12 @@ def main() -> int:
     all_ms_ok = True
     with tempfile.TemporaryDirectory() as tmp:
         for name, kw in scenes:
-            fig = scene_figures(name, kw, seconds, Path(tmp))
+            try:
+                fig = scene_figures(name, kw, seconds, Path(tmp))
+            except InputError as exc:
+                print(f"\n{name}: NOT measured: {exc}")
+                all_ms_ok = False
+                continue
             fails = check(fig)
             print(f"\n{name}: {fig.ok_frames} ok / {fig.held_frames} held / {fig.lost_frames} lost of "
                   f"{fig.frames};  registration p50 {fig.register_p50_ms:.2f} ms, p99 "
