@@ -9,7 +9,10 @@ from ..errors import InputError
 SCENES: dict[str, dict] = {
     # Today's scenes, with the procedural mannequin.
     "supine": {},
-    "supine-near": {"camera_height_mm": 600.0},
+    # The camera as near as a Kinect v1 reads the nose (~405 mm from it), and 600 mm from the
+    # nose (a camera 600 mm above the table would put the nose in the 400 mm dead zone).
+    "supine-near": {"camera_height_mm": 650.0},
+    "supine-600-from-nose": {"camera_distance_mm": 600.0},
     "supine-far-tilted": {"camera_height_mm": 1000.0, "tilt_deg": 5.0, "tilt_axis_deg": 30.0},
     "flexion": {"motion": "flexion", "camera_height_mm": 800.0},
     "slide": {"motion": "slide", "camera_height_mm": 900.0, "tilt_deg": 3.0},
@@ -21,6 +24,7 @@ SCENES: dict[str, dict] = {
     "scan-far-tilted": {"face": "scan", "camera_height_mm": 1000.0, "tilt_deg": 5.0},
     "scan-turned": {"face": "scan", "head_yaw_deg": 25.0, "head_pitch_deg": -10.0},
     "scan-blanket-hand": {"face": "scan", "blanket": True, "hand_near_face": True},
+    "scan-small-far": {"face": "scan", "face_width_mm": 135.0, "camera_height_mm": 950.0},
     # The anthropometric parametric face: small and large noses, narrow and wide faces, turned.
     "param-small-nose": {"face": "param", "nose_mm": 12.0, "face_width_mm": 130.0},
     "param-large-nose": {"face": "param", "nose_mm": 30.0, "face_width_mm": 160.0,
@@ -33,6 +37,8 @@ SCENES: dict[str, dict] = {
                          "clip_mm": 1100.0, "hand_near_face": True},
     "seated-pitched-up": {"scene": "seated", "face": "scan", "camera_distance_mm": 880.0,
                           "clip_mm": 1100.0, "head_pitch_deg": 20.0},
+    "seated-large-head": {"scene": "seated", "face": "scan", "face_width_mm": 165.0,
+                          "camera_distance_mm": 820.0, "clip_mm": 1100.0},
     "seated-param": {"scene": "seated", "face": "param", "nose_mm": 16.0, "face_width_mm": 145.0,
                      "camera_distance_mm": 900.0, "clip_mm": 1150.0, "head_yaw_deg": 15.0},
     # Six degrees of freedom (+-12 mm, +-5 deg on every axis), for the head-pose registration.
