@@ -36,6 +36,8 @@ class PoseFigures:
     register_p50_ms: float
     register_p99_ms: float
     reference: str
+    register_cpu_p50_ms: float = float("nan")
+    register_cpu_p99_ms: float = float("nan")
 
     def lines(self) -> list[str]:
         out = [f"pose reference       {self.reference}",
@@ -49,7 +51,8 @@ class PoseFigures:
                     "  bias     " + "".join(f"{v:+11.3f}" for v in self.bias),
                     "  sigma    " + "".join(f"{v:11.3f}" for v in self.sigma),
                     "  max|e-b| " + "".join(f"{v:11.3f}" for v in self.max_dev)]
-        out.append(f"registration / frame p50 {self.register_p50_ms:.3f} ms   p99 {self.register_p99_ms:.3f} ms")
+        out.append(f"registration / frame p50 {self.register_p50_ms:.3f} ms   p99 {self.register_p99_ms:.3f} ms"
+                   f"   (CPU p50 {self.register_cpu_p50_ms:.3f} ms   p99 {self.register_cpu_p99_ms:.3f} ms)")
         return out
 
 
@@ -77,7 +80,8 @@ class PoseEvaluation:
         self._t0: float | None = None
         self.errors: list[np.ndarray] = []
         self.status: list[str] = []
-        self.ms: list[float] = []
+        self.ms: list[float] = []        # wall clock per frame
+        self.cpu_ms: list[float] = []    # this thread's CPU time per frame (other load left out)
 
     def feed(self, frame: Frame, m) -> None:
         if frame.truth_camera_from_head is None:
@@ -85,9 +89,10 @@ class PoseEvaluation:
         if self.tracker is None:
             self._capture(frame, m)
             return
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.thread_time()
         res = self.tracker.process(frame.depth_mm, frame.t_s, m.tip_uv if m.status == "ok" else None)
         self.ms.append(1e3 * (time.perf_counter() - t0))
+        self.cpu_ms.append(1e3 * (time.thread_time() - c0))
         self.status.append(res.status)
         if res.status == "ok":
             self.errors.append(res.values.as_array() - true_pose(self.reference, frame.truth_camera_from_head))
@@ -130,6 +135,8 @@ class PoseEvaluation:
             sigma = [float(x) for x in (e.std(axis=0, ddof=1) if len(e) > 1 else np.zeros(6))]
             dev = [float(x) for x in np.abs(e - b).max(axis=0)]
         ms = np.array(self.ms) if self.ms else np.zeros(1)
+        cpu = np.array(self.cpu_ms) if self.cpu_ms else np.zeros(1)
         return PoseFigures(len(st), int((st == "ok").sum()), int((st == "held").sum()),
                            int((st == "lost").sum()), bias, sigma, dev,
-                           float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), self.note)
+                           float(np.percentile(ms, 50)), float(np.percentile(ms, 99)), self.note,
+                           float(np.percentile(cpu, 50)), float(np.percentile(cpu, 99)))

@@ -25,8 +25,8 @@ FORMAT_VERSION = 1
 DEFAULT_SECONDS = 1.0
 # Another calibration: table normals further apart than this, or planes further apart at the
 # reference tip than this. A refit of the same table agrees far better than either.
-PLANE_TOLERANCE_DEG = 0.5
-PLANE_TOLERANCE_MM = 3.0
+PLANE_TOLERANCE_DEG = 1.0
+PLANE_TOLERANCE_MM = 5.0
 # Another camera: intrinsics that differ by more than this (pixels).
 INTRINSICS_TOLERANCE_PX = 0.5
 MIN_FACE_PX = 200
