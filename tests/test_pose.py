@@ -156,3 +156,45 @@ def test_a_hand_over_the_face_is_held_then_lost_and_the_face_comes_back(tmp_path
     after = _pose_rows(tmp_path / "p.csv")[32:]
     assert all(r["status"] == "ok" for r in after)
     assert all(abs(float(r["tz_mm"]) - 2.0) < 0.4 for r in after)
+
+
+@pytest.mark.timeout(120)
+def test_without_a_tip_from_the_detector_the_fit_starts_where_the_reference_was(rig_and_reference):
+    rig, ref = rig_and_reference
+    pose = HeadPose(lift_mm=3.0, tx_mm=-4.0, pitch_deg=2.0)
+    d, _, _ = rig.render(pose, colour=False)
+    res = P.PoseTracker(ref).process(d, 0.0, None)
+    assert res.status == "ok", res.reason
+    truth = P.motion_to_table(rig.camera_from_head(pose) @ P.inverse(rig.camera_from_head(HeadPose())),
+                              ref.tip_camera_mm, ref.table_plane).as_array()
+    np.testing.assert_allclose(res.values.as_array(), truth, atol=0.4)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("scene", [{"camera_height_mm": 750.0},
+                                   {"scene": "seated", "camera_distance_mm": 850.0, "clip_mm": 1100.0}])
+def test_two_poses_of_the_scanned_head_12_deg_apart_from_a_fresh_start(scene):
+    """The relative rotation between two single frames of a real head scan, no track."""
+    rig = KinectRig(face="scan", seed=9, **scene)
+    k = rig.intrinsics
+    calib = Calibration(rig.table_plane, "rig")
+    rng = np.random.default_rng(2)
+    for _ in range(2):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        a = HeadPose(roll_deg=float(rng.uniform(-3, 3)))
+        rb = P.exp_so3(np.radians(12.0) * axis) @ P.rotation_rpy_deg(a.roll_deg, 0.0, 0.0)
+        roll, pitch, yaw = P.rpy_deg(rb)
+        b = HeadPose(roll_deg=roll, pitch_deg=pitch, yaw_deg=yaw, tx_mm=3.0, slide_mm=-4.0)
+        da, _, _ = rig.render(a, colour=False)
+        db, _, _ = rig.render(b, colour=False)
+        ma = HeightTracker(k, calib).process(Frame(0, 0.0, da))
+        mb = HeightTracker(k, calib).process(Frame(0, 0.0, db))
+        assert ma.tip_uv is not None
+        ref = P.average_surface([da], k, [ma.tip_uv], rig.table_plane)
+        res = P.PoseTracker(ref).process(db, 0.0, mb.tip_uv)
+        assert res.status == "ok", res.reason
+        true = rig.camera_from_head(b) @ np.linalg.inv(rig.camera_from_head(a))
+        assert P.rotation_angle_deg(res.camera_from_ref_motion[:3, :3].T @ true[:3, :3]) < 1.5
+        assert abs(P.rotation_angle_deg(res.camera_from_ref_motion[:3, :3]) - 12.0) < 1.5

@@ -528,6 +528,28 @@ class PoseTracker:
                 out.append(turn @ base)
         return out
 
+    def _project(self, p: np.ndarray) -> tuple[float, float] | None:
+        k = self.ref.k
+        if not p[2] > 0:
+            return None
+        return (k.fx * p[0] / p[2] + k.cx, k.fy * p[1] / p[2] + k.cy)
+
+    def _seed(self, depth_mm: np.ndarray, uv: tuple[float, float] | None):
+        """(pixel, camera point (3,) mm) of the surface at pixel uv, or None (off the image or
+        no reading there)."""
+        if uv is None:
+            return None
+        k = self.ref.k
+        if not (0 <= uv[0] < k.width and 0 <= uv[1] < k.height):
+            return None
+        p = surface_point(depth_mm, k, uv[0], uv[1])
+        return None if p is None else (uv, p)
+
+    def _live(self, depth_mm: np.ndarray, seed) -> LivePoints | None:
+        live = live_points(depth_mm, self.ref.k, seed[0], float(seed[1][2]), self.cfg)
+        self.last_live = live
+        return live if live.points.shape[0] >= 50 else None
+
     def _acquire(self, live: LivePoints, live_tip: np.ndarray | None) -> Fit:
         """Coarse fits from every start on a quarter of the points, the best refined fully."""
         self.counts["acquisitions"] += 1
@@ -541,35 +563,42 @@ class PoseTracker:
     def process(self, depth_mm: np.ndarray, t_s: float, tip_uv: tuple[float, float] | None) -> PoseResult:
         """One frame (H, W) uint16 mm at t_s; `tip_uv` is the perception core's nose tip pixel
         (None: predicted from the last pose)."""
-        k = self.ref.k
         cfg = self.cfg
-        live_tip = None
-        uv = tip_uv
-        if uv is not None:
-            iu, iv = int(round(uv[0])), int(round(uv[1]))
-            if 0 <= iu < k.width and 0 <= iv < k.height:
-                patch = depth_mm[max(0, iv - 2):iv + 3, max(0, iu - 2):iu + 3]
-                zt = float(np.median(patch[patch > 0])) if np.any(patch > 0) else 0.0
-                if zt > 0:
-                    live_tip = np.array([(uv[0] - k.cx) / k.fx * zt, (uv[1] - k.cy) / k.fy * zt, zt])
-        if live_tip is None and self._last is not None:
-            live_tip = inverse(self._last)[:3, :3] @ self.ref.tip_camera_mm + inverse(self._last)[:3, 3]
-            uv = (k.fx * live_tip[0] / live_tip[2] + k.cx, k.fy * live_tip[1] / live_tip[2] + k.cy)
+        tracking = self._last is not None and self._last_ok_t is not None
+        perceived = self._seed(depth_mm, tip_uv)
+        predicted = None
+        if self._last is not None:
+            m = inverse(self._last)
+            predicted = self._seed(depth_mm, self._project(m[:3, :3] @ self.ref.tip_camera_mm + m[:3, 3]))
         fit, reason = None, "no face"
-        if live_tip is not None and uv is not None:
-            live = live_points(depth_mm, k, uv, float(live_tip[2]), cfg)
-            self.last_live = live
-            if live.points.shape[0] >= 50:
-                tracking = self._last is not None and self._last_ok_t is not None
-                fit = register(self.ref, live, self._last, cfg) if tracking else None
-                reason = self._judge(fit, self._last) if fit is not None else "not tracking"
-                if reason:
-                    fit = self._acquire(live, live_tip)
-                    reason = self._judge(fit, self._last if tracking else None)
-                    if reason and tracking:
-                        # A failed re-acquisition that ran far from the track: judge it freely
-                        # only once the track is lost.
-                        pass
+        if tracking and (perceived or predicted):
+            live = self._live(depth_mm, perceived or predicted)
+            if live is not None:
+                fit = register(self.ref, live, self._last, cfg)
+                reason = self._judge(fit, self._last)
+        if fit is None or reason:
+            # (Re-)acquire around the perceived tip, else where the track predicts it; with no
+            # track, also where the reference's tip was (a detector that missed the nose, or
+            # picked something else, must not lose a head that is where it was set up).
+            seeds = [sd for sd in (perceived, predicted if tracking else None) if sd is not None][:1]
+            if not tracking:
+                at_ref = self._seed(depth_mm, self._project(self.ref.tip_camera_mm))
+                if at_ref is not None and (not seeds or np.linalg.norm(seeds[0][1] - self.ref.tip_camera_mm) > 30.0):
+                    seeds.append((at_ref[0], self.ref.tip_camera_mm.copy()))
+            best = None
+            for seed in seeds:
+                live = self._live(depth_mm, seed)
+                if live is None:
+                    continue
+                f = self._acquire(live, seed[1])
+                r = self._judge(f, self._last if tracking else None)
+                if not r:
+                    best = (f, r)
+                    break
+                if best is None or f.score > best[0].score:
+                    best = (f, r)
+            if best is not None:
+                fit, reason = best
         self.last_fit = fit
         if fit is not None and not reason:
             self._last = fit.ref_from_live
