@@ -89,6 +89,9 @@ def test_a_broken_reference_is_refused_with_one_line(tmp_path, files):
     line = one_error_line(run_cli("--source", str(files["still"]), "--reference",
                                   str(tmp_path / "none.npz"), "--no-zenoh", cwd=tmp_path))
     assert "no such reference file" in line
+    line = one_error_line(run_cli("--source", str(files["still"]), "--reference",
+                                  str(files["still"]), "--no-zenoh", cwd=tmp_path))
+    assert "is a recording, not a reference" in line
 
 
 @pytest.mark.timeout(180)

@@ -163,6 +163,8 @@ def _broken(path: Path, what: str) -> BadReference:
 def load(path: str | os.PathLike) -> Reference:
     """Read and check a reference file; a broken one raises InputError saying what is wrong."""
     p = Path(path)
+    if p.is_dir():
+        raise BadReference(f"{p}: is a directory, not a reference file")
     if not p.is_file():
         raise BadReference(f"{p}: no such reference file")
     try:
@@ -173,6 +175,9 @@ def load(path: str | os.PathLike) -> Reference:
     need = ("format", "format_version", "depth_mm", "intrinsics", "image_size", "table_plane",
             "tip_camera_mm", "noise_mm", "n_frames", "t_s", "meta")
     missing = [n for n in need if n not in data]
+    if missing and "timestamps" in data and "depth" in data:
+        raise _broken(p, "it is a recording, not a reference: take one with `tracker reference "
+                         f"--source {p} --out REF.npz`")
     if missing:
         raise _broken(p, f"missing {', '.join(missing)}")
     if str(data["format"]) != FORMAT:
