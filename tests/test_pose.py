@@ -198,3 +198,22 @@ def test_two_poses_of_the_scanned_head_12_deg_apart_from_a_fresh_start(scene):
         true = rig.camera_from_head(b) @ np.linalg.inv(rig.camera_from_head(a))
         assert P.rotation_angle_deg(res.camera_from_ref_motion[:3, :3].T @ true[:3, :3]) < 1.5
         assert abs(P.rotation_angle_deg(res.camera_from_ref_motion[:3, :3]) - 12.0) < 1.5
+
+
+def test_the_pose_filter_quiets_noise_but_passes_a_real_move_at_once():
+    rng = np.random.default_rng(0)
+    f = P.PoseFilter(30.0)
+    noise = np.array([0.2, 0.2, 0.05, 0.1, 0.1, 0.1])
+    out = [f.update(rng.normal(0.0, noise), i / 30) for i in range(120)]
+    quiet = np.array(out[60:]).std(axis=0)
+    ratio = quiet / noise
+    # Smoothed by each axis's own noise: the noisiest most, the well-measured height least.
+    assert np.all(ratio[:2] < 0.6) and np.all(ratio[3:] < 0.9), ratio
+    assert ratio[2] > 0.6 and ratio[2] > ratio[:2].max(), ratio
+    # A sudden 3 mm lift and 2 deg turn: through in the same frame, not after a lag.
+    step = np.array([0.0, 0.0, 3.0, 0.0, 2.0, 0.0])
+    jumped = f.update(step + rng.normal(0.0, noise), 120 / 30)
+    assert abs(jumped[2] - 3.0) < 0.3 and abs(jumped[4] - 2.0) < 0.4, jumped
+    # A gap in the frames starts it afresh: the first value after it is the measurement.
+    z = np.arange(6.0)
+    np.testing.assert_array_equal(f.update(z, 130 / 30), z)
