@@ -13,7 +13,7 @@ from tracker.synth import HeadPose, KinectRig
 from tracker.vision import pose as P
 from tracker.vision.pipeline import HeightTracker
 
-from .pose_recordings import hand_over_face, write_pose_recording
+from .pose_recordings import write_pose_recording
 from .util import run_cli
 
 
@@ -136,11 +136,9 @@ def test_a_30_degree_turn_in_one_frame_is_never_an_ok_wrong_pose(tmp_path, still
 @pytest.mark.slow
 @pytest.mark.timeout(300)
 def test_a_hand_over_the_face_is_held_then_lost_and_the_face_comes_back(tmp_path, still_reference):
-    poses = [HeadPose()] * 6 + [HeadPose(lift_mm=2.0)] * 34
-    covered = range(6, 28)
-    rec = write_pose_recording(
-        tmp_path / "hand.npz", poses,
-        paint=lambda i, d, rig, pose: hand_over_face(d, rig, pose, seed=i) if i in covered else None)
+    # The hand (the synthetic Kinect's) covers the face at rest; then it goes and the head lifts.
+    poses = [HeadPose()] * 28 + [HeadPose(lift_mm=2.0)] * 12
+    rec = write_pose_recording(tmp_path / "hand.npz", poses, covered=range(6, 28))
     proc = run_cli("--source", str(rec), "--reference", str(still_reference), "--pose-csv", "p.csv",
                    "--fast", "--no-zenoh", "--quiet", "--lost-after-s", "0.4", cwd=tmp_path,
                    timeout=240)
