@@ -36,7 +36,7 @@ from tracker.vision import pose as P  # noqa: E402
 
 # name, synthesize() keywords (the face kinds of the perception issue, camera 600-1000 mm)
 SCENES = [
-    ("mannequin-600", {"camera_height_mm": 600.0}),
+    ("mannequin-650", {"camera_height_mm": 650.0}),   # the nose at 405 mm: the Kinect's near limit
     ("mannequin-710", {}),
     ("mannequin-1000-tilt5", {"camera_height_mm": 1000.0, "tilt_deg": 5.0, "tilt_axis_deg": 30.0}),
     ("scan-800", {"face": "scan", "camera_height_mm": 800.0}),

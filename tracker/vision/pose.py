@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import cv2
 import numpy as np
@@ -151,6 +151,7 @@ def face_mask(depth_mm: np.ndarray, k: Intrinsics, tip_camera_mm: np.ndarray,
     v = (np.arange(k.height) - k.cy) / k.fy
     tx, ty, tz = (float(c) for c in tip_camera_mm)
     d2 = (u[None, :] * z - tx) ** 2 + (v[:, None] * z - ty) ** 2 + (z - tz) ** 2
+    # Nothing of a face stands 30 mm before its nose tip (a hand would).
     return (z > 0) & (d2 <= cfg.face_radius_mm ** 2) & (z - tz <= cfg.face_depth_mm) & (z - tz >= -30.0)
 
 
@@ -270,7 +271,6 @@ class LivePoints:
 
     points: np.ndarray
     step: int
-    pixels: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.int32))  # (N, 2) u, v
 
 
 def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float], tip_z_mm: float,
@@ -295,7 +295,7 @@ def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float]
     pts[:, 0] = (uu - k.cx) / k.fx * zz
     pts[:, 1] = (vv - k.cy) / k.fy * zz
     pts[:, 2] = zz
-    return LivePoints(pts, step, np.stack([uu, vv], axis=1).astype(np.int32))
+    return LivePoints(pts, step)
 
 
 def _gn_step(ref: ReferenceSurface, p: np.ndarray, r: np.ndarray, t: np.ndarray, it: int,
