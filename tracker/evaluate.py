@@ -73,7 +73,10 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
     from .reference import load as load_reference
     reference = load_reference(args.reference) if getattr(args, "reference", None) else None
     with NpzSource(path) as source:
-        tracker, frames = open_tracker(args, source, iter(source.frames()))
+        from .calibration import Calibration
+        fallback = reference and Calibration(reference.table_plane,
+                                             f"the reference's ({reference.calibration_origin})")
+        tracker, frames = open_tracker(args, source, iter(source.frames()), fallback)
         poses = None
         if source.reader.header.truth_camera_from_head is not None or reference is not None:
             poses = PoseEvaluation(tracker.k, tracker.calibration, reference,
