@@ -569,7 +569,12 @@ class PoseTracker:
         predicted = None
         if self._last is not None:
             m = inverse(self._last)
-            predicted = self._seed(depth_mm, self._project(m[:3, :3] @ self.ref.tip_camera_mm + m[:3, 3]))
+            # Where the track puts the tip, whether or not the camera reads it (a nose nearer
+            # than the Kinect's 400 mm, a hole at the tip).
+            tip = m[:3, :3] @ self.ref.tip_camera_mm + m[:3, 3]
+            uv = self._project(tip)
+            if uv is not None and 0 <= uv[0] < self.ref.k.width and 0 <= uv[1] < self.ref.k.height:
+                predicted = (uv, tip)
         fit, reason = None, "no face"
         if tracking and (perceived or predicted):
             live = self._live(depth_mm, perceived or predicted)
@@ -582,9 +587,9 @@ class PoseTracker:
             # picked something else, must not lose a head that is where it was set up).
             seeds = [sd for sd in (perceived, predicted if tracking else None) if sd is not None][:1]
             if not tracking:
-                at_ref = self._seed(depth_mm, self._project(self.ref.tip_camera_mm))
-                if at_ref is not None and (not seeds or np.linalg.norm(seeds[0][1] - self.ref.tip_camera_mm) > 30.0):
-                    seeds.append((at_ref[0], self.ref.tip_camera_mm.copy()))
+                at_ref = (self._project(self.ref.tip_camera_mm), self.ref.tip_camera_mm.copy())
+                if not seeds or np.linalg.norm(seeds[0][1] - self.ref.tip_camera_mm) > 30.0:
+                    seeds.append(at_ref)
             best = None
             for seed in seeds:
                 live = self._live(depth_mm, seed)
