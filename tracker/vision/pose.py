@@ -20,8 +20,8 @@ _DISPARITY_SIGMA_PX = 0.09
 class PoseConfig:
     """Limits of the registration. Distances mm, angles deg."""
 
-    face_radius_mm: float = 95.0       # the face: surface within this of the nose tip ...
-    face_depth_mm: float = 70.0        # ... and at most this far behind it along the view
+    face_radius_mm: float = 110.0      # the face: surface within this of the nose tip ...
+    face_depth_mm: float = 90.0        # ... and at most this far behind it along the view
     target_points: int = 5000          # live points per frame (the crop is subsampled to this)
     max_iterations: int = 12           # coarse iterations at most (then the fine ones)
     coarse_subsample: int = 4          # the coarse iterations use every 4th live point
