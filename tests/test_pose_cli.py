@@ -207,3 +207,23 @@ def test_the_rerun_view_shows_reference_live_face_residuals_and_six_series(tmp_p
         assert sorted(logged) == list(range(40))
         np.testing.assert_allclose([logged[i] for i in range(40)],
                                    [float(r[axis]) for r in table], atol=1e-3)
+
+
+@pytest.mark.timeout(180)
+def test_two_single_frames_of_a_seated_head_give_their_relative_rotation(tmp_path):
+    """A reference from one frame, a second frame 11 deg away: the CLI path of the check on
+    real frames (the scanned head, seated, background beyond 1.1 m removed)."""
+    kw = dict(face="scan", scene="seated", camera_distance_mm=850.0, clip_mm=1100.0)
+    a = write_pose_recording(tmp_path / "a.npz", [HeadPose(roll_deg=2.0)], seed=1, **kw)
+    b = write_pose_recording(tmp_path / "b.npz", [HeadPose(roll_deg=-6.0, yaw_deg=8.0, tx_mm=4.0)],
+                             seed=2, **kw)
+    proc = run_cli("reference", "--source", str(a), "--out", "a-ref.npz", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("--source", str(b), "--reference", "a-ref.npz", "--pose-csv", "ab.csv",
+                   "--no-zenoh", "--fast", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    (row,) = rows(tmp_path / "ab.csv")
+    assert row["status"] == "ok"
+    measured = P.rotation_rpy_deg(*(float(row[a]) for a in ("roll_deg", "pitch_deg", "yaw_deg")))
+    true = P.rotation_rpy_deg(-8.0, 0.0, 8.0)
+    assert P.rotation_angle_deg(measured.T @ true) < 1.5
