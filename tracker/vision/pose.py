@@ -502,6 +502,8 @@ class PoseTracker:
         limit = self._sigma_limit()
         if not fit.sigma_mm <= limit:
             return f"residual sigma {fit.sigma_mm:.2f} mm > {limit:.2f} mm"
+        if not fit.rms_mm <= limit:
+            return f"inlier rms {fit.rms_mm:.2f} mm > {limit:.2f} mm"
         if start is not None:
             step = fit.ref_from_live @ inverse(start)
             if (rotation_angle_deg(step[:3, :3]) > cfg.max_step_deg
