@@ -1,0 +1,217 @@
+"""Head pose by registration: the table-frame pose, the fit on Kinect frames, poor fits refused."""
+
+from __future__ import annotations
+
+import csv
+
+import numpy as np
+import pytest
+
+from tracker.calibration import Calibration
+from tracker.recording import Frame, RecordingReader
+from tracker.synth import HeadPose, KinectRig
+from tracker.vision import pose as P
+from tracker.vision.pipeline import HeightTracker
+
+from .pose_recordings import write_pose_recording
+from .util import run_cli
+
+
+def test_rpy_and_table_frame_round_trip():
+    r = P.rotation_rpy_deg(3.0, -4.0, 5.0)
+    np.testing.assert_allclose(P.rpy_deg(r), (3.0, -4.0, 5.0), atol=1e-9)
+    plane = np.array([0.05, -0.1, -0.99373, 700.0])
+    plane[:3] /= np.linalg.norm(plane[:3])
+    c = P.table_from_camera(plane)
+    np.testing.assert_allclose(c @ c.T, np.eye(3), atol=1e-12)
+    np.testing.assert_allclose(c[2], plane[:3], atol=1e-12)        # z: the table normal
+    # x: the camera's X projected on the table (in the plane of X and the normal, toward X).
+    assert abs(c[0] @ np.cross(plane[:3], [1.0, 0.0, 0.0])) < 1e-12 and c[0, 0] > 0
+    tip = np.array([10.0, -30.0, 480.0])
+    v = P.PoseValues(1.5, -2.0, 8.0, 2.0, -3.0, 4.5)
+    m = P.table_to_motion(v, tip, plane)
+    np.testing.assert_allclose(P.motion_to_table(m, tip, plane).as_array(), v.as_array(), atol=1e-9)
+    # The translation is the tip's displacement in the table frame: tz is the change in height.
+    moved_tip = m[:3, :3] @ tip + m[:3, 3]
+    height = lambda p: plane[:3] @ p + plane[3]  # noqa: E731
+    assert abs(height(moved_tip) - height(tip) - 8.0) < 1e-9
+
+
+@pytest.fixture(scope="module")
+def rig_and_reference():
+    rig = KinectRig(seed=4)
+    k = rig.intrinsics
+    ht = HeightTracker(k, Calibration(rig.table_plane, "rig"))
+    depths, tips = [], []
+    for i in range(8):
+        d, _, _ = rig.render(HeadPose(), colour=False)
+        m = ht.process(Frame(i, i / 30, d))
+        depths.append(d)
+        tips.append(m.tip_uv)
+    ref = P.average_surface(depths, k, tips, rig.table_plane)
+    return rig, ref
+
+
+@pytest.mark.timeout(120)
+def test_registration_follows_six_degrees_of_freedom(rig_and_reference):
+    rig, ref = rig_and_reference
+    rest = rig.camera_from_head(HeadPose())
+    tracker = P.PoseTracker(ref)
+    target = HeadPose(lift_mm=6.0, slide_mm=-8.0, tx_mm=5.0, roll_deg=3.0, pitch_deg=-4.0, yaw_deg=4.0)
+    ht = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "rig"))
+    for i, a in enumerate(np.linspace(0.0, 1.0, 12)):
+        pose = HeadPose(**{f: a * getattr(target, f) for f in ("lift_mm", "slide_mm", "tx_mm",
+                                                                "roll_deg", "pitch_deg", "yaw_deg")})
+        d, _, _ = rig.render(pose, colour=False)
+        m = ht.process(Frame(i, i / 30, d))
+        res = tracker.process(d, i / 30, m.tip_uv)
+        assert res.status == "ok", res.reason
+        truth = P.motion_to_table(rig.camera_from_head(pose) @ P.inverse(rest), ref.tip_camera_mm,
+                                  ref.table_plane).as_array()
+        err = res.values.as_array() - truth
+        assert np.all(np.abs(err[:3]) < 0.5) and np.all(np.abs(err[3:]) < 0.4), (i, err)
+    # The rig's world frame is the table frame here (no tilt): the pose reads as set.
+    np.testing.assert_allclose(res.values.as_array(), [5.0, -8.0, 6.0, 3.0, -4.0, 4.0], atol=0.5)
+
+
+def _pose_rows(path):
+    with open(path, newline="") as fp:
+        return list(csv.DictReader(fp))
+
+
+@pytest.fixture(scope="module")
+def still_reference(tmp_path_factory):
+    """A reference file taken by `tracker reference` from a still head (another noise seed)."""
+    folder = tmp_path_factory.mktemp("poseref")
+    rec = write_pose_recording(folder / "still.npz", [HeadPose()] * 12, seed=3)
+    ref = folder / "rest-ref.npz"
+    proc = run_cli("reference", "--source", str(rec), "--out", str(ref), "--seconds", "0.35",
+                   "--quiet", timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return ref
+
+
+def _errors(rec, rows, ref):
+    """Per row: measured - true (6,) against reference `ref` (taken at rest), NaN when not ok."""
+    with RecordingReader(rec) as r:
+        truth = r.header.truth_camera_from_head
+    out = []
+    for row in rows:
+        if row["status"] != "ok":
+            out.append(np.full(6, np.nan))
+            continue
+        motion = truth[int(row["seq"])] @ P.inverse(truth[0])
+        t = P.motion_to_table(motion, ref.surface.tip_camera_mm, ref.table_plane).as_array()
+        out.append(np.array([float(row[f]) for f in ("tx_mm", "ty_mm", "tz_mm", "roll_deg",
+                                                        "pitch_deg", "yaw_deg")]) - t)
+    return np.array(out)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("axis", ["roll_deg", "pitch_deg"])
+def test_a_30_degree_turn_in_one_frame_is_never_an_ok_wrong_pose(tmp_path, still_reference, axis):
+    from tracker import reference
+    ref = reference.load(still_reference)
+    poses = [HeadPose()] * 8 + [HeadPose(**{axis: 30.0})] * 40
+    rec = write_pose_recording(tmp_path / "jump.npz", poses)
+    proc = run_cli("--source", str(rec), "--reference", str(still_reference), "--pose-csv", "p.csv",
+                   "--fast", "--no-zenoh", "--quiet", "--lost-after-s", "0.5", cwd=tmp_path,
+                   timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    rows = _pose_rows(tmp_path / "p.csv")
+    assert len(rows) == len(poses)
+    status = [r["status"] for r in rows]
+    assert status[:8] == ["ok"] * 8
+    # Right after the turn: the last pose is held (the jump is not the head's), then lost.
+    assert status[8] == "held"
+    first_lost = status.index("lost")
+    assert set(status[8:first_lost]) == {"held"} and 0.45 <= (first_lost - 7) / 30 <= 0.6
+    # Whatever is `ok` after the turn is the true pose, never a wrong local minimum.
+    err = _errors(rec, rows, ref)
+    ok = np.array(status) == "ok"
+    assert np.all(np.abs(err[ok][:, :3]) < 1.0) and np.all(np.abs(err[ok][:, 3:]) < 1.0), err[ok]
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+def test_a_hand_over_the_face_is_held_then_lost_and_the_face_comes_back(tmp_path, still_reference):
+    # The hand (the synthetic Kinect's) covers the face at rest; then it goes and the head lifts.
+    poses = [HeadPose()] * 28 + [HeadPose(lift_mm=2.0)] * 12
+    rec = write_pose_recording(tmp_path / "hand.npz", poses, covered=range(6, 28))
+    proc = run_cli("--source", str(rec), "--reference", str(still_reference), "--pose-csv", "p.csv",
+                   "--fast", "--no-zenoh", "--quiet", "--lost-after-s", "0.4", cwd=tmp_path,
+                   timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    status = [r["status"] for r in _pose_rows(tmp_path / "p.csv")]
+    assert status[:6] == ["ok"] * 6
+    during = status[6:28]
+    assert "ok" not in during, during
+    n_held = during.index("lost")
+    assert set(during[:n_held]) == {"held"} and 11 <= n_held <= 13, during   # 0.4 s at 30 Hz
+    assert set(during[n_held:]) == {"lost"}
+    # The hand gone, the face is found again and the lift reads as the change in height.
+    after = _pose_rows(tmp_path / "p.csv")[32:]
+    assert all(r["status"] == "ok" for r in after)
+    assert all(abs(float(r["tz_mm"]) - 2.0) < 0.4 for r in after)
+
+
+@pytest.mark.timeout(120)
+def test_without_a_tip_from_the_detector_the_fit_starts_where_the_reference_was(rig_and_reference):
+    rig, ref = rig_and_reference
+    pose = HeadPose(lift_mm=3.0, tx_mm=-4.0, pitch_deg=2.0)
+    d, _, _ = rig.render(pose, colour=False)
+    res = P.PoseTracker(ref).process(d, 0.0, None)
+    assert res.status == "ok", res.reason
+    truth = P.motion_to_table(rig.camera_from_head(pose) @ P.inverse(rig.camera_from_head(HeadPose())),
+                              ref.tip_camera_mm, ref.table_plane).as_array()
+    np.testing.assert_allclose(res.values.as_array(), truth, atol=0.4)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(300)
+@pytest.mark.parametrize("scene", [{"camera_height_mm": 750.0},
+                                   {"scene": "seated", "camera_distance_mm": 850.0, "clip_mm": 1100.0}])
+def test_two_poses_of_the_scanned_head_12_deg_apart_from_a_fresh_start(scene):
+    """The relative rotation between two single frames of a real head scan, no track."""
+    rig = KinectRig(face="scan", seed=9, **scene)
+    k = rig.intrinsics
+    calib = Calibration(rig.table_plane, "rig")
+    rng = np.random.default_rng(2)
+    for _ in range(2):
+        axis = rng.normal(size=3)
+        axis /= np.linalg.norm(axis)
+        a = HeadPose(roll_deg=float(rng.uniform(-3, 3)))
+        rb = P.exp_so3(np.radians(12.0) * axis) @ P.rotation_rpy_deg(a.roll_deg, 0.0, 0.0)
+        roll, pitch, yaw = P.rpy_deg(rb)
+        b = HeadPose(roll_deg=roll, pitch_deg=pitch, yaw_deg=yaw, tx_mm=3.0, slide_mm=-4.0)
+        da, _, _ = rig.render(a, colour=False)
+        db, _, _ = rig.render(b, colour=False)
+        ma = HeightTracker(k, calib).process(Frame(0, 0.0, da))
+        mb = HeightTracker(k, calib).process(Frame(0, 0.0, db))
+        assert ma.tip_uv is not None
+        ref = P.average_surface([da], k, [ma.tip_uv], rig.table_plane)
+        res = P.PoseTracker(ref).process(db, 0.0, mb.tip_uv)
+        assert res.status == "ok", res.reason
+        true = rig.camera_from_head(b) @ np.linalg.inv(rig.camera_from_head(a))
+        assert P.rotation_angle_deg(res.camera_from_ref_motion[:3, :3].T @ true[:3, :3]) < 1.5
+        assert abs(P.rotation_angle_deg(res.camera_from_ref_motion[:3, :3]) - 12.0) < 1.5
+
+
+def test_the_pose_filter_quiets_noise_but_passes_a_real_move_at_once():
+    rng = np.random.default_rng(0)
+    f = P.PoseFilter(30.0)
+    noise = np.array([0.2, 0.2, 0.05, 0.1, 0.1, 0.1])
+    out = [f.update(rng.normal(0.0, noise), i / 30) for i in range(120)]
+    quiet = np.array(out[60:]).std(axis=0)
+    ratio = quiet / noise
+    # Smoothed by each axis's own noise: the noisiest most, the well-measured height least.
+    assert np.all(ratio[:2] < 0.6) and np.all(ratio[3:] < 0.9), ratio
+    assert ratio[2] > 0.6 and ratio[2] > ratio[:2].max(), ratio
+    # A sudden 3 mm lift and 2 deg turn: through in the same frame, not after a lag.
+    step = np.array([0.0, 0.0, 3.0, 0.0, 2.0, 0.0])
+    jumped = f.update(step + rng.normal(0.0, noise), 120 / 30)
+    assert abs(jumped[2] - 3.0) < 0.3 and abs(jumped[4] - 2.0) < 0.4, jumped
+    # A gap in the frames starts it afresh: the first value after it is the measurement.
+    z = np.arange(6.0)
+    np.testing.assert_array_equal(f.update(z, 130 / 30), z)
