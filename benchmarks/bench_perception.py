@@ -28,7 +28,7 @@ sys.path.insert(0, str(REPO))
 from tracker.evaluate import evaluate  # noqa: E402
 from tracker.vision.face import FaceConfig  # noqa: E402
 from tracker.recording import RecordingReader, RecordingWriter  # noqa: E402
-from tracker.synth.scenes import SCENES, scene_kind  # noqa: E402
+from tracker.synth.scenes import COVERED_KINDS, FACE_KINDS, NO_FACE_KINDS, scene_kind  # noqa: E402
 from tracker.synth.writer import synthesize  # noqa: E402
 
 # Issue 8's targets; the scene kinds are tracker.synth.scenes.SCENES (every one is run).
@@ -65,10 +65,11 @@ def long_copy(src: Path, dst: Path, n_frames: int) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each scene (default 10)")
-    ap.add_argument("--quick", action="store_true", help=f"{len(QUICK)} scenes of 4 s")
+    ap.add_argument("--quick", action="store_true", help=f"{len(QUICK)} face scenes of 4 s")
     ap.add_argument("--kinds", help="comma-separated scene kinds (default: every kind)")
     a = ap.parse_args()
-    kinds = list(SCENES) if not a.kinds else a.kinds.split(",")
+    kinds = list(FACE_KINDS) if not a.kinds else [k for k in a.kinds.split(",") if k in FACE_KINDS]
+    others = [k for k in (COVERED_KINDS + NO_FACE_KINDS) if not a.kinds or k in a.kinds.split(",")]
     if a.quick:
         kinds = [k for k in kinds if k in QUICK]
     seconds = 4.0 if a.quick else a.seconds
@@ -109,6 +110,25 @@ def main() -> int:
     print("worst over scenes: " + ", ".join(
         f"{k} {v:.3f} (target {'>=' if k == 'ok_share' else '<='} {TARGETS[k]})"
         for k, v in worst.items()))
+
+    # No face (or a hand over it): no height may come from anything else.
+    for name in others:
+        opts = scene_kind(name)
+        motion = opts.pop("motion", "step")
+        path = tmp / f"{name}.npz"
+        synthesize(path, min(seconds, 4.0), motion, seed=zlib.crc32(name.encode()) % 1000,
+                   rgb=False, **opts)
+        ev, series = evaluate(str(path), eval_args())
+        ok = series["status"] == "ok"
+        if name in NO_FACE_KINDS:
+            print(f"{name:20} no face: {int(ok.sum())} of {ev.frames} frames ok (must be 0), "
+                  f"{ev.held_frames} held, {ev.lost_frames} lost", flush=True)
+        else:
+            err = (series["measured_mm"] - series["truth_mm"])[ok]
+            worst_err = float(np.max(np.abs(err))) if err.size else 0.0
+            print(f"{name:20} hand over the face: {int(ok.sum())} of {ev.frames} frames ok, "
+                  f"worst |error| of those {worst_err:.2f} mm", flush=True)
+        path.unlink()
 
     # Whole-process playback of an uncompressed recording, --fast, start-up included.
     first = first_path

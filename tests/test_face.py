@@ -89,9 +89,11 @@ def test_nose_sized_look_alikes_are_rejected(what):
     else:
         parts += make_hand((0, 0, 600), (0, -1, 0), (0, 0, -1))
     depth = kinect_depth(parts, seed=3)
-    cands = detect_faces(depth, K, FaceConfig())
+    # Candidates as weak as 6 mm, so that the face fit itself is what rejects the look-alike.
+    cands = detect_faces(depth, K, FaceConfig(min_peak_mm=6.0))
     assert cands, "the look-alike should at least be a candidate (the test would not bite)"
     assert not any(c.fit.accepted for c in cands), [(c.u, c.v, c.fit) for c in cands]
+    assert detect_nose(depth, K, FaceConfig()) is None
 
 
 def test_a_torso_cut_by_the_image_border_is_no_face():
