@@ -19,7 +19,8 @@ from tracker.control.loop import CSV_HEADER, noisy_measure, simulate_loop, step_
 from tracker.control.params import load_model
 from tracker.control.plant import PlantTwin, plant_derivative
 from tracker.control.command import heun_step
-from tracker.control.valves import VALVE_SIZE, decode_valve, encode_valve, open_valve
+from tracker.control.valves import (VALVE_SIZE, SentCommand, command_from_dict, command_to_dict,
+                                    decode_valve, encode_valve, open_valve)
 from tracker.errors import InputError
 from tracker.transport.messages import MessageError
 
@@ -260,15 +261,23 @@ def test_loop_cli_writes_the_csv(tmp_path):
 
 def test_valve_datagram_round_trip_and_rejects():
     cmd = ValveCommand.from_u(-100.0, MODEL.valve.u_min, MODEL.valve.u_max)
-    d = encode_valve(7, 1234.5, cmd, fault=True)
-    assert len(d) == VALVE_SIZE == 36 and d[:4] == b"VLV1"
-    seq, t, back, fault = decode_valve(d)
-    assert (seq, t, fault) == (7, 1234.5, True)
-    assert back.deflate == pytest.approx(100.0 / -MODEL.valve.u_min) and back.inflate == 0.0 and not back.hold
-    for bad, kind in ((d[:-1], "length"), (b"XXXX" + d[4:], "magic"), (d[:10] + b"\x00" + d[11:], "crc")):
+    sent = SentCommand(0xFEDCBA9876543210, 7, 1234.5, cmd, True)
+    d = encode_valve(sent)
+    assert len(d) == VALVE_SIZE == 44 and d[:4] == b"VLV2"
+    back = decode_valve(d)
+    assert (back.commander, back.seq, back.t_s, back.fault) == (0xFEDCBA9876543210, 7, 1234.5, True)
+    assert back.command.deflate == pytest.approx(100.0 / -MODEL.valve.u_min)
+    assert back.command.inflate == 0.0 and not back.command.hold
+    assert command_from_dict(command_to_dict(sent)) == sent   # JSON keeps float64
+    for bad, kind in ((d[:-1], "length"), (b"XXXX" + d[4:], "magic"), (d[:10] + b"\x00" + d[11:], "crc"),
+                      (encode_valve(SentCommand(0, 1, 1.0, cmd)), "field")):
         with pytest.raises(MessageError) as exc:
             decode_valve(bad)
         assert exc.value.kind == kind
+    for obj in ({**command_to_dict(sent), "commander": "zz"}, {**command_to_dict(sent), "seq": -1},
+                {**command_to_dict(sent), "inflate": 2.0}):
+        with pytest.raises(MessageError):
+            command_from_dict(obj)
 
 
 def test_udp_valve_sends_to_a_real_socket():
@@ -276,15 +285,16 @@ def test_udp_valve_sends_to_a_real_socket():
     rx.bind(("127.0.0.1", 0))
     rx.settimeout(5.0)
     try:
-        valve = open_valve(f"udp:127.0.0.1:{rx.getsockname()[1]}")
+        valve = open_valve(f"udp:127.0.0.1:{rx.getsockname()[1]}", commander=42)
         valve.write(ValveCommand.from_u(200.0, MODEL.valve.u_min, MODEL.valve.u_max))
         valve.write(ValveCommand.hold_command())
         a, b = decode_valve(rx.recv(100)), decode_valve(rx.recv(100))
         valve.close()
     finally:
         rx.close()
-    assert (a[0], b[0]) == (0, 1)
-    assert a[2].inflate == pytest.approx(200.0 / MODEL.valve.u_max) and b[2].hold
+    assert (a.seq, b.seq) == (0, 1) and a.commander == b.commander == 42
+    assert a.command.inflate == pytest.approx(200.0 / MODEL.valve.u_max) and b.command.hold
+    assert valve.counts["sent"] == 2
 
 
 def test_valve_specs():

@@ -11,7 +11,7 @@ from pathlib import Path
 
 import pytest
 
-from tracker.control.valves import command_to_dict
+from tracker.control.valves import SentCommand, command_to_dict
 from tracker.control.command import ValveCommand
 from tracker.control.params import load_model
 from tracker.transport.messages import Reading, encode_json, encode_udp
@@ -129,9 +129,9 @@ def test_controller_over_zenoh_fault_beam_hold_setpoint_and_garbage(hub):
 
         # one frame out of tolerance: beam-hold on, naming that frame
         beam.clear()
-        sender.height_mm = 252.0
+        sender.height_mm = 252.5   # beyond the default 2 mm
         m = beam.wait(lambda m: m["beam_hold"] is True, "beam-hold on")
-        assert m["height_mm"] == pytest.approx(252.0) and m["seq"] is not None
+        assert m["height_mm"] == pytest.approx(252.5) and m["seq"] is not None
         sender.height_mm = 250.0
         beam.wait(lambda m: m["beam_hold"] is False, "beam-hold off again")
 
@@ -211,7 +211,8 @@ def test_twin_process_follows_commands_and_holds_on_silence(hub):
         stop_at = time.monotonic() + 4.0
         seq = 0
         while time.monotonic() < stop_at:
-            cmd_pub.put(command_to_dict(ValveCommand.from_u(400.0, -400.0, 400.0), seq, time.time()))
+            cmd_pub.put(command_to_dict(SentCommand(7, seq, time.time(),
+                                                    ValveCommand.from_u(400.0, -400.0, 400.0))))
             seq += 1
             time.sleep(0.1)
         moved = twin_state.wait(lambda m: m["lift_mm"] > 0.01 and m["counts"]["commands"] > 10,

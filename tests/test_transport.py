@@ -43,7 +43,9 @@ def wait_until(predicate, poke=None, timeout_s=WAIT_S) -> bool:
 
 
 def reading(seq, h=250.0, status="ok", t=None):
-    return Reading(seq, 1000.0 + seq / 30 if t is None else t, h, status, 700.0)
+    # a lost reading carries no depth either (spec/messages.md)
+    return Reading(seq, 1000.0 + seq / 30 if t is None else t, h, status,
+                   None if status == "lost" else 700.0)
 
 
 @pytest.fixture

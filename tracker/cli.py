@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 from typing import Callable, Sequence
 
@@ -52,6 +53,8 @@ def guarded(prog: str, run: Callable[[], int]) -> int:
 
 def command_main(prog: str, module_name: str, argv: Sequence[str]) -> int:
     """Parse `argv` for the sub-command in `module_name` and run it under `guarded`."""
+    # the services' status and fault lines (each logged once) go to stderr as "logger: text"
+    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
     module = importlib.import_module(module_name)
     parser = ArgumentParser(prog=prog, description=(module.__doc__ or "").strip())
     module.add_arguments(parser)

@@ -42,6 +42,8 @@ class HeightFir:
             taps = design_taps(p.taps, p.cutoff_hz, p.sample_rate_hz)
         self.taps = np.asarray(taps, dtype=float)
         self.state = self.initial_state()
+        # the rate the taps were designed for, Hz (the supervisor checks the stream against it)
+        self.sample_rate_hz = float(params.sample_rate_hz) if params is not None else 30.0
 
     @property
     def group_delay_samples(self) -> float:

@@ -170,7 +170,7 @@ def write_csv(rows: Iterable[LoopRow], out) -> int:
 
 
 def _kinect(model, seed: int = 0, size: tuple[int, int] = (640, 480)):
-    from ..sources.sim import KinectMeasure
+    from .camera import KinectMeasure
     return KinectMeasure(model.plant.rest_mm, seed=seed, width=size[0], height=size[1])
 
 

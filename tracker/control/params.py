@@ -53,7 +53,8 @@ class SafetyParams:
     setpoint_min_mm: float
     setpoint_max_mm: float
     stale_s: float
-    beam_hold_tolerance_mm: float
+    beam_hold_tolerance_mm: float        # height from set-point, and each pose translation
+    beam_hold_tolerance_deg: float = 2.0  # each pose rotation
 
     def check_setpoint(self, setpoint_mm: float) -> None:
         """Raise InputError for a set-point outside the safe range (or not a finite number)."""
@@ -132,7 +133,9 @@ def load_model(path: str | Path | None = None) -> ModelFile:
     s = _table(doc, "safety", p)
     w = f"{p} [safety]"
     safety = SafetyParams(_num(s, "setpoint_min_mm", w), _num(s, "setpoint_max_mm", w),
-                          _num(s, "stale_s", w, True), _num(s, "beam_hold_tolerance_mm", w, True))
+                          _num(s, "stale_s", w, True), _num(s, "beam_hold_tolerance_mm", w, True),
+                          _num(s, "beam_hold_tolerance_deg", w, True) if "beam_hold_tolerance_deg" in s
+                          else SafetyParams.beam_hold_tolerance_deg)
     if safety.setpoint_min_mm > safety.setpoint_max_mm:
         raise InputError(f"{w}: setpoint_min_mm > setpoint_max_mm")
     return ModelFile(p, plant, valve, fir, dt_s, controllers, safety)

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
@@ -98,3 +100,25 @@ class PlantTwin:
         last = self._history[-1] if self._history else (self.t_s, self._initial_u, False)
         return {"t": self.t_s, "lift_mm": self.lift_mm, "height_mm": self.height_mm,
                 "u": last[1], "hold": bool(last[2]), "u_delayed": u_d, "rest_mm": self.params.rest_mm}
+
+
+class RealTimePlant:
+    """A PlantTwin advanced on a clock (monotonic s): `advance()` catches it up to now, `apply(cmd)`
+    records a command at this instant. Shared by the in-process valve and the twin process."""
+
+    max_step_s = 0.02  # integration step while catching up, s
+
+    def __init__(self, twin: PlantTwin, clock: Callable[[], float] = time.monotonic):
+        self.twin, self.clock = twin, clock
+        self.t_s = clock()
+
+    def advance(self) -> None:
+        now = self.clock()
+        while now - self.t_s > _EPS_S:
+            dt = min(self.max_step_s, now - self.t_s)
+            self.twin.step(None, dt)
+            self.t_s += dt
+
+    def apply(self, cmd: ValveCommand) -> None:
+        self.advance()
+        self.twin.step(cmd, 0.0)  # time moves only in advance()

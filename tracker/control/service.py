@@ -3,64 +3,46 @@
 from __future__ import annotations
 
 import argparse
-import json
 import logging
 import math
 import sys
 import threading
 import time
+from dataclasses import dataclass, replace
 from typing import Sequence
 
 from ..errors import InputError
+from .command import ValveCommand
 from .fir import HeightFir
 from .laws import CONTROLLERS, load_controller
+from .lease import new_commander_id
 from .params import load_model
+from .process import (BEAM_HOLD_KEY, CONTROLLER_STATE_KEY, FAULT_KEY, HEIGHT_KEY, POSE_KEY,
+                      SETPOINT_KEY, TWIN_ENDPOINT, TWIN_STATE_KEY, VALVE_COMMAND_KEY,
+                      ZenohSettings, add_zenoh_multi_arguments, fixed_rate)
 from .supervisor import Supervisor
-from .valves import KINDS as VALVE_KINDS, SimValve, open_valve
+from .valves import KINDS as VALVE_KINDS, SimValve, ZenohSimValve, open_valve
 
 log = logging.getLogger("tracker.control.service")
 
 DEFAULT_KEYS = {
-    "key": "rt/head/height",
-    "setpoint_key": "rt/head/setpoint",
-    "fault_key": "rt/head/fault",
-    "beam_hold_key": "rt/head/beam_hold",
-    "state_key": "rt/controller/state",
-    "twin_state_key": "rt/twin/state",
+    "key": HEIGHT_KEY,
+    "pose_key": POSE_KEY,
+    "setpoint_key": SETPOINT_KEY,
+    "fault_key": FAULT_KEY,
+    "beam_hold_key": BEAM_HOLD_KEY,
+    "state_key": CONTROLLER_STATE_KEY,
+    "twin_state_key": TWIN_STATE_KEY,
 }
-TWIN_ENDPOINT = "tcp/127.0.0.1:7448"
 # Faults and beam-hold are re-sent this often while unchanged, for subscribers that join late.
-_REPEAT_S = 1.0
-
-
-def add_zenoh_multi_arguments(parser: argparse.ArgumentParser, *, listen_default: str | None) -> None:
-    """The transport's --zenoh-config/--zenoh-endpoint (connect) plus --zenoh-connect and --zenoh-listen.
-
-    Zenoh peers do not relay for one another, so a process that talks to two others (the
-    controller: the tracker's heights and the twin's command key) connects to both.
-    """
-    from ..transport.zenoh_io import add_zenoh_arguments
-    add_zenoh_arguments(parser, publisher=False)
-    parser.add_argument("--zenoh-connect", metavar="ENDPOINT", action="append", default=[],
-                        help="another endpoint to connect to (repeatable)")
-    parser.add_argument("--zenoh-listen", metavar="ENDPOINT", default=listen_default,
-                        help="also listen here, for peers that connect to this process"
-                             + (f" (default {listen_default})" if listen_default else ""))
-
-
-def zenoh_config_from_args(args: argparse.Namespace, extra_connect: Sequence[str] = ()):
-    from ..transport.zenoh_io import make_config
-    if args.zenoh_config is not None:
-        return make_config(args.zenoh_config)
-    listen = args.zenoh_listen or None
-    config = make_config(None, listen=listen, connect=args.zenoh_endpoint)
-    endpoints = [args.zenoh_endpoint, *args.zenoh_connect, *extra_connect]
-    if len(endpoints) > 1:
-        from ..transport.zenoh_io import check_endpoint
-        for e in endpoints:
-            check_endpoint(e)
-        config.insert_json5("connect/endpoints", json.dumps(list(dict.fromkeys(endpoints))))
-    return config
+REPEAT_S = 1.0
+# The main loop's period: staleness is looked at this often between control ticks, so the
+# valves go on hold within stale_s (+ this) of the last good reading, not on the next 0.1 s tick.
+WATCH_S = 0.01
+# Before its first command, a controller listens this long on the command key for another one.
+COMMANDER_QUIET_S = 1.0
+# A controller that still hears another commander after this long refuses to run.
+COMMANDER_GIVE_UP_S = 3.0
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -71,41 +53,138 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--comfort-mm-s", type=float, default=None, metavar="V",
                         help="tuned controller: schedule each move to last at least |move| / V "
                              "(slower, more comfortable motions)")
-    parser.add_argument("--model", default=None, help="model file (default models/paper.toml)")
+    parser.add_argument("--model", default=None, help="model file (default: the packaged Table I model)")
     parser.add_argument("--input", default="zenoh", metavar="zenoh|udp:HOST:PORT",
-                        help="where heights come from: the Zenoh key (default) or a UDP port to bind")
+                        help="where heights (and HHP1 poses) come from: the Zenoh keys (default) "
+                             "or a UDP port to bind")
     parser.add_argument("--valve", default="sim", metavar="SPEC",
                         help=f"valve driver: {', '.join(VALVE_KINDS)} (default sim: an in-process twin)")
     for name, key in DEFAULT_KEYS.items():
         parser.add_argument("--" + name.replace("_", "-"), dest=name, default=key,
                             help=f"Zenoh key (default {key})")
     parser.add_argument("--stale-s", type=float, default=None,
-                        help="hold the valves after this long without a fresh ok height (default [safety] stale_s)")
+                        help="hold the valves after this long without a fresh ok height "
+                             "(default [safety] stale_s, 0.2 s)")
     parser.add_argument("--beam-tolerance-mm", type=float, default=None,
-                        help="beam-hold when |height - set-point| exceeds this (default [safety])")
+                        help="beam-hold when |height - set-point| or any pose translation exceeds "
+                             "this (default [safety], 2 mm)")
+    parser.add_argument("--beam-tolerance-deg", type=float, default=None,
+                        help="beam-hold when any pose rotation exceeds this (default [safety], 2 deg)")
     parser.add_argument("--seconds", type=float, default=None, help="stop after this long (default: run until Ctrl-C)")
     add_zenoh_multi_arguments(parser, listen_default=None)
     from .. import viz
     viz.add_rerun_arguments(parser)
 
 
+@dataclass(frozen=True)
+class ControllerKeys:
+    height: str = HEIGHT_KEY
+    pose: str = POSE_KEY
+    setpoint: str = SETPOINT_KEY
+    fault: str = FAULT_KEY
+    beam_hold: str = BEAM_HOLD_KEY
+    state: str = CONTROLLER_STATE_KEY
+    twin_state: str = TWIN_STATE_KEY
+
+
+@dataclass(frozen=True)
+class ControllerSettings:
+    """What `tracker controller` runs with; argparse stays in settings_from_args."""
+
+    setpoint_mm: float
+    controller: str = "tuned"
+    comfort_mm_s: float | None = None
+    model: str | None = None
+    udp_input: tuple[str, int] | None = None
+    valve: str = "sim"
+    keys: ControllerKeys = ControllerKeys()
+    stale_s: float | None = None
+    beam_tolerance_mm: float | None = None
+    beam_tolerance_deg: float | None = None
+    seconds: float | None = None
+    zenoh: ZenohSettings = ZenohSettings()
+
+
+def settings_from_args(args: argparse.Namespace) -> ControllerSettings:
+    for name in ("stale_s", "beam_tolerance_mm", "beam_tolerance_deg", "seconds"):
+        v = getattr(args, name)
+        if v is not None and not (math.isfinite(v) and v > 0):
+            raise InputError(f"--{name.replace('_', '-')} must be > 0, got {v:g}")
+    udp = None
+    if args.input.startswith("udp:"):
+        from ..transport.udp_io import parse_hostport
+        udp = parse_hostport(args.input[4:], allow_port_zero=True)
+    elif args.input != "zenoh":
+        raise InputError(f"unknown --input {args.input!r}: known kinds are zenoh, udp:HOST:PORT")
+    keys = ControllerKeys(args.key, args.pose_key, args.setpoint_key, args.fault_key,
+                          args.beam_hold_key, args.state_key, args.twin_state_key)
+    return ControllerSettings(args.setpoint_mm, args.controller, args.comfort_mm_s, args.model, udp,
+                              args.valve, keys, args.stale_s, args.beam_tolerance_mm,
+                              args.beam_tolerance_deg, args.seconds, ZenohSettings.from_args(args))
+
+
+class CommanderGuard:
+    """Watches the valve command key for another controller (commander id) than ours.
+
+    `foreign_since_s` is when another commander was first heard in the current run of its
+    commands (None when none was heard for COMMANDER_QUIET_S); the twin's state says which
+    commander the valves follow (`holder`).
+    """
+
+    def __init__(self, me: int, clock=time.monotonic):
+        self.me, self.clock = me, clock
+        self.lock = threading.Lock()
+        self.last_foreign_s: float | None = None
+        self.foreign_since_s: float | None = None
+        self.foreign: int | None = None
+        self.holder: int | None = None
+
+    def on_command(self, value) -> None:
+        try:
+            cid = int(value.get("commander"), 16)
+        except (AttributeError, TypeError, ValueError):
+            return
+        if cid == self.me:
+            return
+        now = self.clock()
+        with self.lock:
+            if self.last_foreign_s is None or now - self.last_foreign_s > COMMANDER_QUIET_S:
+                self.foreign_since_s = now
+            self.last_foreign_s, self.foreign = now, cid
+
+    def on_twin_state(self, value) -> None:
+        try:
+            holder = value.get("commander")
+            self.holder = None if holder is None else int(holder, 16)
+        except (AttributeError, TypeError, ValueError):
+            pass
+
+    def foreign_active(self, now_s: float) -> bool:
+        with self.lock:
+            return self.last_foreign_s is not None and now_s - self.last_foreign_s <= COMMANDER_QUIET_S
+
+    def refused(self, now_s: float) -> bool:
+        """Another commander is live and the valves follow it, not us."""
+        return self.foreign_active(now_s) and self.holder is not None and self.holder != self.me
+
+
 class ControllerService:
     """The I/O around a Supervisor: receive threads call the pure handlers under one lock.
 
-    Reading handler (Zenoh or UDP thread): FIR and beam-hold, published at once on change.
-    Tick (main thread, every dt_s on a monotonic deadline): control law or hold, valve write,
-    fault and state publication.
+    Reading and pose handlers (Zenoh or UDP thread): FIR and beam-hold, published at once on
+    change. Tick (main thread, every dt_s on a monotonic deadline, and at once when the heights
+    go stale in between): control law or hold, valve write, fault and state publication.
     """
 
-    def __init__(self, supervisor: Supervisor, valve, session, args: argparse.Namespace,
+    def __init__(self, supervisor: Supervisor, valve, session, keys: ControllerKeys = ControllerKeys(),
                  clock=time.monotonic):
         from ..transport.zenoh_io import JsonPublisher
-        self.sup, self.valve, self.session, self.args, self.clock = supervisor, valve, session, args, clock
+        self.sup, self.valve, self.session, self.keys, self.clock = supervisor, valve, session, keys, clock
         self.lock = threading.Lock()
-        self.fault_pub = JsonPublisher(session, args.fault_key)
-        self.beam_pub = JsonPublisher(session, args.beam_hold_key)
-        self.state_pub = JsonPublisher(session, args.state_key)
-        self.twin_pub = JsonPublisher(session, args.twin_state_key) if isinstance(valve, SimValve) else None
+        self.fault_pub = JsonPublisher(session, keys.fault)
+        self.beam_pub = JsonPublisher(session, keys.beam_hold)
+        self.state_pub = JsonPublisher(session, keys.state)
+        self.twin_pub = JsonPublisher(session, keys.twin_state) if isinstance(valve, SimValve) else None
         self.last_beam_sent_s = -math.inf
         self.last_fault_sent_s = -math.inf
         self.last_fault: str | None = "unset"
@@ -114,48 +193,74 @@ class ControllerService:
         self.decision = None
         self.rerun = None  # a tracker.viz.RerunLog, when a view was asked for
         self.last_capture_t_s: float | None = None
+        self._logged_fault: str | None = None
+        self.fault_log: list[tuple[float, str | None]] = []   # (monotonic s, fault) per change
 
     # ---- handlers (called on receive threads)
     def on_reading(self, reading) -> None:
         with self.lock:
             self.last_seq = reading.seq
             self.last_capture_t_s = reading.t_s
-            changed = self.sup.on_reading(reading.height_mm, reading.status, self.clock())
+            changed = self.sup.on_reading(reading.height_mm, reading.status, self.clock(), reading.t_s)
             if changed is not None:
                 self._publish_beam(reading.seq)
+
+    def on_pose(self, pose) -> None:
+        values = None if pose.status == "lost" else pose.values()
+        with self.lock:
+            if self.sup.pose_ok is None:
+                log.info("poses heard: beam-hold also judges the head pose (+-%.2f mm, +-%.2f deg)",
+                         self.sup.safety.beam_hold_tolerance_mm, self.sup.safety.beam_hold_tolerance_deg)
+            changed = self.sup.on_pose(values, self.clock())
+            if changed is not None:
+                self._publish_beam(self.last_seq)
 
     def on_setpoint(self, value) -> None:
         mm = value.get("setpoint_mm") if isinstance(value, dict) else value
         if isinstance(mm, bool) or not isinstance(mm, (int, float)):
             with self.lock:
                 self.sup.counts["setpoint_refused"] += 1
-            log.warning("set-point message %r refused: expected a number or {\"setpoint_mm\": number}", value)
+                if self.sup.counts["setpoint_refused"] == 1:
+                    log.warning("set-point message %r refused: expected a number or "
+                                "{\"setpoint_mm\": number}; further refusals are only counted", value)
             return
         with self.lock:
             try:
-                self.sup.set_setpoint(float(mm))
+                changed = self.sup.set_setpoint(float(mm))
             except InputError as exc:
-                log.warning("set-point refused: %s", exc)
+                if self.sup.counts["setpoint_refused"] == 1:
+                    log.warning("set-point refused: %s; further refusals are only counted", exc)
                 return
-            log.info("set-point now %.2f mm", self.sup.setpoint_mm)
-            self._publish_beam(self.last_seq)
+            self.sup.counts["setpoints"] = self.sup.counts.get("setpoints", 0) + 1
+            if self.sup.counts["setpoints"] <= 10 or self.sup.counts["setpoints"] % 1000 == 0:
+                log.info("set-point now %.2f mm (%d set-points so far)", self.sup.setpoint_mm,
+                         self.sup.counts["setpoints"])
+            if changed is not None:
+                self._publish_beam(self.last_seq)
 
     # ---- publications (lock held)
     def _publish_beam(self, seq) -> None:
         self.beam_pub.put({"v": 1, "t": time.time(), "beam_hold": self.sup.beam_hold, "seq": seq,
                            "height_mm": self.sup.last_height_mm, "setpoint_mm": self.sup.setpoint_mm,
                            "tolerance_mm": self.sup.safety.beam_hold_tolerance_mm,
-                           "fault": self.sup.fault})
+                           "tolerance_deg": self.sup.safety.beam_hold_tolerance_deg,
+                           "pose_ok": self.sup.pose_ok, "fault": self.sup.fault})
         self.last_beam_sent_s = self.clock()
 
     def _publish_fault(self) -> None:
         since = None if self.sup.last_ok_s is None else self.clock() - self.sup.last_ok_s
+        rate = self.sup.rate.rate_hz
         self.fault_pub.put({"v": 1, "t": time.time(), "fault": self.sup.fault,
                             "active": self.sup.fault is not None, "valves": "hold" if self.sup.fault else "control",
-                            "since_ok_s": since})
+                            "since_ok_s": since, "rate_hz": rate})
         self.last_fault_sent_s = self.clock()
         if self.sup.fault != self.last_fault:
-            if self.sup.fault:
+            self.fault_log.append((self.clock(), self.sup.fault))
+            if self.sup.fault == "rate":
+                log.warning("fault rate: heights arrive at %.1f frames/s, but the FIR and the law are "
+                            "designed for %.1f; valves on hold until the rate is within 20 %%",
+                            rate or math.nan, self.sup.nominal_rate_hz)
+            elif self.sup.fault:
                 log.warning("fault %s: no fresh ok height for more than %.2f s; valves on hold",
                             self.sup.fault, self.sup.safety.stale_s)
             elif self.last_fault != "unset":
@@ -176,9 +281,9 @@ class ControllerService:
             d = self.sup.tick(now)
             self.decision = d
             self.valve.write(d.command, d.fault is not None)
-            if d.fault != self.last_fault or now - self.last_fault_sent_s >= _REPEAT_S:
+            if d.fault != self.last_fault or now - self.last_fault_sent_s >= REPEAT_S:
                 self._publish_fault()
-            if d.beam_changed or (self.sup.beam_hold and now - self.last_beam_sent_s >= _REPEAT_S):
+            if d.beam_changed or (self.sup.beam_hold and now - self.last_beam_sent_s >= REPEAT_S):
                 self._publish_beam(self.last_seq)
             ctl = self.sup.controller
             self.state_pub.put({
@@ -186,8 +291,8 @@ class ControllerService:
                 "reference_mm": ctl.reference_mm, "filtered_mm": d.filtered_mm,
                 "height_mm": self.sup.last_height_mm, "u": d.command.u, "inflate": d.command.inflate,
                 "deflate": d.command.deflate, "hold": d.command.hold, "fault": d.fault,
-                "beam_hold": d.beam_hold, "valve": self.valve.kind, "counts": dict(self.sup.counts),
-                "drops": self.drops()})
+                "beam_hold": d.beam_hold, "valve": self.valve.kind, "rate_hz": self.sup.rate.rate_hz,
+                "counts": dict(self.sup.counts), "drops": self.drops()})
             if self.rerun is not None:
                 twin = getattr(self.valve, "twin", None)
                 # On the tracker's clock (the capture time of the last height), so that both
@@ -198,8 +303,6 @@ class ControllerService:
                     fault=(f"fault: {d.fault}" if d.fault else "control resumed")
                     if d.fault != self._logged_fault else None)
                 self._logged_fault = d.fault
-
-    _logged_fault: str | None = None
 
     def publish_twin(self) -> None:
         if self.twin_pub is not None:
@@ -212,71 +315,119 @@ class ControllerService:
             r.close()
         with self.lock:
             # whatever stopped us, leave the bladder as it is
-            from .command import ValveCommand
             self.valve.write(ValveCommand.hold_command(), True)
         for p in (self.fault_pub, self.beam_pub, self.state_pub, self.twin_pub):
             if p is not None:
                 p.close()
 
 
-def run(args: argparse.Namespace) -> int:
-    model = load_model(args.model)
+def _udp_dispatch(service: ControllerService, host: str, port: int):
+    """One UDP port for HHT1 heights and HHP1 poses, each through its own SeqFilter."""
+    from ..transport.messages import POSE_UDP_MAGIC, decode_pose_udp
+    from ..transport.udp_io import DatagramReceiver, SeqFilter
+
+    heights, poses = SeqFilter(), SeqFilter(decode=decode_pose_udp)
+    logged: set[str] = set()
+
+    def on_datagram(datagram: bytes) -> None:
+        f, handler = (poses, service.on_pose) if datagram[:4] == POSE_UDP_MAGIC else (heights, service.on_reading)
+        msg = f.accept(datagram)
+        if msg is not None:
+            handler(msg)
+            return
+        kind = f.last_error.kind
+        if kind not in logged:
+            logged.add(kind)
+            log.warning("UDP :%d: dropped a datagram (%s: %s); further %s drops are only counted",
+                        rx.port, kind, f.last_error, kind)
+
+    rx = DatagramReceiver(host, port, on_datagram, max_size=2048, name="controller-udp")
+
+    class Counts:
+        @property
+        def counts(self) -> dict:
+            out = {k: heights.counts.get(k, 0) + poses.counts.get(k, 0)
+                   for k in set(heights.counts) | set(poses.counts)}
+            out["handler"] = rx.counts["handler"]
+            return out
+
+        port = rx.port
+        host = rx.host
+
+        def close(self) -> None:
+            rx.close()
+    return Counts()
+
+
+def build_supervisor(s: ControllerSettings, model) -> Supervisor:
+    """The Supervisor for these settings; InputError for a refused set-point or option."""
     safety = model.safety
-    from dataclasses import replace
-    if args.stale_s is not None:
-        if not args.stale_s > 0:
-            raise InputError("--stale-s must be > 0")
-        safety = replace(safety, stale_s=args.stale_s)
-    if args.beam_tolerance_mm is not None:
-        if not args.beam_tolerance_mm > 0:
-            raise InputError("--beam-tolerance-mm must be > 0")
-        safety = replace(safety, beam_hold_tolerance_mm=args.beam_tolerance_mm)
-    safety.check_setpoint(args.setpoint_mm)
+    if s.stale_s is not None:
+        safety = replace(safety, stale_s=s.stale_s)
+    if s.beam_tolerance_mm is not None:
+        safety = replace(safety, beam_hold_tolerance_mm=s.beam_tolerance_mm)
+    if s.beam_tolerance_deg is not None:
+        safety = replace(safety, beam_hold_tolerance_deg=s.beam_tolerance_deg)
+    safety.check_setpoint(s.setpoint_mm)
+    controller = load_controller(s.controller, model, comfort_mm_s=s.comfort_mm_s)
+    return Supervisor(controller, HeightFir(model.fir), safety, s.setpoint_mm)
+
+
+def run(args: argparse.Namespace) -> int:
     from .. import viz
     viz.check_args(args)
-    if args.seconds is not None and not args.seconds > 0:
-        raise InputError("--seconds must be > 0")
-    udp = None
-    if args.input.startswith("udp:"):
-        from ..transport.udp_io import parse_hostport
-        udp = parse_hostport(args.input[4:], allow_port_zero=True)
-    elif args.input != "zenoh":
-        raise InputError(f"unknown --input {args.input!r}: known kinds are zenoh, udp:HOST:PORT")
-    controller = load_controller(args.controller, model, comfort_mm_s=args.comfort_mm_s)
-    sup = Supervisor(controller, HeightFir(model.fir), safety, args.setpoint_mm)
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
+    settings = settings_from_args(args)
+    return serve(settings, args if viz.wanted(args) else None)
 
-    from ..transport.zenoh_io import JsonSubscriber, ZenohSubscriber, open_session
-    extra = [TWIN_ENDPOINT] if args.valve.startswith("sim:zenoh") and not args.zenoh_connect else []
-    session = open_session(zenoh_config_from_args(args, extra))
+
+def serve(s: ControllerSettings, rerun_args: argparse.Namespace | None = None) -> int:
+    """Run the controller until `s.seconds` or Ctrl-C; 2 (InputError) when refused."""
+    model = load_model(s.model)
+    sup = build_supervisor(s, model)
+    from ..transport.zenoh_io import JsonSubscriber, PoseSubscriber, ZenohSubscriber, open_session
+    extra = [TWIN_ENDPOINT] if s.valve.startswith("sim:zenoh") and not s.zenoh.connect else []
+    session = open_session(s.zenoh.config(extra))
     service = None
+    commander = new_commander_id()
+    guard = CommanderGuard(commander)
     try:
-        valve = open_valve(args.valve, model=model, session=session)
-        service = ControllerService(sup, valve, session, args)
-        from .. import viz
-        if viz.wanted(args):
-            service.rerun = viz.RerunLog.from_args(args, "tracker-controller")
-        if udp is None:
-            service.receivers.append(ZenohSubscriber(session, args.key, service.on_reading))
+        valve = open_valve(s.valve, model=model, session=session, commander=commander)
+        guard_subs = []
+        if isinstance(valve, ZenohSimValve):
+            guard_subs = [JsonSubscriber(session, valve.key, guard.on_command),
+                          JsonSubscriber(session, s.keys.twin_state, guard.on_twin_state)]
+        service = ControllerService(sup, valve, session, s.keys)
+        service.receivers.extend(guard_subs)
+        if rerun_args is not None:
+            from .. import viz
+            service.rerun = viz.RerunLog.from_args(rerun_args, "tracker-controller")
+        if s.udp_input is None:
+            service.receivers.append(ZenohSubscriber(session, s.keys.height, service.on_reading))
         else:
-            from ..transport.udp_io import UdpReceiver
-            rx = UdpReceiver(udp[0], udp[1], service.on_reading)
-            log.info("heights from UDP %s:%d", rx.host, rx.port)
+            rx = _udp_dispatch(service, *s.udp_input)
+            log.info("heights and poses from UDP %s:%d", rx.host, rx.port)
             service.receivers.append(rx)
-        service.receivers.append(JsonSubscriber(session, args.setpoint_key, service.on_setpoint))
-        log.info("controller %s, set-point %.2f mm, valve %s", controller.name, args.setpoint_mm, valve.kind)
-        dt = model.dt_s
-        sub = 3  # sub-ticks per control step: the in-process twin's state goes out at 30 Hz
-        start = time.monotonic()
-        k = 0
-        while args.seconds is None or time.monotonic() - start < args.seconds:
-            if k % sub == 0:
+        service.receivers.append(PoseSubscriber(session, s.keys.pose, service.on_pose))
+        service.receivers.append(JsonSubscriber(session, s.keys.setpoint, service.on_setpoint))
+        if guard_subs:
+            _wait_for_the_valves(guard, valve.key)
+        log.info("controller %s, set-point %.2f mm, valve %s, commander %016x", sup.controller.name,
+                 s.setpoint_mm, valve.kind, commander)
+        tick_every = max(1, round(model.dt_s / WATCH_S))
+        twin_every = max(1, round(1.0 / 30.0 / WATCH_S))  # the in-process twin's state at ~30 Hz
+        last_tick = -tick_every
+        for k in fixed_rate(WATCH_S, s.seconds):
+            now = time.monotonic()
+            with service.lock:
+                due = sup.watch(now)
+            if k - last_tick >= tick_every or due:
                 service.tick()
-            service.publish_twin()
-            k += 1
-            delay = start + k * dt / sub - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
+                last_tick = k
+                if guard_subs and guard.refused(now):
+                    raise InputError(f"the valves on {valve.key} follow another controller (commander "
+                                     f"{guard.holder:016x}); this one ({commander:016x}) is refused")
+            if k % twin_every == 0:
+                service.publish_twin()
         return 0
     finally:
         if service is not None:
@@ -284,6 +435,23 @@ def run(args: argparse.Namespace) -> int:
             if service.rerun is not None:
                 service.rerun.close()
         session.close()
+
+
+def _wait_for_the_valves(guard: CommanderGuard, key: str) -> None:
+    """Listen before the first command: start only when no other commander is heard.
+
+    InputError when another controller keeps commanding for COMMANDER_GIVE_UP_S: two writers
+    must never drive the valves (the twin or board would refuse us anyway).
+    """
+    start = time.monotonic()
+    while True:
+        now = time.monotonic()
+        if now - start >= COMMANDER_QUIET_S and not guard.foreign_active(now):
+            return
+        if now - start >= COMMANDER_GIVE_UP_S:
+            raise InputError(f"another controller (commander {guard.foreign:016x}) is driving the "
+                             f"valves on {key}: refusing to start a second one")
+        time.sleep(0.05)
 
 
 def main(argv: Sequence[str] | None = None) -> int:

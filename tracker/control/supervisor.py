@@ -26,14 +26,49 @@ class Decision:
     beam_changed: bool = False
 
 
+class RateCheck:
+    """The measured frame rate of the height stream, from capture times (s), against the FIR's rate.
+
+    The median of the last `window` intervals, so one gap (a tracker paused, restarted) does
+    not move it. `off(nominal_hz)` is True once at least `min_intervals` intervals are in and
+    the rate differs from nominal by more than `tolerance` (a fraction): the FIR's cut-off and
+    the law's model of its lag are then wrong, and the controller holds instead.
+    """
+
+    def __init__(self, window: int = 31, min_intervals: int = 15, tolerance: float = 0.2):
+        from collections import deque
+        self.min_intervals, self.tolerance = min_intervals, tolerance
+        self._dt: deque = deque(maxlen=window)
+        self._last_t: float | None = None
+
+    def add(self, capture_t_s: float) -> None:
+        if self._last_t is not None and capture_t_s > self._last_t:
+            self._dt.append(capture_t_s - self._last_t)
+        if self._last_t is None or capture_t_s > self._last_t:
+            self._last_t = capture_t_s
+
+    @property
+    def rate_hz(self) -> float | None:
+        if len(self._dt) < self.min_intervals:
+            return None
+        return 1.0 / float(sorted(self._dt)[len(self._dt) // 2])
+
+    def off(self, nominal_hz: float) -> bool:
+        r = self.rate_hz
+        return r is not None and abs(r / nominal_hz - 1.0) > self.tolerance
+
+
 @dataclass
 class Supervisor:
-    """Wraps a control law with the FIR, the set-point guard and the two safety rules.
+    """Wraps a control law with the FIR, the set-point guard and the safety rules.
 
     - stale: no fresh `ok` height for more than safety.stale_s -> valves hold, fault raised;
       control resumes (bumpless) with the first tick after `ok` readings return;
-    - beam-hold: |raw height - set-point| > tolerance, or a lost reading, or a fault -> beam
-      hold on; judged on every reading (not only on ticks), so it follows the frame at once.
+    - rate: the heights' measured frame rate is off the FIR's design rate by more than 20 %
+      -> valves hold, fault "rate" (the filter and the law's model assume that rate);
+    - beam-hold: |raw height - set-point| > tolerance, a lost reading, a fault, or (when poses
+      are published) a pose beyond the translation/rotation tolerance or a lost or silent pose
+      -> beam hold on; judged on every reading and every pose as it arrives, not only on ticks.
     """
 
     controller: Controller
@@ -44,26 +79,39 @@ class Supervisor:
     fault: str | None = "no-reading"
     beam_hold: bool = True
     last_height_mm: float | None = None
+    pose_ok: bool | None = None         # None: no pose heard yet (the pose rule is off)
+    last_pose_s: float | None = None
+    rate: RateCheck = field(default_factory=RateCheck)
     counts: dict = field(default_factory=lambda: {"readings": 0, "ok": 0, "held": 0, "lost": 0,
-                                                  "nan": 0, "setpoint_refused": 0, "faults": 0})
+                                                  "nan": 0, "setpoint_refused": 0, "faults": 0,
+                                                  "poses": 0, "pose_out": 0})
 
     def __post_init__(self) -> None:
         self.safety.check_setpoint(self.setpoint_mm)
 
-    def set_setpoint(self, setpoint_mm: float) -> None:
-        """Take a new set-point, mm; InputError (and a count) if outside the safe range."""
+    @property
+    def nominal_rate_hz(self) -> float:
+        return self.fir.sample_rate_hz
+
+    def set_setpoint(self, setpoint_mm: float) -> bool | None:
+        """Take a new set-point, mm; InputError (and a count) if outside the safe range.
+
+        Returns the new beam-hold flag if it changed."""
         try:
             self.safety.check_setpoint(setpoint_mm)
         except Exception:
             self.counts["setpoint_refused"] += 1
             raise
         self.setpoint_mm = float(setpoint_mm)
-        self._judge_beam()
+        return self._judge_beam()
 
-    def on_reading(self, height_mm: float | None, status: str, now_s: float) -> bool | None:
-        """Feed one reading (mm or None; status ok/held/lost); the new beam-hold flag if it changed."""
+    def on_reading(self, height_mm: float | None, status: str, now_s: float,
+                   capture_t_s: float | None = None) -> bool | None:
+        """Feed one reading (mm or None; status ok/held/lost; its capture time, s, default now_s);
+        the new beam-hold flag if it changed."""
         self.counts["readings"] += 1
         self.counts[status] = self.counts.get(status, 0) + 1
+        self.rate.add(now_s if capture_t_s is None else capture_t_s)
         if height_mm is not None and not math.isfinite(height_mm):
             self.counts["nan"] += 1
             height_mm = None
@@ -75,14 +123,47 @@ class Supervisor:
         self.last_height_mm = height_mm if status != "lost" else None
         return self._judge_beam()
 
+    def on_pose(self, values: tuple | None, now_s: float) -> bool | None:
+        """Feed one pose: (tx, ty, tz mm, roll, pitch, yaw deg), or None when lost; the new
+        beam-hold flag if it changed."""
+        self.counts["poses"] += 1
+        self.last_pose_s = now_s
+        ok = values is not None and all(v is not None and math.isfinite(v) for v in values)
+        if ok:
+            ok = (max(abs(v) for v in values[:3]) <= self.safety.beam_hold_tolerance_mm
+                  and max(abs(v) for v in values[3:]) <= self.safety.beam_hold_tolerance_deg)
+        if not ok:
+            self.counts["pose_out"] += 1
+        self.pose_ok = ok
+        return self._judge_beam()
+
     def is_stale(self, now_s: float) -> bool:
         return self.last_ok_s is None or now_s - self.last_ok_s > self.safety.stale_s
+
+    def stale_deadline_s(self) -> float | None:
+        """When the heights go stale if no `ok` one comes first (monotonic s), None if already."""
+        return None if self.last_ok_s is None else self.last_ok_s + self.safety.stale_s
+
+    def watch(self, now_s: float) -> bool:
+        """Between ticks: True when a fault is due now that the last tick did not see (stale
+        heights, a silent pose stream), so the caller should tick at once."""
+        if self.pose_ok is not None and self.last_pose_s is not None \
+                and now_s - self.last_pose_s > self.safety.stale_s and self.pose_ok:
+            self.pose_ok = False     # poses stopped: as good as lost
+            self._judge_beam()
+            return True
+        return self.fault is None and self.is_stale(now_s)
 
     def tick(self, now_s: float) -> Decision:
         """One fixed control step at now_s."""
         filtered_mm = self.fir.output_mm
         if self.is_stale(now_s) or filtered_mm is None:
             fault = "no-reading" if self.last_ok_s is None else "stale"
+        elif self.rate.off(self.nominal_rate_hz):
+            fault = "rate"
+        else:
+            fault = None
+        if fault is not None:
             if self.fault is None:
                 self.counts["faults"] += 1
             self.fault = fault
@@ -96,7 +177,8 @@ class Supervisor:
     def _judge_beam(self) -> bool | None:
         h = self.last_height_mm
         on = (self.fault is not None or h is None
-              or abs(h - self.setpoint_mm) > self.safety.beam_hold_tolerance_mm)
+              or abs(h - self.setpoint_mm) > self.safety.beam_hold_tolerance_mm
+              or self.pose_ok is False)
         if on != self.beam_hold:
             self.beam_hold = on
             return on

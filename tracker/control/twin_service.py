@@ -1,4 +1,4 @@
-"""The soft-robot twin as its own process: valve commands in on Zenoh, the true head state out, in real time."""
+"""The soft-robot twin as its own process: valve commands in on Zenoh (or UDP), the true head state out, in real time."""
 
 from __future__ import annotations
 
@@ -7,66 +7,137 @@ import logging
 import sys
 import threading
 import time
+from dataclasses import dataclass
 from typing import Sequence
 
 from ..errors import InputError
 from ..transport.messages import MessageError
 from .command import ValveCommand
+from .lease import CommanderLease
 from .params import load_model
-from .plant import PlantTwin
-from .service import TWIN_ENDPOINT, add_zenoh_multi_arguments, zenoh_config_from_args
-from .valves import DEFAULT_COMMAND_KEY, command_from_dict
+from .plant import PlantTwin, RealTimePlant
+from .process import (TWIN_ENDPOINT, TWIN_STATE_KEY, VALVE_COMMAND_KEY, ZenohSettings,
+                      add_zenoh_multi_arguments, fixed_rate)
+from .valves import SentCommand, command_from_dict, decode_valve
 
 log = logging.getLogger("tracker.control.twin")
 
-DEFAULT_STATE_KEY = "rt/twin/state"
+DEFAULT_STATE_KEY = TWIN_STATE_KEY
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
-    parser.add_argument("--model", default=None, help="model file (default models/paper.toml)")
-    parser.add_argument("--command-key", default=DEFAULT_COMMAND_KEY,
-                        help=f"Zenoh key of the valve commands (default {DEFAULT_COMMAND_KEY})")
+    parser.add_argument("--model", default=None, help="model file (default: the packaged Table I model)")
+    parser.add_argument("--command-key", default=VALVE_COMMAND_KEY,
+                        help=f"Zenoh key of the valve commands (default {VALVE_COMMAND_KEY})")
+    parser.add_argument("--valve-udp", default=None, metavar="HOST:PORT",
+                        help="also take valve datagrams (the board protocol, VLV2) on this UDP address")
     parser.add_argument("--state-key", default=DEFAULT_STATE_KEY,
                         help=f"Zenoh key of the published head state (default {DEFAULT_STATE_KEY})")
     parser.add_argument("--rate-hz", type=float, default=30.0, help="state publication rate (default 30)")
     parser.add_argument("--lift-mm", type=float, default=0.0, help="initial lift above rest, mm (default 0)")
     parser.add_argument("--command-timeout-s", type=float, default=0.5,
-                        help="like a valve board's watchdog: hold when no command came for this long (default 0.5)")
+                        help="like a valve board's watchdog and lease: hold when the commander sent "
+                             "nothing for this long; then another commander may take over (default 0.5)")
     parser.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     add_zenoh_multi_arguments(parser, listen_default=TWIN_ENDPOINT)
 
 
+@dataclass(frozen=True)
+class TwinSettings:
+    """What `tracker twin` runs with (argparse stays in settings_from_args)."""
+
+    model: str | None
+    command_key: str
+    state_key: str
+    valve_udp: tuple[str, int] | None
+    rate_hz: float
+    lift_mm: float
+    command_timeout_s: float
+    seconds: float | None
+    zenoh: ZenohSettings
+
+
+def settings_from_args(args: argparse.Namespace) -> TwinSettings:
+    if not args.rate_hz > 0 or not args.command_timeout_s > 0:
+        raise InputError("--rate-hz and --command-timeout-s must be > 0")
+    if args.seconds is not None and not args.seconds > 0:
+        raise InputError("--seconds must be > 0")
+    udp = None
+    if args.valve_udp is not None:
+        from ..transport.udp_io import parse_hostport
+        udp = parse_hostport(args.valve_udp, allow_port_zero=True)
+    return TwinSettings(args.model, args.command_key, args.state_key, udp, args.rate_hz,
+                        args.lift_mm, args.command_timeout_s, args.seconds,
+                        ZenohSettings.from_args(args))
+
+
 class TwinProcess:
-    """The twin advanced on the monotonic clock; commands arrive on Zenoh's thread (locked)."""
+    """The twin advanced on the monotonic clock; commands arrive on receive threads (locked).
+
+    The valves follow one commander (CommanderLease): another controller's commands are
+    refused, counted and logged once per commander; replays of old commands too.
+    """
 
     def __init__(self, twin: PlantTwin, timeout_s: float, clock=time.monotonic):
         self.twin, self.timeout_s, self.clock = twin, timeout_s, clock
+        self.plant = RealTimePlant(twin, clock)
+        self.lease = CommanderLease(timeout_s)
         self.lock = threading.Lock()
-        self.t_s = clock()
         self.last_cmd_s: float | None = None
         self.watchdog_hold = False
-        self.counts = {"commands": 0, "bad": 0, "watchdog": 0}
-
-    def advance(self) -> None:
-        now = self.clock()
-        while now - self.t_s > 1e-9:
-            dt = min(0.02, now - self.t_s)
-            self.twin.step(None, dt)
-            self.t_s += dt
+        self.counts = {"commands": 0, "bad": 0, "watchdog": 0, "refused": 0, "replayed": 0}
+        self._bad_logged: set[str] = set()
 
     def on_command(self, value) -> None:
+        """A JSON command from the Zenoh key."""
         try:
-            cmd = command_from_dict(value)
+            sent = command_from_dict(value)
         except MessageError as exc:
-            with self.lock:
-                self.counts["bad"] += 1
-                if self.counts["bad"] == 1:
-                    log.warning("dropped a valve command (%s); further bad commands are only counted", exc)
+            self._bad(exc)
             return
+        self.on_sent(sent)
+
+    def on_datagram(self, datagram: bytes) -> None:
+        """A VLV2 datagram from the UDP valve port."""
+        try:
+            sent = decode_valve(datagram)
+        except MessageError as exc:
+            self._bad(exc)
+            return
+        self.on_sent(sent)
+
+    def _bad(self, exc: MessageError) -> None:
         with self.lock:
-            self.advance()
-            self.twin.step(cmd, 0.0)
-            self.last_cmd_s = self.clock()
+            self.counts["bad"] += 1
+            if exc.kind not in self._bad_logged:
+                self._bad_logged.add(exc.kind)
+                log.warning("dropped a valve command (%s: %s); further %s drops are only counted",
+                            exc.kind, exc, exc.kind)
+
+    def on_sent(self, sent: SentCommand) -> None:
+        with self.lock:
+            now = self.clock()
+            previous = self.lease.holder
+            ok, why = self.lease.accept(sent.commander, sent.seq, now)
+            if not ok:
+                if why == "other":
+                    self.counts["refused"] += 1
+                    log.warning("refused valve commands from commander %016x: commander %016x "
+                                "holds the valves; further commands of it are only counted",
+                                sent.commander, self.lease.holder)
+                elif why == "other-again":
+                    self.counts["refused"] += 1
+                else:
+                    self.counts["replayed"] += 1
+                    if self.counts["replayed"] == 1:
+                        log.warning("dropped a replayed valve command (seq %d, last %d); further "
+                                    "replays are only counted", sent.seq, self.lease.last_seq)
+                return
+            if why == "new":
+                log.info("valves follow commander %016x%s", sent.commander,
+                         "" if previous is None else f" (commander {previous:016x} went quiet)")
+            self.plant.apply(sent.command)
+            self.last_cmd_s = now
             self.counts["commands"] += 1
             if self.watchdog_hold:
                 log.warning("valve commands are back")
@@ -74,48 +145,48 @@ class TwinProcess:
 
     def tick(self) -> dict:
         with self.lock:
-            self.advance()
+            self.plant.advance()
             quiet = self.last_cmd_s is not None and self.clock() - self.last_cmd_s > self.timeout_s
             if quiet and not self.watchdog_hold:
                 self.watchdog_hold = True
                 self.counts["watchdog"] += 1
                 log.warning("no valve command for %.2f s: holding (valves shut)", self.timeout_s)
-                self.twin.step(ValveCommand.hold_command(), 0.0)
+                self.plant.apply(ValveCommand.hold_command())
+            holder = self.lease.holder
             return {"v": 1, **self.twin.state_dict(), "t": time.time(),
-                    "watchdog_hold": self.watchdog_hold, "counts": dict(self.counts)}
+                    "watchdog_hold": self.watchdog_hold,
+                    "commander": None if holder is None else f"{holder:016x}",
+                    "counts": dict(self.counts)}
 
 
 def run(args: argparse.Namespace) -> int:
-    model = load_model(args.model)
-    if not args.rate_hz > 0 or not args.command_timeout_s > 0:
-        raise InputError("--rate-hz and --command-timeout-s must be > 0")
-    if args.seconds is not None and not args.seconds > 0:
-        raise InputError("--seconds must be > 0")
-    logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
+    return serve(settings_from_args(args))
+
+
+def serve(s: TwinSettings) -> int:
+    model = load_model(s.model)
     from ..transport.zenoh_io import JsonPublisher, JsonSubscriber, open_session
-    proc = TwinProcess(PlantTwin.from_model(model, args.lift_mm), args.command_timeout_s)
-    session = open_session(zenoh_config_from_args(args))
-    sub = pub = None
+    proc = TwinProcess(PlantTwin.from_model(model, s.lift_mm), s.command_timeout_s)
+    session = open_session(s.zenoh.config())
+    closers = []
     try:
-        pub = JsonPublisher(session, args.state_key)
-        sub = JsonSubscriber(session, args.command_key, proc.on_command)
-        log.info("twin at %.2f mm; commands on %s, state on %s", proc.twin.height_mm,
-                 args.command_key, args.state_key)
-        period = 1.0 / args.rate_hz
-        start = time.monotonic()
-        k = 0
-        while args.seconds is None or time.monotonic() - start < args.seconds:
+        pub = JsonPublisher(session, s.state_key)
+        closers.append(pub)
+        closers.append(JsonSubscriber(session, s.command_key, proc.on_command))
+        where = s.command_key
+        if s.valve_udp is not None:
+            from ..transport.udp_io import DatagramReceiver
+            rx = DatagramReceiver(*s.valve_udp, proc.on_datagram, max_size=256, name="valve-rx")
+            closers.append(rx)
+            where += f" and UDP {rx.host}:{rx.port}"
+        log.info("twin at %.2f mm; commands on %s, state on %s", proc.twin.height_mm, where,
+                 s.state_key)
+        for _ in fixed_rate(1.0 / s.rate_hz, s.seconds):
             pub.put(proc.tick())
-            k += 1
-            delay = start + k * period - time.monotonic()
-            if delay > 0:
-                time.sleep(delay)
         return 0
     finally:
-        if sub is not None:
-            sub.close()
-        if pub is not None:
-            pub.close()
+        for c in reversed(closers):
+            c.close()
         session.close()
 
 

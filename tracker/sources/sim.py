@@ -4,6 +4,10 @@ The twin (`tracker twin`) publishes its state on Zenoh (`rt/twin/state`, from
 `tcp/127.0.0.1:7448`); this source follows the newest state and renders the head there
 with the synthetic Kinect, so the perception path in the loop is the real one.
 `sim:ENDPOINT` connects elsewhere. With no twin heard, the head lies at rest.
+
+Frames are ray-cast at 320x240 by default (a Kinect's 640x480 intrinsics scaled by 1/2): on a
+2-core machine 640x480 takes ~33 ms a frame and cannot keep 30 Hz; 320x240 takes ~9 ms.
+`size=(W, H)` renders another grid; depth only unless `colour=True`.
 """
 
 from __future__ import annotations
@@ -13,23 +17,28 @@ import threading
 import time
 from typing import Iterator
 
+from ..control.process import TWIN_ENDPOINT, TWIN_STATE_KEY
 from ..recording import Frame
 from .base import Source
 
-TWIN_ENDPOINT = "tcp/127.0.0.1:7448"
-TWIN_STATE_KEY = "rt/twin/state"
+DEFAULT_SIZE = (320, 240)
 
 
 class SimSource(Source):
     live = True
 
     def __init__(self, endpoint: str = "", *, fps: float = 30.0, camera_height_mm: float = 710.0,
-                 tilt_deg: float = 0.0, seed: int = 0, max_wait_s: float = 2.0, **_options):
+                 tilt_deg: float = 0.0, seed: int = 0, max_wait_s: float = 2.0,
+                 size: tuple[int, int] | None = None, colour: bool = False,
+                 zenoh_config=None, **_options):
         from ..synth import HeadPose, KinectRig
         from ..transport import zenoh_io
 
         self._HeadPose = HeadPose
-        self.rig = KinectRig(camera_height_mm=camera_height_mm, tilt_deg=tilt_deg, seed=seed)
+        width, height = size or DEFAULT_SIZE
+        self.colour = colour
+        self.rig = KinectRig(camera_height_mm=camera_height_mm, tilt_deg=tilt_deg, seed=seed,
+                             width=width, height=height)
         self.intrinsics = self.rig.intrinsics
         # The twin's rig is ours: its calibration is known exactly.
         self.table_plane = self.rig.table_plane
@@ -42,7 +51,9 @@ class SimSource(Source):
         self._state: dict | None = None
         self._heard = threading.Event()
         self.max_wait_s = max_wait_s
-        self._session = zenoh_io.open_session(zenoh_io.make_config(None, connect=self.endpoint))
+        config = zenoh_config if zenoh_config is not None else zenoh_io.make_config(
+            None, connect=self.endpoint)
+        self._session = zenoh_io.open_session(config)
         self._sub = zenoh_io.JsonSubscriber(self._session, TWIN_STATE_KEY, self._on_state)
 
     def _on_state(self, state) -> None:
@@ -66,8 +77,8 @@ class SimSource(Source):
         next_t = time.monotonic()
         i = 0
         while True:
-            t_s = time.time()
-            depth, rgb, truth = self.rig.render(self.pose())
+            t_s = time.time()  # the pose's instant: the exposure of a real camera
+            depth, rgb, truth = self.rig.render(self.pose(), colour=self.colour)
             yield Frame(i, t_s, depth, rgb, truth)
             i += 1
             next_t += period
@@ -80,47 +91,3 @@ class SimSource(Source):
     def close(self) -> None:
         self._sub.close()
         self._session.close()
-
-
-class KinectMeasure:
-    """The loop's measurement through the real perception path, on a virtual clock.
-
-    Each call renders the twin's head with the synthetic Kinect and runs the tracker on
-    the frame. The tracker measures the nose region, which lies a few mm behind the tip
-    (about -10 mm on our mannequin); like a clinical reference capture, the first
-    `reference_s` of the run (the head at rest) fix that offset, so set-points are in the
-    twin's true height. The offset is reported in `offset_mm`.
-    """
-
-    def __init__(self, rest_mm: float, *, seed: int = 0, camera_height_mm: float = 710.0,
-                 width: int = 640, height: int = 480, reference_s: float = 1.0):
-        from ..calibration import Calibration
-        from ..synth import HeadPose, KinectRig
-        from ..vision.pipeline import HeightTracker
-
-        self._HeadPose = HeadPose
-        self.rig = KinectRig(camera_height_mm=camera_height_mm, seed=seed, width=width,
-                             height=height)
-        self.tracker = HeightTracker(self.rig.intrinsics,
-                                     Calibration(self.rig.table_plane, "the synthetic rig"))
-        self.rest_mm = rest_mm
-        self.reference_s = reference_s
-        self.offset_mm: float | None = None
-        self._reference: list[float] = []
-        self._seq = 0
-
-    def __call__(self, true_height_mm: float, t_s: float):
-        from ..transport.messages import Reading
-        depth, _, _ = self.rig.render(self._HeadPose(lift_mm=true_height_mm - self.rest_mm))
-        r = self.tracker.process(Frame(self._seq, t_s, depth))
-        self._seq += 1
-        if self.offset_mm is None:
-            if r.status == "ok":
-                self._reference.append(self.rest_mm - r.height_mm)
-            if t_s >= self.reference_s and self._reference:
-                self.offset_mm = float(sum(self._reference) / len(self._reference))
-            # During the reference capture the controller sees the rest height it holds.
-            return Reading(r.seq, t_s, self.rest_mm if r.status == "ok" else None,
-                           r.status, r.z_mm)
-        h = None if r.height_mm is None else r.height_mm + self.offset_mm
-        return Reading(r.seq, t_s, h, r.status, r.z_mm)

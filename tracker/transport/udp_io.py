@@ -5,7 +5,7 @@ from __future__ import annotations
 import logging
 import socket
 import threading
-from typing import Callable
+from typing import Any, Callable
 
 from ..errors import InputError
 from .messages import MessageError, Reading, decode_udp, encode_udp
@@ -45,8 +45,8 @@ def _resolve(host: str, port: int) -> tuple[int, tuple]:
     return family, sockaddr
 
 
-class UdpPublisher:
-    """Sends each Reading as one 28-byte datagram to every target; never blocks, never raises.
+class UdpSender:
+    """Sends datagrams to every target; never blocks, never raises.
 
     Targets are resolved once here (no DNS in the frame loop). A send that would block (socket
     buffer full) or fails is dropped and counted; each target's first failure is logged once.
@@ -71,8 +71,7 @@ class UdpPublisher:
         self.counts = {"sent": 0, "dropped": 0, "error": 0}
         self.target_counts = {t: {"sent": 0, "dropped": 0, "error": 0} for t in self.targets}
 
-    def publish(self, reading: Reading) -> None:
-        datagram = encode_udp(reading)
+    def send(self, datagram: bytes) -> None:
         for target, sock, sockaddr in self._dest:
             per = self.target_counts[target]
             try:
@@ -95,11 +94,18 @@ class UdpPublisher:
         self._sockets.clear()
         self._dest = []
 
-    def __enter__(self) -> "UdpPublisher":
+    def __enter__(self):
         return self
 
     def __exit__(self, *_exc) -> None:
         self.close()
+
+
+class UdpPublisher(UdpSender):
+    """Sends each Reading as one 28-byte datagram (spec/messages.md) to every target, as UdpSender."""
+
+    def publish(self, reading: Reading) -> None:
+        self.send(encode_udp(reading))
 
 
 def seq_newer(seq: int, last: int) -> bool:
@@ -120,10 +126,11 @@ class SeqFilter:
     duplicated datagram arriving amid a live stream is always dropped.
     """
 
-    def __init__(self, resync_after: int = 15):
+    def __init__(self, resync_after: int = 15, decode: Callable[[bytes], Any] = decode_udp):
         if resync_after < 1:
             raise ValueError("resync_after must be >= 1")
         self.resync_after = resync_after
+        self._decode = decode
         self.last_seq: int | None = None
         self.last_error: MessageError | None = None
         self.counts: dict[str, int] = {"accepted": 0, **{k: 0 for k in DROP_KINDS}, "resync": 0}
@@ -131,8 +138,9 @@ class SeqFilter:
         self._run_len = 0
 
     def accept(self, datagram: bytes) -> Reading | None:
+        """The decoded message (a Reading, or whatever `decode` returns: it needs `seq`), or None."""
         try:
-            reading = decode_udp(datagram)
+            reading = self._decode(datagram)
         except MessageError as exc:
             return self._drop(exc)
         seq = reading.seq
@@ -162,24 +170,22 @@ class SeqFilter:
         return None
 
 
-class UdpReceiver:
-    """A UDP socket and a thread that calls `handler(reading)` for each datagram SeqFilter accepts.
+class DatagramReceiver:
+    """A bound UDP socket and a thread that calls `on_datagram(bytes)` for each datagram.
 
-    `on_drop(error)` gets the MessageError of each dropped datagram; the first of each kind is
-    logged once. `port` is the bound port (pass port 0 to let the system choose). Handler and
-    on_drop run on the receiver thread; an exception from them is logged once and counted as
-    `handler`, and reception goes on.
+    `port` is the bound port (pass port 0 to let the system choose). An exception from
+    `on_datagram` is logged once and counted as `counts["handler"]`, and reception goes on.
+    At most `max_size` bytes of a datagram are read (longer ones arrive truncated to it).
     """
 
     _POLL_S = 0.1  # how often the thread looks for close(); a blocked recv cannot be woken portably
 
-    def __init__(self, host: str, port: int, handler: Callable[[Reading], None],
-                 on_drop: Callable[[MessageError], None] | None = None, *,
-                 resync_after: int = 15):
-        self.handler, self.on_drop = handler, on_drop
-        self.filter = SeqFilter(resync_after)
-        self.counts = self.filter.counts
-        self.counts["handler"] = 0
+    def __init__(self, host: str, port: int, on_datagram: Callable[[bytes], None], *,
+                 max_size: int = 65536, name: str = "udp-rx"):
+        self.on_datagram = on_datagram
+        if not hasattr(self, "counts"):
+            self.counts: dict[str, int] = {}
+        self.counts.setdefault("handler", 0)
         family, sockaddr = _resolve(host, port)
         self._sock = socket.socket(family, socket.SOCK_DGRAM)
         try:
@@ -189,13 +195,13 @@ class UdpReceiver:
             raise InputError(f"cannot receive UDP on {host}:{port}: {exc.strerror or exc}") from None
         self._sock.settimeout(self._POLL_S)
         self.host, self.port = host, self._sock.getsockname()[1]
-        self._logged: set[str] = set()
+        self._max = max_size
         self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name=f"udp-rx-{self.port}", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=f"{name}-{self.port}", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
-        buf = bytearray(65536)  # full size, so an oversized datagram shows its true length
+        buf = bytearray(self._max)
         while not self._stop.is_set():
             try:
                 n = self._sock.recv_into(buf)
@@ -205,18 +211,8 @@ class UdpReceiver:
                 if self._stop.is_set():
                     return
                 continue
-            reading = self.filter.accept(bytes(buf[:n]))
             try:
-                if reading is not None:
-                    self.handler(reading)
-                else:
-                    err = self.filter.last_error
-                    if err.kind not in self._logged:
-                        self._logged.add(err.kind)
-                        log.warning("UDP :%d: dropped a datagram (%s: %s); further %s drops are "
-                                    "only counted", self.port, err.kind, err, err.kind)
-                    if self.on_drop is not None:
-                        self.on_drop(err)
+                self.on_datagram(bytes(buf[:n]))
             except Exception as exc:  # noqa: BLE001 -- a consumer bug must not kill reception
                 self.counts["handler"] += 1
                 if self.counts["handler"] == 1:
@@ -229,8 +225,39 @@ class UdpReceiver:
             self._thread.join(2 * self._POLL_S + 1.0)
         self._sock.close()
 
-    def __enter__(self) -> "UdpReceiver":
+    def __enter__(self):
         return self
 
     def __exit__(self, *_exc) -> None:
         self.close()
+
+
+class UdpReceiver(DatagramReceiver):
+    """Calls `handler(reading)` for each height datagram SeqFilter accepts, on a receiver thread.
+
+    `on_drop(error)` gets the MessageError of each dropped datagram; the first of each kind is
+    logged once. Handler and on_drop run on the receiver thread; an exception from them is
+    logged once and counted as `handler`, and reception goes on.
+    """
+
+    def __init__(self, host: str, port: int, handler: Callable[[Reading], None],
+                 on_drop: Callable[[MessageError], None] | None = None, *,
+                 resync_after: int = 15):
+        self.handler, self.on_drop = handler, on_drop
+        self.filter = SeqFilter(resync_after)
+        self._logged: set[str] = set()
+        self.counts = self.filter.counts
+        super().__init__(host, port, self._on_datagram, name="udp-rx")
+
+    def _on_datagram(self, datagram: bytes) -> None:
+        reading = self.filter.accept(datagram)
+        if reading is not None:
+            self.handler(reading)
+            return
+        err = self.filter.last_error
+        if err.kind not in self._logged:
+            self._logged.add(err.kind)
+            log.warning("UDP :%d: dropped a datagram (%s: %s); further %s drops are "
+                        "only counted", self.port, err.kind, err, err.kind)
+        if self.on_drop is not None:
+            self.on_drop(err)

@@ -13,7 +13,7 @@ from typing import Any, Callable
 import zenoh
 
 from ..errors import InputError, TrackerError
-from .messages import MessageError, Reading, decode_json, encode_json
+from .messages import MessageError, Pose, Reading, decode_json, decode_pose_json, encode_json
 
 log = logging.getLogger("tracker.transport.zenoh")
 
@@ -189,6 +189,14 @@ def _decode_any_json(payload: bytes) -> Any:
         raise MessageError("json", f"not JSON ({exc})") from None
 
 
+class PoseSubscriber(_Subscription):
+    """Calls `handler(pose)` for each valid Pose on `key` (default rt/head/pose); counts as ZenohSubscriber."""
+
+    def __init__(self, session: zenoh.Session, key: str, handler: Callable[[Pose], None],
+                 on_error: Callable[[MessageError], None] | None = None):
+        super().__init__(session, key, decode_pose_json, handler, on_error, ("json", "field"))
+
+
 class JsonSubscriber(_Subscription):
     """Calls `handler(value)` with each sample on `key` parsed as JSON (any JSON value).
 
@@ -205,10 +213,14 @@ class JsonPublisher:
     """Puts JSON values on one key as application/json; never blocks (congestion control DROP).
 
     `express` sends each sample at once instead of batching it: lower latency for 30 Hz data.
+    Each sample carries the session's timestamp of the put (`sample.timestamp` on the receive
+    side), so a subscriber can measure publish -> receive. A put on a closed session (or any
+    other Zenoh failure) raises TrackerError with one line.
     """
 
     def __init__(self, session: zenoh.Session, key: str, *, express: bool = True):
         self.key = key
+        self._session = session
         try:
             self._pub = session.declare_publisher(
                 key, encoding=zenoh.Encoding.APPLICATION_JSON,
@@ -218,13 +230,13 @@ class JsonPublisher:
 
     def put_bytes(self, payload: bytes) -> None:
         try:
-            self._pub.put(payload)
+            self._pub.put(payload, timestamp=self._session.new_timestamp())
         except zenoh.ZError as exc:  # e.g. the session was closed under us
             raise TrackerError(f"Zenoh put on {self.key!r} failed: {one_line(exc)}") from None
 
     def put(self, value: Any) -> None:
         """Publish `value` as JSON; NaN is refused (ValueError): send None for a missing number."""
-        self._pub.put(json.dumps(value, allow_nan=False, separators=(", ", ": ")).encode("utf-8"))
+        self.put_bytes(json.dumps(value, allow_nan=False, separators=(", ", ": ")).encode("utf-8"))
 
     @property
     def matching(self) -> bool:
