@@ -6,6 +6,7 @@ import subprocess
 import sys
 
 import numpy as np
+import pytest
 
 from tracker.recording import RecordingReader
 
@@ -13,6 +14,7 @@ from .test_publish import free_port
 from .util import REPO, run_cli
 
 
+@pytest.mark.timeout(180)
 def test_sim_source_renders_the_twins_head(tmp_path):
     port = free_port()
     endpoint = f"tcp/127.0.0.1:{port}"
@@ -29,7 +31,10 @@ def test_sim_source_renders_the_twins_head(tmp_path):
         twin.wait(10)
     with RecordingReader(tmp_path / "sim.npz") as r:
         truth = r.header.truth_height_mm
-        assert r.header.n_frames == 8 and r.header.has_rgb
+        # depth only, on the 320x240 grid that keeps 30 Hz here (a Kinect's focal length halved)
+        assert r.header.n_frames == 8 and not r.header.has_rgb
+        k = r.header.intrinsics
+        assert (k.width, k.height) == (320, 240) and abs(k.fx - 2 * k.cx) < 0.2 * k.fx
         np.testing.assert_allclose(r.header.table_plane, [0, 0, -1, 710.0])
     # The twin rests the head 5 mm above the paper's 245.1 mm; the tracker sees it there.
     np.testing.assert_allclose(truth, 250.1, atol=0.01)

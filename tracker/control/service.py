@@ -194,6 +194,8 @@ class ControllerService:
         self.rerun = None  # a tracker.viz.RerunLog, when a view was asked for
         self.last_capture_t_s: float | None = None
         self._logged_fault: str | None = None
+        self.pending_setpoint_mm: float | None = None
+        self.setpoint_changes = 0
         self.fault_log: list[tuple[float, str | None]] = []   # (monotonic s, fault) per change
 
     # ---- handlers (called on receive threads)
@@ -216,27 +218,36 @@ class ControllerService:
                 self._publish_beam(self.last_seq)
 
     def on_setpoint(self, value) -> None:
+        """A set-point from Zenoh: checked at once, applied on the next tick (the newest wins), so
+        a storm of set-points costs one plan per control step, not one per message."""
         mm = value.get("setpoint_mm") if isinstance(value, dict) else value
-        if isinstance(mm, bool) or not isinstance(mm, (int, float)):
-            with self.lock:
+        with self.lock:
+            if isinstance(mm, bool) or not isinstance(mm, (int, float)):
+                why = f"set-point message {value!r} refused: expected a number or {{\"setpoint_mm\": number}}"
+                mm = None
+            else:
+                try:
+                    self.sup.safety.check_setpoint(float(mm))
+                    why = None
+                except InputError as exc:
+                    why = f"set-point refused: {exc}"
+            if why is not None:
                 self.sup.counts["setpoint_refused"] += 1
                 if self.sup.counts["setpoint_refused"] == 1:
-                    log.warning("set-point message %r refused: expected a number or "
-                                "{\"setpoint_mm\": number}; further refusals are only counted", value)
-            return
-        with self.lock:
-            try:
-                changed = self.sup.set_setpoint(float(mm))
-            except InputError as exc:
-                if self.sup.counts["setpoint_refused"] == 1:
-                    log.warning("set-point refused: %s; further refusals are only counted", exc)
+                    log.warning("%s; further refusals are only counted", why)
                 return
             self.sup.counts["setpoints"] = self.sup.counts.get("setpoints", 0) + 1
-            if self.sup.counts["setpoints"] <= 10 or self.sup.counts["setpoints"] % 1000 == 0:
-                log.info("set-point now %.2f mm (%d set-points so far)", self.sup.setpoint_mm,
-                         self.sup.counts["setpoints"])
-            if changed is not None:
-                self._publish_beam(self.last_seq)
+            self.pending_setpoint_mm = float(mm)
+
+    def _apply_setpoint(self) -> None:
+        mm, self.pending_setpoint_mm = self.pending_setpoint_mm, None
+        if mm is None or mm == self.sup.setpoint_mm:
+            return
+        if self.sup.set_setpoint(mm) is not None:
+            self._publish_beam(self.last_seq)
+        self.setpoint_changes += 1
+        if self.setpoint_changes <= 10 or self.setpoint_changes % 1000 == 0:
+            log.info("set-point now %.2f mm (%d changes so far)", mm, self.setpoint_changes)
 
     # ---- publications (lock held)
     def _publish_beam(self, seq) -> None:
@@ -278,6 +289,7 @@ class ControllerService:
     def tick(self) -> None:
         now = self.clock()
         with self.lock:
+            self._apply_setpoint()
             d = self.sup.tick(now)
             self.decision = d
             self.valve.write(d.command, d.fault is not None)
