@@ -357,8 +357,15 @@ def test_seq_filter_follows_a_restarted_sender_but_not_replays():
     # the same datagram replayed many times in a row is not a new stream either
     for _ in range(10):
         assert f.accept(encode_udp(reading(50))) is None
-    # a restarted sender counts from 0: dropped at first, followed after 5 in order
-    out = [f.accept(encode_udp(reading(s))) for s in range(8)]
+    # an old stretch of the stream replayed in order, however long, is not a new stream: its
+    # capture times are from the past
+    for s in range(100, 160):
+        assert f.accept(encode_udp(reading(s))) is None
+    assert f.counts["resync"] == 0
+    # a restarted sender counts from 0 on a clock that went on: dropped at first, followed
+    # after 5 in order
+    t_now = 1000.0 + live / 30
+    out = [f.accept(encode_udp(reading(s, t=t_now + s / 30))) for s in range(8)]
     assert [r is None for r in out] == [True] * 4 + [False] * 4
     assert [r.seq for r in out[4:]] == [4, 5, 6, 7]
     assert f.counts["resync"] == 1 and f.last_seq == 7
@@ -406,14 +413,41 @@ def test_udp_seq_wraparound_end_to_end():
         assert rx.counts["stale"] == 0
 
 
-def test_udp_publish_never_raises_when_nobody_listens():
+def test_udp_publish_never_raises_when_nobody_listens_and_the_live_target_gets_everything():
     dead = free_port(socket.SOCK_DGRAM)
-    pub = UdpPublisher([("127.0.0.1", dead), ("127.0.0.1", free_port(socket.SOCK_DGRAM))])
-    for seq in range(300):
-        pub.publish(reading(seq))
-    assert sum(pub.counts.values()) == 600
-    assert sum(pub.target_counts[("127.0.0.1", dead)].values()) == 300
-    pub.close()
+    got = []
+    with UdpReceiver("127.0.0.1", 0, got.append) as rx:
+        pub = UdpPublisher([("127.0.0.1", dead), ("127.0.0.1", rx.port)])
+        for seq in range(300):
+            pub.publish(reading(seq))
+            if seq % 50 == 49:
+                assert wait_until(lambda: len(got) == seq + 1)  # pace: never overrun rx's buffer
+        assert [r.seq for r in got] == list(range(300))
+        assert pub.target_counts[("127.0.0.1", rx.port)] == {"sent": 300, "dropped": 0, "error": 0}
+        pub.close()
+
+
+class _FullSocket(socket.socket):
+    """A real UDP socket whose send buffer is always full (loopback never fills one)."""
+
+    def sendto(self, *_args):
+        raise BlockingIOError(11, "Resource temporarily unavailable")
+
+
+def test_udp_sender_counts_a_full_buffer_as_dropped():
+    from tracker.transport.udp_io import UdpSender
+    sender = UdpSender([("127.0.0.1", free_port(socket.SOCK_DGRAM))])
+    target, sock, addr = sender._dest[0]
+    full = _FullSocket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender._dest[0] = (target, full, addr)
+    try:
+        for _ in range(3):
+            sender.send(b"x" * 28)
+        assert sender.counts == {"sent": 0, "dropped": 3, "error": 0}
+        assert sender.target_counts[target]["dropped"] == 3
+    finally:
+        full.close()
+        sender.close()
 
 
 def test_udp_bad_host_and_busy_port_are_input_errors():

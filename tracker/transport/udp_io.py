@@ -121,9 +121,10 @@ class SeqFilter:
 
     A tracker that restarts counts `seq` from 0 again, which the plain rule would drop as stale
     until it passed the old count (minutes at 30 Hz). So after `resync_after` consecutive stale
-    datagrams that are in order among themselves (a new stream, not stray replays interleaved
-    with the live one), the filter follows the new stream and counts a `resync`. A replayed or
-    duplicated datagram arriving amid a live stream is always dropped.
+    datagrams that are in order among themselves and whose capture times `t` are all newer
+    than the last accepted one (a restarted sender: its clock goes on), the filter follows the
+    new stream and counts a `resync`. A replay (old `t`), even a long one in order, and a
+    replayed or duplicated datagram amid the live stream are always dropped.
     """
 
     def __init__(self, resync_after: int = 15, decode: Callable[[bytes], Any] = decode_udp):
@@ -132,6 +133,7 @@ class SeqFilter:
         self.resync_after = resync_after
         self._decode = decode
         self.last_seq: int | None = None
+        self.last_t_s: float | None = None
         self.last_error: MessageError | None = None
         self.counts: dict[str, int] = {"accepted": 0, **{k: 0 for k in DROP_KINDS}, "resync": 0}
         self._run_last: int | None = None  # newest seq of the current run of stale datagrams
@@ -145,11 +147,14 @@ class SeqFilter:
             return self._drop(exc)
         seq = reading.seq
         if self.last_seq is not None and not seq_newer(seq, self.last_seq):
-            if self._run_last is not None and seq_newer(seq, self._run_last):
+            if self.last_t_s is not None and not reading.t_s > self.last_t_s:
+                self._run_last, self._run_len = None, 0   # from the past: a replay
+            elif self._run_last is not None and seq_newer(seq, self._run_last):
                 self._run_len += 1
+                self._run_last = seq
             else:
                 self._run_len = 1
-            self._run_last = seq
+                self._run_last = seq
             if self._run_len < self.resync_after:
                 kind = "late" if seq != self.last_seq else "duplicated"
                 return self._drop(MessageError(
@@ -160,6 +165,7 @@ class SeqFilter:
                         self.last_seq, seq, self._run_len)
         self._run_last, self._run_len = None, 0
         self.last_seq = seq
+        self.last_t_s = reading.t_s
         self.last_error = None
         self.counts["accepted"] += 1
         return reading
