@@ -1,16 +1,24 @@
 """Soak: tracker (--source sim), twin and controller as three processes at 30 Hz on loopback; prints losses, CPU, RSS, latency and error.
 
     python benchmarks/soak.py --minutes 60 [--setpoint-mm 253.2] [--out DIR]
+    python benchmarks/soak.py --faults [--kills 20] [--json faults.json]
 
 A monitor session in this script (its own Zenoh peer, loopback only) listens to every height,
-the twin's state and the controller's state. At the end it prints:
+the valve commands, the twin's state and the controller's state. A plain soak prints:
   - readings lost (seq gaps at the monitor, rows missing from the tracker's CSV) and late
     (a capture interval over 1.5 frames; publish -> receive over one frame);
   - each process's CPU share and RSS at start and end, and the RSS slope in MB/h (least
     squares over the samples after the first minute);
   - publish -> receive p50/p99 of the heights (Zenoh's put timestamp to the monitor's arrival);
   - the twin's true height minus the set-point after settling, and the controller's faults.
-Everything goes to stdout; the processes' logs and the tracker's CSV stay in --out.
+
+`--faults` runs the loop with the controller on a UDP height input and injects, in turn:
+SIGKILL of a random process at a random moment (`--kills` times, each restarted at once, as a
+service manager would), the tracker SIGSTOPped for 2 s, 10,000 garbage and replayed UDP
+datagrams at the controller's height port and at the twin's valve port, a second
+controller, and a storm of 10,000 set-points. For each it prints how long after the last good
+reading the valves were on hold, whether control came back, and the counts; then whether any
+CSV lost a row that was published, and how often each fault was logged.
 """
 
 from __future__ import annotations
@@ -18,6 +26,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -33,20 +42,21 @@ import psutil
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
+from tracker.control.valves import SentCommand, command_from_dict, encode_valve  # noqa: E402
 from tracker.transport import zenoh_io  # noqa: E402
-from tracker.transport.messages import decode_json  # noqa: E402
+from tracker.transport.messages import decode_json, encode_udp  # noqa: E402
 
 FRAME_S = 1.0 / 30.0
 
 
-def free_port() -> int:
-    with socket.socket() as s:
+def free_port(kind=socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
 
 
 class Monitor:
-    """Counts and keeps what the three processes publish (called on Zenoh threads)."""
+    """Counts and keeps what the processes publish (called on Zenoh threads)."""
 
     def __init__(self):
         self.lock = threading.Lock()
@@ -59,20 +69,26 @@ class Monitor:
         self.last_t: float | None = None
         self.latency_s: list[float] = []
         self.status: dict[str, int] = {}
+        self.received: list[tuple[int, float, str]] = []   # (seq, pub wall s, status), fault runs
+        self.keep_received = False
+        self.recent: list = []                             # the last readings, for replays
         self.twin: list[tuple[float, float]] = []          # (monotonic s, true height mm)
         self.setpoint: list[tuple[float, float]] = []      # (monotonic s, controller set-point)
         self.faults: list[tuple[float, str | None]] = []   # controller fault changes
         self._fault: str | None = "unset"
         self.last_controller: dict | None = None
         self.last_twin: dict | None = None
+        self.commands: list[tuple[float, bool, int]] = []  # (sent wall s, hold, commander)
+        self.recent_commands: list[SentCommand] = []
 
     def on_height(self, sample) -> None:
         now = time.time()
         try:
             r = decode_json(sample.payload.to_bytes())
-        except Exception:  # noqa: BLE001 -- counted below as a status
+        except Exception:  # noqa: BLE001 -- counted as a status
             r = None
         ts = sample.timestamp
+        pub_s = ts.get_time().timestamp() if ts is not None else now
         with self.lock:
             if r is None:
                 self.status["undecodable"] = self.status.get("undecodable", 0) + 1
@@ -88,11 +104,24 @@ class Monitor:
             if self.last_t is not None and r.t_s - self.last_t > 1.5 * FRAME_S:
                 self.late_capture += 1
             self.last_t = r.t_s
-            if ts is not None:
-                lat = now - ts.get_time().timestamp()
-                self.latency_s.append(lat)
-                if lat > FRAME_S:
-                    self.late_delivery += 1
+            lat = now - pub_s
+            self.latency_s.append(lat)
+            if lat > FRAME_S:
+                self.late_delivery += 1
+            if self.keep_received:
+                self.received.append((r.seq, pub_s, r.status))
+                self.recent.append(r)
+                del self.recent[:-600]
+
+    def on_command(self, sample) -> None:
+        try:
+            sent = command_from_dict(json.loads(sample.payload.to_bytes()))
+        except Exception:  # noqa: BLE001 -- not ours to judge here
+            return
+        with self.lock:
+            self.commands.append((sent.t_s, sent.command.hold, sent.commander))
+            self.recent_commands.append(sent)
+            del self.recent_commands[:-300]
 
     def on_twin(self, sample) -> None:
         try:
@@ -147,50 +176,108 @@ class ProcStats:
                 f"{s[-1, 2]:6.1f} MB at end; slope {slope:+.2f} MB/h")
 
 
-def main() -> int:
-    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    ap.add_argument("--minutes", type=float, default=2.0)
-    ap.add_argument("--setpoint-mm", type=float, default=253.2)
-    ap.add_argument("--settle-s", type=float, default=45.0,
-                    help="judge the twin's error from this long after the start (default 45 s)")
-    ap.add_argument("--sample-s", type=float, default=10.0, help="CPU/RSS sampling period")
-    ap.add_argument("--out", default=None, help="folder for the logs and the CSV (default: a temp folder)")
-    args = ap.parse_args()
-    out = Path(args.out or tempfile.mkdtemp(prefix="soak-"))
-    out.mkdir(parents=True, exist_ok=True)
-    heights_ep = f"tcp/127.0.0.1:{free_port()}"
-    twin_ep = f"tcp/127.0.0.1:{free_port()}"
-    env = {**os.environ, "PYTHONPATH": str(REPO)}
-    py = [sys.executable, "-m", "tracker"]
-    commands = {
-        "twin": [*py, "twin", "--zenoh-listen", twin_ep, "--zenoh-endpoint", heights_ep],
-        "tracker": [*py, "--source", f"sim:{twin_ep}", "--zenoh-endpoint", heights_ep,
-                    "--csv", str(out / "heights.csv"), "--quiet"],
-        "controller": [*py, "controller", "--setpoint-mm", str(args.setpoint_mm), "--valve", "sim:zenoh",
-                       "--zenoh-endpoint", heights_ep, "--zenoh-connect", twin_ep],
-    }
-    procs: dict[str, subprocess.Popen] = {}
-    logs = []
+class Rig:
+    """The three processes on free loopback ports, each restartable; logs and CSVs in `out`."""
+
+    def __init__(self, out: Path, setpoint_mm: float, udp_input: bool = False):
+        self.out, self.setpoint_mm = out, setpoint_mm
+        self.heights_ep = f"tcp/127.0.0.1:{free_port()}"
+        self.twin_ep = f"tcp/127.0.0.1:{free_port()}"
+        self.udp_port = free_port(socket.SOCK_DGRAM) if udp_input else None
+        self.valve_port = free_port(socket.SOCK_DGRAM)
+        self.env = {**os.environ, "PYTHONPATH": str(REPO)}
+        self.procs: dict[str, subprocess.Popen] = {}
+        self.runs: dict[str, int] = {"twin": 0, "tracker": 0, "controller": 0}
+        self.csvs: list[Path] = []
+        self.logs: list[Path] = []
+        self._files = []
+
+    def command(self, name: str, lift_mm: float = 0.0, second: bool = False) -> list[str]:
+        py = [sys.executable, "-m", "tracker"]
+        if name == "twin":
+            return [*py, "twin", "--zenoh-listen", self.twin_ep, "--zenoh-endpoint", self.heights_ep,
+                    "--valve-udp", f"127.0.0.1:{self.valve_port}", "--lift-mm", f"{lift_mm:.4f}"]
+        if name == "tracker":
+            csv = self.out / f"heights-{self.runs['tracker']}.csv"
+            self.csvs.append(csv)
+            cmd = [*py, "--source", f"sim:{self.twin_ep}", "--zenoh-endpoint", self.heights_ep,
+                   "--csv", str(csv), "--quiet"]
+            if self.udp_port:
+                cmd += ["--udp", f"127.0.0.1:{self.udp_port}"]
+            return cmd
+        cmd = [*py, "controller", "--setpoint-mm", str(self.setpoint_mm), "--valve", "sim:zenoh",
+               "--zenoh-endpoint", self.heights_ep, "--zenoh-connect", self.twin_ep]
+        if self.udp_port and not second:
+            cmd += ["--input", f"udp:127.0.0.1:{self.udp_port}"]
+        return cmd
+
+    def start(self, name: str, lift_mm: float = 0.0, as_name: str | None = None) -> subprocess.Popen:
+        label = as_name or name
+        log = self.out / f"{label}-{self.runs.get(label, 0)}.log"
+        self.logs.append(log)
+        f = open(log, "w")
+        self._files.append(f)
+        cmd = self.command(name, lift_mm, second=as_name is not None)
+        p = subprocess.Popen(cmd, env=self.env, stdout=subprocess.DEVNULL, stderr=f)
+        self.runs[label] = self.runs.get(label, 0) + 1
+        if as_name is None:
+            self.procs[name] = p
+        return p
+
+    def stop_all(self) -> None:
+        for p in self.procs.values():
+            if p.poll() is None:
+                try:
+                    p.send_signal(signal.SIGCONT)
+                except ProcessLookupError:
+                    pass
+                p.send_signal(signal.SIGTERM)
+        for p in self.procs.values():
+            try:
+                p.wait(15)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        for f in self._files:
+            f.close()
+
+
+def open_monitor(rig: Rig, mon: Monitor):
+    session = zenoh_io.open_session(zenoh_io.make_config(None, connect=rig.heights_ep))
+    session2 = zenoh_io.open_session(zenoh_io.make_config(None, connect=rig.twin_ep))
+    subs = [session.declare_subscriber("rt/head/height", mon.on_height),
+            session.declare_subscriber("rt/controller/state", mon.on_controller),
+            session2.declare_subscriber("rt/twin/state", mon.on_twin),
+            session2.declare_subscriber("rt/valve/command", mon.on_command)]
+    return session, session2, subs
+
+
+def wait_for(pred, timeout_s: float) -> bool:
+    end = time.monotonic() + timeout_s
+    while time.monotonic() < end:
+        if pred():
+            return True
+        time.sleep(0.02)
+    return pred()
+
+
+# ------------------------------------------------------------------------------ plain soak
+
+def soak(args, out: Path) -> int:
+    rig = Rig(out, args.setpoint_mm)
     mon = Monitor()
-    session = session2 = None
+    sessions = ()
     try:
-        for name, cmd in commands.items():
-            log = open(out / f"{name}.log", "w")
-            logs.append(log)
-            procs[name] = subprocess.Popen(cmd, env=env, stdout=subprocess.DEVNULL, stderr=log)
+        for name in ("twin", "tracker", "controller"):
+            rig.start(name)
         t0 = time.monotonic()
-        session = zenoh_io.open_session(zenoh_io.make_config(None, connect=heights_ep))
-        session2 = zenoh_io.open_session(zenoh_io.make_config(None, connect=twin_ep))
-        subs = [session.declare_subscriber("rt/head/height", mon.on_height),
-                session.declare_subscriber("rt/controller/state", mon.on_controller),
-                session2.declare_subscriber("rt/twin/state", mon.on_twin)]
-        stats = [ProcStats(n, p) for n, p in procs.items()]
+        *sessions, subs = open_monitor(rig, mon)
+        stats = [ProcStats(n, p) for n, p in rig.procs.items()]
         end = t0 + args.minutes * 60.0
         next_report = t0 + 300.0
         while time.monotonic() < end:
             for st in stats:
                 st.sample()
-            dead = [n for n, p in procs.items() if p.poll() is not None]
+            dead = [n for n, p in rig.procs.items() if p.poll() is not None]
             if dead:
                 print(f"soak: {', '.join(dead)} exited early", flush=True)
                 break
@@ -207,22 +294,11 @@ def main() -> int:
         for s in subs:
             s.undeclare()
     finally:
-        for p in procs.values():
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs.values():
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
-        for log in logs:
-            log.close()
-        for s in (session, session2):
-            if s is not None:
-                s.close()
+        rig.stop_all()
+        for s in sessions:
+            s.close()
 
-    # ---- report
-    rows = (out / "heights.csv").read_text().splitlines()[1:]
+    rows = rig.csvs[0].read_text().splitlines()[1:]
     seqs = [int(r.split(",", 1)[0]) for r in rows if r]
     csv_gaps = sum(1 for a, b in zip(seqs, seqs[1:]) if b != a + 1)
     lat = np.array(mon.latency_s) * 1e3
@@ -240,8 +316,7 @@ def main() -> int:
     tw = np.array(mon.twin)
     sp = mon.setpoint[-1][1] if mon.setpoint else args.setpoint_mm
     if tw.size:
-        sel = tw[:, 0] - t0 >= args.settle_s
-        e = tw[sel, 1] - sp
+        e = tw[tw[:, 0] - t0 >= args.settle_s, 1] - sp
         if e.size:
             print(f"twin true height - set-point from {args.settle_s:g} s: mean {e.mean():+.3f} mm, "
                   f"p1 {np.percentile(e, 1):+.3f}, p99 {np.percentile(e, 99):+.3f}, "
@@ -251,9 +326,276 @@ def main() -> int:
     c = mon.last_controller or {}
     print(f"controller faults (changes): {[(round(t - t0, 1), f) for t, f in mon.faults]}")
     print(f"controller counts {c.get('counts')}, drops {c.get('drops')}, rate {c.get('rate_hz')}")
-    tws = mon.last_twin or {}
-    print(f"twin counts {tws.get('counts')}")
+    print(f"twin counts {(mon.last_twin or {}).get('counts')}")
     return 0
+
+
+# ------------------------------------------------------------------------------ faults
+
+class FaultRun:
+    def __init__(self, rig: Rig, mon: Monitor, rng: random.Random):
+        self.rig, self.mon, self.rng = rig, mon, rng
+        self.results: list[dict] = []
+
+    def in_control(self) -> bool:
+        c = self.mon.last_controller
+        return bool(c and c.get("fault") is None and not c.get("hold"))
+
+    def settle(self, timeout_s: float = 90.0) -> bool:
+        """Control running with fresh state from a live controller, and held for a second."""
+        def fresh():
+            return self.in_control() and self.mon.last_controller.get("t", 0) > time.time() - 0.5
+        ok = wait_for(fresh, timeout_s)
+        time.sleep(1.0)
+        return ok and fresh()
+
+    def last_good_pub_s(self, before_s: float) -> float | None:
+        with self.mon.lock:
+            for seq, pub_s, status in reversed(self.mon.received):
+                if status == "ok" and pub_s <= before_s:
+                    return pub_s
+        return None
+
+    def first_hold_after(self, t_s: float, timeout_s: float = 5.0) -> float | None:
+        def find():
+            with self.mon.lock:
+                for sent_s, hold, _ in self.mon.commands[-300:]:
+                    if hold and sent_s > t_s:
+                        return sent_s
+            return None
+        wait_for(lambda: find() is not None, timeout_s)
+        return find()
+
+    def outage(self, kind: str, act) -> dict:
+        """Stop the heights (act()), and measure the hold after the last good reading."""
+        t_fault = time.time()
+        act()
+        time.sleep(0.6)
+        last_good = self.last_good_pub_s(time.time())
+        hold_s = None if last_good is None else self.first_hold_after(last_good)
+        return {"fault": kind, "t": t_fault,
+                "hold_after_last_good_ms": None if hold_s is None or last_good is None
+                else round((hold_s - last_good) * 1e3, 1)}
+
+    def kill(self, name: str) -> dict:
+        rig = self.rig
+        p = rig.procs[name]
+        time.sleep(self.rng.uniform(0.0, 3.0))      # a random moment
+        t_kill = time.time()
+        lift = float((self.mon.last_twin or {}).get("lift_mm", 0.0))
+        if name == "tracker":
+            r = self.outage("SIGKILL tracker", lambda: p.send_signal(signal.SIGKILL))
+        else:
+            p.send_signal(signal.SIGKILL)
+            r = {"fault": f"SIGKILL {name}", "t": t_kill}
+        p.wait(10)
+        if name == "controller":
+            # the twin's watchdog, as a valve board's, holds when its commander goes quiet
+            ok = wait_for(lambda: (self.mon.last_twin or {}).get("watchdog_hold") is True, 5.0)
+            with self.mon.lock:
+                last_cmd = max((c[0] for c in self.mon.commands), default=None)
+            r["twin_watchdog_hold"] = ok
+            r["last_command_to_kill_ms"] = None if last_cmd is None else round((t_kill - last_cmd) * 1e3, 1)
+        rig.start(name, lift_mm=lift)
+        t0 = time.monotonic()
+        r["recovered"] = self.settle()
+        r["recovery_s"] = round(time.monotonic() - t0, 2)
+        return r
+
+    def sigstop(self) -> dict:
+        p = self.rig.procs["tracker"]
+
+        def act():
+            p.send_signal(signal.SIGSTOP)
+        r = self.outage("SIGSTOP tracker 2 s", act)
+        time.sleep(max(0.0, 2.0 - (time.time() - r["t"])))
+        p.send_signal(signal.SIGCONT)
+        t0 = time.monotonic()
+        r["recovered"] = self.settle()
+        r["recovery_s"] = round(time.monotonic() - t0, 2)
+        return r
+
+    def garbage(self, n: int = 10_000) -> dict:
+        rng = self.rng
+        with self.mon.lock:
+            recent = list(self.mon.recent)
+            cmds = list(self.mon.recent_commands)
+        replays = [encode_udp(r) for r in recent]
+        before = dict((self.mon.last_controller or {}).get("drops") or {})
+        twin_before = dict((self.mon.last_twin or {}).get("counts") or {})
+        t0 = time.monotonic()
+        with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as tx:
+            for i in range(n):
+                kind = i % 4
+                if kind == 0:
+                    d = rng.randbytes(rng.randrange(0, 64))
+                elif kind == 1:
+                    d = bytearray(rng.choice(replays))
+                    d[rng.randrange(4, 24)] ^= 0xFF      # bit-flipped: CRC fails
+                    d = bytes(d)
+                elif kind == 2:
+                    d = replays[(i // 4) % len(replays)]  # the old stream, in order
+                else:
+                    d = rng.choice(replays)
+                tx.sendto(d, ("127.0.0.1", self.rig.udp_port))
+                # and at the valve port: garbage and replayed commands of the live commander
+                if kind in (0, 1):
+                    v = rng.randbytes(rng.choice((0, 36, 44, 60)))
+                else:
+                    v = encode_valve(rng.choice(cmds))
+                tx.sendto(v, ("127.0.0.1", self.rig.valve_port))
+                if i % 200 == 199:
+                    time.sleep(0.005)   # bounded in time too: ~0.5 s; do not just overrun buffers
+        sent_s = time.monotonic() - t0
+        time.sleep(1.5)
+        after = (self.mon.last_controller or {}).get("drops") or {}
+        twin_after = (self.mon.last_twin or {}).get("counts") or {}
+        return {"fault": f"{n} garbage + replayed UDP datagrams to the controller and the valve port",
+                "sent_in_s": round(sent_s, 2), "in_control_after": self.in_control(),
+                "controller_drops": {k: after.get(k, 0) - before.get(k, 0) for k in after},
+                "twin_counts": {k: twin_after.get(k, 0) - twin_before.get(k, 0) for k in twin_after}}
+
+    def second_controller(self) -> dict:
+        p = self.rig.start("controller", as_name="controller-second")
+        try:
+            code = p.wait(30)
+        except subprocess.TimeoutExpired:
+            p.kill()
+            code = None
+        log = self.rig.logs[-1].read_text()
+        return {"fault": "a second controller on the same keys", "exit_status": code,
+                "its_line": log.strip().splitlines()[-1] if log.strip() else "",
+                "in_control_after": self.in_control(),
+                "commanders_seen_by_valves": len({c[2] for c in self.mon.commands[-50:]})}
+
+    def setpoint_storm(self, n: int = 10_000) -> dict:
+        session = zenoh_io.open_session(zenoh_io.make_config(None, connect=self.rig.heights_ep))
+        before = dict((self.mon.last_controller or {}).get("counts") or {})
+        try:
+            pub = zenoh_io.JsonPublisher(session, "rt/head/setpoint")
+            time.sleep(1.0)   # discovery
+            sp = self.rig.setpoint_mm
+            t0 = time.monotonic()
+            for i in range(n):
+                k = i % 4
+                value = ({"setpoint_mm": sp + self.rng.uniform(-0.05, 0.05)} if k == 0 else
+                         {"setpoint_mm": 400.0} if k == 1 else "garbage" if k == 2 else sp)
+                pub.put(value)
+            sent_s = time.monotonic() - t0
+            time.sleep(0.3)
+            pub.put({"setpoint_mm": sp})     # after the storm: the set-point it should end on
+            time.sleep(1.5)
+            pub.close()
+        finally:
+            session.close()
+        after = (self.mon.last_controller or {}).get("counts") or {}
+        return {"fault": f"storm of {n} set-points", "sent_in_s": round(sent_s, 2),
+                "in_control_after": self.in_control(),
+                "setpoint_after": (self.mon.last_controller or {}).get("setpoint_mm"),
+                "refused": after.get("setpoint_refused", 0) - before.get("setpoint_refused", 0),
+                "taken": after.get("setpoints", 0) - before.get("setpoints", 0)}
+
+
+def faults(args, out: Path) -> int:
+    rng = random.Random(args.seed)
+    rig = Rig(out, args.setpoint_mm, udp_input=True)
+    mon = Monitor()
+    mon.keep_received = True
+    run = FaultRun(rig, mon, rng)
+    sessions = ()
+    try:
+        for name in ("twin", "tracker", "controller"):
+            rig.start(name)
+        *sessions, subs = open_monitor(rig, mon)
+        if not run.settle(120):
+            print("faults: the loop never came under control", flush=True)
+            return 1
+        plan = [rng.choice(("tracker", "controller", "twin")) for _ in range(args.kills)]
+        for name in ("tracker", "controller", "twin"):   # each at least once
+            if name not in plan:
+                plan[rng.randrange(len(plan))] = name
+        for name in plan:
+            run.results.append(run.kill(name))
+            print(f"faults: {run.results[-1]}", flush=True)
+        for step in (run.sigstop, run.garbage, run.second_controller, run.setpoint_storm):
+            run.results.append(step())
+            print(f"faults: {run.results[-1]}", flush=True)
+            run.settle()
+        for s in subs:
+            s.undeclare()
+    finally:
+        rig.stop_all()
+        for s in sessions:
+            s.close()
+
+    # CSVs: every reading that was published is in its run's CSV, every row whole.
+    published = {}
+    run_i = -1
+    last = None
+    for seq, _, _ in mon.received:
+        if last is None or seq <= last:
+            run_i += 1
+        published.setdefault(run_i, set()).add(seq)
+        last = seq
+    csv_report = []
+    missing_total = 0
+    for i, path in enumerate(rig.csvs):
+        lines = path.read_text().splitlines()
+        rows = lines[1:]
+        ncol = len(lines[0].split(","))
+        broken = sum(1 for r in rows if len(r.split(",")) != ncol)
+        seqs = {int(r.split(",", 1)[0]) for r in rows if len(r.split(",")) == ncol}
+        csv_report.append((path.name, len(rows), broken))
+    # match monitor runs to CSVs by seq sets (a restart the monitor saw starts a new run)
+    csv_sets = [{int(r.split(",", 1)[0]) for r in p.read_text().splitlines()[1:] if r.count(",")}
+                for p in rig.csvs]
+    for seqs in published.values():
+        best = max(csv_sets, key=lambda s: len(seqs & s))
+        missing_total += len(seqs - best)
+    logs = {p.name: p.read_text() for p in rig.logs}
+    ctl_logs = "".join(v for k, v in logs.items() if k.startswith("controller-") and "second" not in k)
+    stale_lines = ctl_logs.count("fault stale")
+    outages = sum(1 for r in run.results if r["fault"] in ("SIGKILL tracker", "SIGSTOP tracker 2 s"))
+    holds = [r["hold_after_last_good_ms"] for r in run.results if r.get("hold_after_last_good_ms") is not None]
+    print("\nfault                                   hold after last good reading   recovered")
+    for r in run.results:
+        h = r.get("hold_after_last_good_ms")
+        extra = {k: v for k, v in r.items() if k not in ("fault", "t", "hold_after_last_good_ms", "recovered")}
+        print(f"  {r['fault']:<38} {'' if h is None else f'{h:7.1f} ms':>12}   {r.get('recovered', r.get('in_control_after'))}  {extra}")
+    if holds:
+        print(f"hold after the last good reading over {len(holds)} outages: max {max(holds):.1f} ms, "
+              f"median {float(np.median(holds)):.1f} ms (target <= 200 ms)")
+    print(f"CSVs: {len(rig.csvs)} files {csv_report}; published readings missing from their CSV: {missing_total}")
+    print(f"controller 'fault stale' log lines {stale_lines} for {outages} height outages "
+          f"(controller kills excluded: a fresh process logs its own no-reading)")
+    summary = {"results": run.results, "csvs": csv_report, "missing_from_csv": missing_total,
+               "stale_log_lines": stale_lines, "outages": outages,
+               "max_hold_ms": max(holds) if holds else None,
+               "twin_refusal_lines": sum(v.count("refused valve commands from") for k, v in logs.items()
+                                         if k.startswith("twin-")),
+               "tracebacks": [k for k, v in logs.items() if "Traceback" in v]}
+    print(f"twin logs: refusal lines {summary['twin_refusal_lines']}; logs with a traceback: {summary['tracebacks']}")
+    if args.json:
+        Path(args.json).write_text(json.dumps(summary, indent=1))
+    return 0
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--minutes", type=float, default=2.0)
+    ap.add_argument("--setpoint-mm", type=float, default=253.2)
+    ap.add_argument("--settle-s", type=float, default=45.0,
+                    help="judge the twin's error from this long after the start (default 45 s)")
+    ap.add_argument("--sample-s", type=float, default=10.0, help="CPU/RSS sampling period")
+    ap.add_argument("--out", default=None, help="folder for the logs and the CSV (default: a temp folder)")
+    ap.add_argument("--faults", action="store_true", help="inject the faults instead of a plain soak")
+    ap.add_argument("--kills", type=int, default=20, help="--faults: how many SIGKILLs (default 20)")
+    ap.add_argument("--seed", type=int, default=1)
+    ap.add_argument("--json", default=None, help="--faults: also write the results here")
+    args = ap.parse_args()
+    out = Path(args.out or tempfile.mkdtemp(prefix="soak-"))
+    out.mkdir(parents=True, exist_ok=True)
+    return faults(args, out) if args.faults else soak(args, out)
 
 
 if __name__ == "__main__":

@@ -320,12 +320,14 @@ def test_seq_order_wraps_at_2_to_32():
 def test_seq_filter_accepts_across_the_wrap_and_drops_stale():
     f = SeqFilter()
     seqs = [2**32 - 3, 2**32 - 2, 2**32 - 1, 0, 1, 2]
-    assert [f.accept(encode_udp(reading(s))).seq for s in seqs] == seqs
-    assert f.accept(encode_udp(reading(2**32 - 1))) is None  # late, from before the wrap
+    t = {s: 1000.0 + i / 30 for i, s in enumerate(seqs + [3, 4])}
+    assert [f.accept(encode_udp(reading(s, t=t[s]))).seq for s in seqs] == seqs
+    # late, from before the wrap, sent again now (a newer capture time): seq order drops it
+    assert f.accept(encode_udp(reading(2**32 - 1, t=t[4] + 1))) is None
     assert f.last_error.kind == "stale" and "late" in str(f.last_error)
-    assert f.accept(encode_udp(reading(2))) is None  # duplicated
-    assert "duplicated" in str(f.last_error)
-    assert f.accept(encode_udp(reading(4))).seq == 4  # a gap is fine: 3 was lost
+    assert f.accept(encode_udp(reading(2, t=t[2]))) is None  # duplicated: its time is not newer
+    assert "replayed" in str(f.last_error)
+    assert f.accept(encode_udp(reading(4, t=t[4] + 1))).seq == 4  # a gap is fine: 3 was lost
     assert f.counts["accepted"] == 7 and f.counts["stale"] == 2
 
 
@@ -357,6 +359,9 @@ def test_seq_filter_follows_a_restarted_sender_but_not_replays():
     # the same datagram replayed many times in a row is not a new stream either
     for _ in range(10):
         assert f.accept(encode_udp(reading(50))) is None
+    # nor is a replay whose seq is ahead of the live one (an earlier run that counted further)
+    assert f.accept(encode_udp(reading(5000, t=1000.0 + 150 / 30))) is None
+    assert "replayed" in str(f.last_error)
     # an old stretch of the stream replayed in order, however long, is not a new stream: its
     # capture times are from the past
     for s in range(100, 160):

@@ -80,3 +80,53 @@ class HeightFir:
         """Feed one frame's height (mm, or None/NaN when missing); the filtered height, mm."""
         self.state, out = self.update(self.state, height_mm)
         return out
+
+
+class ResampledFir:
+    """The FIR on its design rate's time grid, fed by readings at whatever rate they come.
+
+    Each reading (capture time t_s, s) lands in the grid slot round((t_s - t0) * fs). Slots it
+    skipped repeat the previous input (zero-order hold, as for a missing reading); a second
+    reading in the same slot replaces the first. So the filter's cut-off and its lag, which
+    the tuned law models, stay those of the design rate when the tracker runs slower or
+    jitters. At the design rate every reading is one slot: the plain FIR, sample for sample.
+    """
+
+    def __init__(self, params: FirParams | None = None, taps: np.ndarray | None = None):
+        self.fir = HeightFir(params, taps)
+        self.sample_rate_hz = self.fir.sample_rate_hz
+        self.taps = self.fir.taps
+        self._t0: float | None = None
+        self._slot: int | None = None
+
+    @property
+    def group_delay_samples(self) -> float:
+        return self.fir.group_delay_samples
+
+    @property
+    def output_mm(self) -> float | None:
+        return self.fir.output_mm
+
+    def reset(self) -> None:
+        self.fir.reset()
+        self._t0 = self._slot = None
+
+    def step_at(self, height_mm: float | None, t_s: float) -> float | None:
+        """Feed the reading captured at t_s (mm, or None/NaN when missing); the filtered height."""
+        if self._t0 is None:
+            self._t0, self._slot = t_s, 0
+            return self.fir.step(height_mm)
+        slot = int(round((t_s - self._t0) * self.sample_rate_hz))
+        n = slot - self._slot
+        if n <= 0:
+            st = self.fir.state
+            good = height_mm is not None and math.isfinite(height_mm)
+            if good and st.last_mm is not None:   # the same slot again: the newer reading wins
+                window = st.window_mm.copy()
+                window[-1] = height_mm
+                self.fir.state = FirState(window, float(height_mm))
+            return self.fir.output_mm
+        self._slot = slot
+        for _ in range(min(n, len(self.taps)) - 1):
+            self.fir.step(None)                  # hold over the skipped slots
+        return self.fir.step(height_mm)

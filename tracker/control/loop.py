@@ -12,7 +12,7 @@ import numpy as np
 
 from ..errors import InputError
 from ..transport.messages import Reading
-from .fir import HeightFir
+from .fir import ResampledFir
 from .laws import CONTROLLERS, Controller, load_controller
 from .params import load_model
 from .plant import PlantTwin
@@ -99,7 +99,7 @@ def simulate_loop(controller: Controller, plant: PlantTwin,
     sp = schedule_function(setpoint)
     model = controller.model
     if supervisor is None:
-        supervisor = Supervisor(controller, HeightFir(model.fir), model.safety, sp(0.0))
+        supervisor = Supervisor(controller, ResampledFir(model.fir), model.safety, sp(0.0))
     frame_s = 1.0 / frame_rate_hz
     n_frames = int(math.floor(seconds * frame_rate_hz + 1e-9))
     cmd = None

@@ -13,7 +13,7 @@ from typing import Sequence
 
 from ..errors import InputError
 from .command import ValveCommand
-from .fir import HeightFir
+from .fir import ResampledFir
 from .laws import CONTROLLERS, load_controller
 from .lease import new_commander_id
 from .params import load_model
@@ -269,7 +269,7 @@ class ControllerService:
             self.fault_log.append((self.clock(), self.sup.fault))
             if self.sup.fault == "rate":
                 log.warning("fault rate: heights arrive at %.1f frames/s, but the FIR and the law are "
-                            "designed for %.1f; valves on hold until the rate is within 20 %%",
+                            "designed for %.1f; valves on hold until the rate is within 50 %%",
                             rate or math.nan, self.sup.nominal_rate_hz)
             elif self.sup.fault:
                 log.warning("fault %s: no fresh ok height for more than %.2f s; valves on hold",
@@ -382,7 +382,8 @@ def build_supervisor(s: ControllerSettings, model) -> Supervisor:
         safety = replace(safety, beam_hold_tolerance_deg=s.beam_tolerance_deg)
     safety.check_setpoint(s.setpoint_mm)
     controller = load_controller(s.controller, model, comfort_mm_s=s.comfort_mm_s)
-    return Supervisor(controller, HeightFir(model.fir), safety, s.setpoint_mm)
+    return Supervisor(controller, ResampledFir(model.fir), safety, s.setpoint_mm,
+                      stale_check_period_s=WATCH_S)
 
 
 def run(args: argparse.Namespace) -> int:

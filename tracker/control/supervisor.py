@@ -10,7 +10,7 @@ import math
 from dataclasses import dataclass, field
 
 from .command import ValveCommand
-from .fir import HeightFir
+from .fir import HeightFir, ResampledFir
 from .laws import Controller
 from .params import SafetyParams
 
@@ -31,11 +31,11 @@ class RateCheck:
 
     The median of the last `window` intervals, so one gap (a tracker paused, restarted) does
     not move it. `off(nominal_hz)` is True once at least `min_intervals` intervals are in and
-    the rate differs from nominal by more than `tolerance` (a fraction): the FIR's cut-off and
-    the law's model of its lag are then wrong, and the controller holds instead.
+    the rate differs from nominal by more than `tolerance` (a fraction): too few samples then
+    to follow the head through the FIR's 2 Hz pass band, and the controller holds instead.
     """
 
-    def __init__(self, window: int = 31, min_intervals: int = 15, tolerance: float = 0.2):
+    def __init__(self, window: int = 31, min_intervals: int = 15, tolerance: float = 0.5):
         from collections import deque
         self.min_intervals, self.tolerance = min_intervals, tolerance
         self._dt: deque = deque(maxlen=window)
@@ -64,15 +64,16 @@ class Supervisor:
 
     - stale: no fresh `ok` height for more than safety.stale_s -> valves hold, fault raised;
       control resumes (bumpless) with the first tick after `ok` readings return;
-    - rate: the heights' measured frame rate is off the FIR's design rate by more than 20 %
-      -> valves hold, fault "rate" (the filter and the law's model assume that rate);
+    - rate: the FIR runs on its design rate's time grid (ResampledFir), so a tracker that
+      runs slower or jitters keeps the filter's lag; a measured frame rate off the design rate
+      by more than half (below 15 Hz at 30 Hz) -> valves hold, fault "rate";
     - beam-hold: |raw height - set-point| > tolerance, a lost reading, a fault, or (when poses
       are published) a pose beyond the translation/rotation tolerance or a lost or silent pose
       -> beam hold on; judged on every reading and every pose as it arrives, not only on ticks.
     """
 
     controller: Controller
-    fir: HeightFir
+    fir: ResampledFir | HeightFir
     safety: SafetyParams
     setpoint_mm: float
     last_ok_s: float | None = None
@@ -82,6 +83,9 @@ class Supervisor:
     pose_ok: bool | None = None         # None: no pose heard yet (the pose rule is off)
     last_pose_s: float | None = None
     rate: RateCheck = field(default_factory=RateCheck)
+    # A caller that looks for staleness every P seconds sets P here, so that the hold comes no
+    # later than stale_s after the last good reading (within (stale_s - P, stale_s]).
+    stale_check_period_s: float = 0.0
     counts: dict = field(default_factory=lambda: {"readings": 0, "ok": 0, "held": 0, "lost": 0,
                                                   "nan": 0, "setpoint_refused": 0, "faults": 0,
                                                   "poses": 0, "pose_out": 0})
@@ -119,7 +123,11 @@ class Supervisor:
             status = "lost"
         if status == "ok":
             self.last_ok_s = now_s
-        self.fir.step(height_mm)
+        t_s = now_s if capture_t_s is None else capture_t_s
+        if isinstance(self.fir, ResampledFir):
+            self.fir.step_at(height_mm, t_s)
+        else:
+            self.fir.step(height_mm)
         self.last_height_mm = height_mm if status != "lost" else None
         return self._judge_beam()
 
@@ -138,7 +146,8 @@ class Supervisor:
         return self._judge_beam()
 
     def is_stale(self, now_s: float) -> bool:
-        return self.last_ok_s is None or now_s - self.last_ok_s > self.safety.stale_s
+        return (self.last_ok_s is None
+                or now_s - self.last_ok_s > self.safety.stale_s - self.stale_check_period_s)
 
     def stale_deadline_s(self) -> float | None:
         """When the heights go stale if no `ok` one comes first (monotonic s), None if already."""

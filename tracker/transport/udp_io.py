@@ -123,8 +123,11 @@ class SeqFilter:
     until it passed the old count (minutes at 30 Hz). So after `resync_after` consecutive stale
     datagrams that are in order among themselves and whose capture times `t` are all newer
     than the last accepted one (a restarted sender: its clock goes on), the filter follows the
-    new stream and counts a `resync`. A replay (old `t`), even a long one in order, and a
-    replayed or duplicated datagram amid the live stream are always dropped.
+    new stream and counts a `resync`. A datagram whose `t` is not newer than the last accepted
+    one is a replay and is dropped as `stale` whatever its seq: an old stretch of the stream
+    replayed in order, or a replay of a restarted sender's earlier run with higher seqs. (So a
+    sender whose clock stepped back is followed only once its times pass the last accepted one;
+    until then the controller fails safe on stale heights.)
     """
 
     def __init__(self, resync_after: int = 15, decode: Callable[[bytes], Any] = decode_udp):
@@ -146,10 +149,13 @@ class SeqFilter:
         except MessageError as exc:
             return self._drop(exc)
         seq = reading.seq
+        if self.last_t_s is not None and not reading.t_s > self.last_t_s:
+            self._run_last, self._run_len = None, 0   # from the past: a replay
+            return self._drop(MessageError(
+                "stale", f"replayed: seq {seq} captured at t={reading.t_s!r}, not after the last "
+                         f"accepted t={self.last_t_s!r}"))
         if self.last_seq is not None and not seq_newer(seq, self.last_seq):
-            if self.last_t_s is not None and not reading.t_s > self.last_t_s:
-                self._run_last, self._run_len = None, 0   # from the past: a replay
-            elif self._run_last is not None and seq_newer(seq, self._run_last):
+            if self._run_last is not None and seq_newer(seq, self._run_last):
                 self._run_len += 1
                 self._run_last = seq
             else:

@@ -1,0 +1,188 @@
+"""The controller's pure core (time as an argument): stale hold, rate check, beam-hold on height and pose, the resampled FIR, the commander lease."""
+
+import math
+
+import numpy as np
+import pytest
+
+from tracker.control.fir import HeightFir, ResampledFir
+from tracker.control.laws import load_controller
+from tracker.control.lease import CommanderLease
+from tracker.control.params import load_model
+from tracker.control.supervisor import RateCheck, Supervisor
+from tracker.errors import InputError
+
+MODEL = load_model()
+SP = 250.0
+
+
+def sup(**kw):
+    return Supervisor(load_controller("tuned", MODEL), ResampledFir(MODEL.fir), MODEL.safety, SP, **kw)
+
+
+def feed(s, t0, n, h=SP, status="ok", rate_hz=30.0):
+    t = t0
+    for i in range(n):
+        t = t0 + i / rate_hz
+        s.on_reading(h, status, t, t)
+    return t
+
+
+def test_no_reading_then_control_then_stale_hold_and_bumpless_resume():
+    s = sup()
+    d = s.tick(0.0)
+    assert d.fault == "no-reading" and d.command.hold and d.beam_hold
+    t = feed(s, 0.0, 30)
+    d = s.tick(t)
+    assert d.fault is None and not d.command.hold and not d.beam_hold
+    assert s.counts["faults"] == 0
+    # stale_s (0.2 s) after the last ok reading: hold; held readings are not fresh
+    assert not s.is_stale(t + 0.19)
+    s.on_reading(SP, "held", t + 0.1, t + 0.1)
+    d = s.tick(t + 0.21)
+    assert d.fault == "stale" and d.command.hold and d.beam_hold
+    assert s.counts["faults"] == 1
+    s.tick(t + 0.31)
+    assert s.counts["faults"] == 1          # one outage, one fault
+    t2 = feed(s, t + 1.0, 5)
+    d = s.tick(t2)
+    assert d.fault is None and not d.command.hold
+
+
+def test_watch_fires_before_the_next_tick_and_the_check_period_keeps_the_hold_within_stale_s():
+    s = sup(stale_check_period_s=0.01)
+    t = feed(s, 0.0, 30)
+    s.tick(t)
+    assert not s.watch(t + 0.18)
+    # checked every 10 ms: due one check early, so the hold is never later than stale_s
+    assert s.watch(t + 0.195)
+    assert s.tick(t + 0.195).fault == "stale"
+    assert not s.watch(t + 0.3)             # already held: nothing new is due
+
+
+def test_rate_far_off_the_fir_design_rate_holds_the_valves():
+    s = sup()
+    t = feed(s, 0.0, 40, rate_hz=12.0)
+    d = s.tick(t)
+    assert d.fault == "rate" and d.command.hold and s.rate.rate_hz == pytest.approx(12.0)
+    # 24 Hz (a loaded machine) is followed: the FIR runs on its own 30 Hz grid
+    s = sup()
+    t = feed(s, 0.0, 40, rate_hz=24.0)
+    assert s.tick(t).fault is None
+
+
+def test_rate_check_ignores_one_long_gap():
+    r = RateCheck()
+    for i in range(30):
+        r.add(i / 30)
+    r.add(30 / 30 + 2.0)        # a tracker paused for 2 s
+    for i in range(5):
+        r.add(3.0 + i / 30)
+    assert r.rate_hz == pytest.approx(30.0) and not r.off(30.0)
+
+
+def test_beam_hold_on_height_judged_on_each_reading():
+    s = sup()
+    t = feed(s, 0.0, 30)
+    s.tick(t)
+    tol = MODEL.safety.beam_hold_tolerance_mm
+    assert s.on_reading(SP + tol + 0.01, "ok", t + 0.04, t + 0.04) is True
+    assert s.on_reading(SP + tol - 0.01, "ok", t + 0.07, t + 0.07) is False
+    assert s.on_reading(None, "lost", t + 0.1, t + 0.1) is True
+
+
+@pytest.mark.parametrize("axis", range(6))
+def test_beam_hold_on_each_pose_axis(axis):
+    s = sup()
+    t = feed(s, 0.0, 30)
+    s.tick(t)
+    assert not s.beam_hold
+    tol = (MODEL.safety.beam_hold_tolerance_mm,) * 3 + (MODEL.safety.beam_hold_tolerance_deg,) * 3
+    inside = [0.0] * 6
+    inside[axis] = -0.99 * tol[axis]
+    assert s.on_pose(tuple(inside), t) is None and not s.beam_hold
+    out = [0.0] * 6
+    out[axis] = -1.01 * tol[axis]
+    assert s.on_pose(tuple(out), t + 0.03) is True
+    assert s.on_pose(tuple(inside), t + 0.06) is False
+    assert s.on_pose(None, t + 0.09) is True            # lost
+    assert s.on_pose((0.0,) * 5 + (math.nan,), t + 0.12) is None and s.beam_hold
+    assert s.counts["pose_out"] == 3
+
+
+def test_a_pose_stream_that_goes_silent_raises_beam_hold():
+    s = sup()
+    t = feed(s, 0.0, 30)
+    s.tick(t)
+    s.on_pose((0.0,) * 6, t)
+    assert not s.beam_hold
+    assert not s.watch(t + MODEL.safety.stale_s * 0.5)
+    assert s.watch(t + MODEL.safety.stale_s + 0.01) and s.beam_hold
+    # without any pose ever, the pose rule is off
+    s2 = sup()
+    t2 = feed(s2, 0.0, 30)
+    s2.tick(t2)
+    assert not s2.beam_hold and s2.pose_ok is None
+
+
+def test_setpoint_outside_safe_range_refused_and_counted():
+    s = sup()
+    with pytest.raises(InputError):
+        s.set_setpoint(MODEL.safety.setpoint_max_mm + 1)
+    with pytest.raises(InputError):
+        s.set_setpoint(math.nan)
+    assert s.counts["setpoint_refused"] == 2 and s.setpoint_mm == SP
+    with pytest.raises(InputError):
+        sup_bad = Supervisor(load_controller("tuned", MODEL), ResampledFir(MODEL.fir), MODEL.safety, 100.0)
+        del sup_bad
+
+
+def test_resampled_fir_at_the_design_rate_is_the_plain_fir():
+    rng = np.random.default_rng(0)
+    h = 250 + rng.normal(0, 0.3, 200)
+    plain, res = HeightFir(MODEL.fir), ResampledFir(MODEL.fir)
+    jitter = rng.uniform(-0.3, 0.3, 200) / 30          # within a third of a frame
+    a = [plain.step(x) for x in h]
+    b = [res.step_at(x, i / 30 + j) for i, (x, j) in enumerate(zip(h, jitter))]
+    np.testing.assert_allclose(a, b)
+
+
+def test_resampled_fir_keeps_its_lag_in_seconds_at_another_rate():
+    """A ramp of 1 mm/s: the plain FIR lags (taps-1)/2 samples, 0.317 s at 30 Hz but 0.475 s at
+    20 Hz; on its 30 Hz grid the resampled one lags 0.317 s (+ half a 20 Hz period of hold)."""
+    def lag_s(fir, rate_hz, resampled):
+        t = np.arange(0, 10, 1 / rate_hz)
+        out = [fir.step_at(ti, ti) if resampled else fir.step(ti) for ti in t]
+        return float(np.mean(t[-50:] - np.array(out[-50:])))
+    design = (MODEL.fir.taps - 1) / 2 / MODEL.fir.sample_rate_hz
+    assert lag_s(HeightFir(MODEL.fir), 20.0, False) == pytest.approx(1.5 * design, rel=0.01)
+    assert lag_s(ResampledFir(MODEL.fir), 20.0, True) == pytest.approx(design + 0.5 / 60, abs=0.01)
+
+
+def test_resampled_fir_holds_over_a_gap_and_takes_the_newer_reading_in_one_slot():
+    f = ResampledFir(MODEL.fir)
+    for i in range(30):
+        f.step_at(250.0, i / 30)
+    f.step_at(260.0, 29 / 30 + 0.001)     # same slot as the last: replaces it
+    assert f.fir.state.window_mm[-1] == 260.0 and f.fir.state.window_mm[-2] == 250.0
+    f.step_at(255.0, 29 / 30 + 2.0)       # two seconds later: the window held 260, then 255
+    assert f.fir.state.window_mm[-1] == 255.0
+    assert np.all(f.fir.state.window_mm[:-1] == 260.0)
+
+
+def test_commander_lease_one_writer_takeover_after_silence_and_replays():
+    lease = CommanderLease(0.5)
+    assert lease.accept(1, 0, 0.0) == (True, "new")
+    assert lease.accept(1, 1, 0.1) == (True, "ok")
+    assert lease.accept(2, 0, 0.2) == (False, "other")        # a second controller
+    assert lease.accept(2, 1, 0.3) == (False, "other-again")  # logged once, counted always
+    assert lease.accept(1, 1, 0.35) == (False, "replay")      # not newer
+    assert lease.accept(1, 0, 0.36) == (False, "replay")
+    assert lease.accept(1, 2, 0.4) == (True, "ok")
+    # the holder goes quiet for longer than the lease: the next commander takes over
+    assert lease.accept(2, 7, 0.95) == (True, "new") and lease.holder == 2
+    assert lease.accept(1, 3, 1.0) == (False, "other")
+    assert lease.counts == {"accepted": 4, "refused_commander": 3, "replayed": 2, "takeovers": 2}
+    # seq wraps at 2**32
+    wrap = CommanderLease(0.5)
+    assert wrap.accept(5, 2**32 - 1, 0.0)[0] and wrap.accept(5, 0, 0.1)[0]
