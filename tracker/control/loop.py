@@ -13,6 +13,7 @@ import numpy as np
 from ..errors import InputError
 from ..transport.messages import Reading
 from .fir import ResampledFir
+from .metrics import step_response_metrics
 from .laws import CONTROLLERS, Controller, load_controller
 from .params import load_model
 from .plant import PlantTwin
@@ -128,34 +129,16 @@ def simulate_loop(controller: Controller, plant: PlantTwin,
 
 def step_metrics(rows: Sequence[LoopRow], t_step_s: float, start_mm: float, target_mm: float,
                  band_mm: float = 0.5, after_s: float = 15.0) -> dict:
-    """Rise time (10-90 %), 2 % settling, overshoot and steady deviation of the TRUE height.
+    """metrics.step_response_metrics of the rows' TRUE height, plus the valve command's range.
 
-    Times from t_step_s, s; overshoot and deviations in mm; `in_band_after` is whether the
-    true height stays within +-band_mm of target from after_s past the step to the end.
+    `settling_2pct_s` is the 2 % settling time; see step_response_metrics for the rest.
     """
-    t = np.array([r.t for r in rows])
-    y = np.array([r.true_height_mm for r in rows])
-    sel = t >= t_step_s
-    t, y = t[sel] - t_step_s, y[sel]
-    span = target_mm - start_mm
-    frac = (y - start_mm) / span
-
-    def first(cond: np.ndarray) -> float:
-        idx = np.flatnonzero(cond)
-        return float(t[idx[0]]) if idx.size else math.nan
-
-    rise = first(frac >= 0.9) - first(frac >= 0.1)
-    outside = np.flatnonzero(np.abs(y - target_mm) > 0.02 * abs(span))
-    settle = float(t[outside[-1] + 1]) if outside.size and outside[-1] + 1 < t.size else (
-        0.0 if not outside.size else math.nan)
-    overshoot = float(max(0.0, np.max((y - target_mm) * np.sign(span))))
-    late = t >= after_s
-    tail = t >= max(t[-1] - 10.0, 0.0)
-    return {"rise_s": rise, "settling_2pct_s": settle, "overshoot_mm": overshoot,
-            "steady_deviation_mm": float(np.mean(y[tail] - target_mm)),
-            "max_dev_after_mm": float(np.max(np.abs(y[late] - target_mm))) if late.any() else math.nan,
-            "in_band_after": bool(late.any() and np.all(np.abs(y[late] - target_mm) <= band_mm)),
-            "u_min": float(min(r.valve_u for r in rows)), "u_max": float(max(r.valve_u for r in rows))}
+    m = step_response_metrics(np.array([r.t for r in rows]), np.array([r.true_height_mm for r in rows]),
+                              t_step_s, start_mm, target_mm, band_mm, after_s)
+    m["settling_2pct_s"] = m["settling_s"]
+    m["u_min"] = float(min(r.valve_u for r in rows))
+    m["u_max"] = float(max(r.valve_u for r in rows))
+    return m
 
 
 def write_csv(rows: Iterable[LoopRow], out) -> int:

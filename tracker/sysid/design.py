@@ -292,16 +292,9 @@ def simulate_tuned_step(setup: LoopSetup, step_mm: float, seconds: float, with_f
 
 def step_metrics(t: np.ndarray, y: np.ndarray, step: float) -> dict[str, float]:
     """Rise time 10-90 % (s), overshoot (%), 2 % settling time (s), final error (% of step)."""
-    r = y / step
-    def first(cond: np.ndarray) -> float:
-        i = np.flatnonzero(cond)
-        return float(t[i[0]]) if len(i) else float("nan")
-    rise = first(r >= 0.9) - first(r >= 0.1)
-    outside = np.flatnonzero(np.abs(r - 1.0) > 0.02)
-    settle = float(t[outside[-1] + 1]) if len(outside) and outside[-1] + 1 < len(t) else (
-        0.0 if not len(outside) else float("nan"))
-    return {"rise_s": rise, "overshoot_percent": float(max(r.max() - 1.0, 0.0) * 100),
-            "settling_s": settle, "final_error_percent": float((1.0 - r[-1]) * 100)}
+    from ..control.metrics import step_response_metrics
+    m = step_response_metrics(t, y, float(t[0]), 0.0, step)
+    return {k: m[k] for k in ("rise_s", "overshoot_percent", "settling_s", "final_error_percent")}
 
 
 # --- the analysis --------------------------------------------------------------------------
