@@ -112,7 +112,8 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
     except zenoh.ZError as exc:
         text = one_line(exc)
         if "Address already in use" in text:
-            text += " -- is another tracker running? choose another --zenoh-endpoint"
+            text += (" -- is another tracker running? choose another --zenoh-endpoint (or the "
+                     "listen endpoint of the --zenoh-config file)")
         raise InputError(f"cannot open a Zenoh session: {text}") from None
 
 
