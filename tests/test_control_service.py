@@ -99,6 +99,7 @@ def stop(proc):
     return proc.returncode, err
 
 
+@pytest.mark.timeout(120)
 def test_setpoint_outside_safe_range_exits_2(tmp_path):
     r = subprocess.run([sys.executable, "-m", "tracker", "controller", "--setpoint-mm", "300"],
                        cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=60)
@@ -109,6 +110,7 @@ def test_setpoint_outside_safe_range_exits_2(tmp_path):
     assert r.returncode == 2 and "known kinds are sim" in r.stderr and "Traceback" not in r.stderr
 
 
+@pytest.mark.timeout(120)
 def test_controller_over_zenoh_fault_beam_hold_setpoint_and_garbage(hub):
     session, endpoint = hub
     state, fault, beam = (Inbox(session, k) for k in
@@ -169,6 +171,7 @@ def test_controller_over_zenoh_fault_beam_hold_setpoint_and_garbage(hub):
     assert "Traceback" not in err
 
 
+@pytest.mark.timeout(120)
 def test_controller_udp_input_counts_drops_by_kind(hub):
     session, endpoint = hub
     state = Inbox(session, "rt/controller/state")
@@ -196,6 +199,7 @@ def test_controller_udp_input_counts_drops_by_kind(hub):
     assert code == 0, err
 
 
+@pytest.mark.timeout(120)
 def test_twin_process_follows_commands_and_holds_on_silence(hub):
     session, endpoint = hub
     twin_state = Inbox(session, "rt/twin/state")
@@ -225,5 +229,155 @@ def test_twin_process_follows_commands_and_holds_on_silence(hub):
         later = twin_state.wait(lambda m: m["t"] > held["t"] + 1.0, "a later state")
         assert later["lift_mm"] == pytest.approx(held["lift_mm"], abs=1e-9)
     finally:
+        code, err = stop(proc)
+    assert code == 0, err
+
+
+# ----------------------------------------------------------------------------- pose beam-hold
+
+class PoseSender(threading.Thread):
+    """Publishes poses at 30 Hz while `values` is not None; `status` ok or lost; None: silence."""
+
+    def __init__(self, publish):
+        super().__init__(daemon=True)
+        self.publish, self.values, self.status, self.seq = publish, None, "ok", 0
+        self.stop = threading.Event()
+
+    def run(self):
+        from tracker.transport.messages import Pose
+        while not self.stop.is_set():
+            if self.values is not None:
+                vals = self.values if self.status != "lost" else (None,) * 6
+                self.publish(Pose(self.seq, time.time(), self.status, *vals, 0.2 if self.status != "lost" else None))
+                self.seq += 1
+            time.sleep(1 / 30)
+
+
+def _pose_scenario(beam, heights, poses, tol_mm, tol_deg):
+    heights.height_mm = 250.0
+    poses.values = (0.0,) * 6
+    beam.wait(lambda m: m["beam_hold"] is False and m["pose_ok"] is True, "beam-hold off, pose in tolerance")
+    for axis in range(6):
+        tol = tol_mm if axis < 3 else tol_deg
+        beam.clear()
+        v = [0.0] * 6
+        v[axis] = 1.2 * tol
+        poses.values = tuple(v)
+        beam.wait(lambda m: m["beam_hold"] is True and m["pose_ok"] is False, f"beam-hold on axis {axis}")
+        v[axis] = 0.8 * tol
+        poses.values = tuple(v)
+        beam.wait(lambda m: m["beam_hold"] is False, f"beam-hold off on axis {axis}")
+    beam.clear()
+    poses.status = "lost"
+    beam.wait(lambda m: m["beam_hold"] is True, "beam-hold on a lost pose")
+    poses.status = "ok"
+    beam.wait(lambda m: m["beam_hold"] is False, "beam-hold off again")
+    beam.clear()
+    poses.values = None      # the pose stream stops: as good as lost
+    beam.wait(lambda m: m["beam_hold"] is True, "beam-hold when poses stop")
+
+
+@pytest.mark.timeout(120)
+def test_controller_beam_hold_on_the_pose_over_zenoh(hub):
+    from tracker.transport.messages import encode_pose_json
+    session, endpoint = hub
+    beam = Inbox(session, "rt/head/beam_hold")
+    height_pub = JsonPublisher(session, "rt/head/height")
+    pose_pub = JsonPublisher(session, "rt/head/pose")
+    heights = HeightSender(lambda r: height_pub.put_bytes(encode_json(r)))
+    poses = PoseSender(lambda p: pose_pub.put_bytes(encode_pose_json(p)))
+    heights.start()
+    poses.start()
+    # tolerances from the options (the defaults are 2 mm and 2 deg)
+    proc = start(["controller", "--setpoint-mm", "250", "--valve", "null",
+                  "--beam-tolerance-mm", "3", "--beam-tolerance-deg", "1.5"], endpoint)
+    try:
+        _pose_scenario(beam, heights, poses, 3.0, 1.5)
+    finally:
+        heights.stop.set()
+        poses.stop.set()
+        code, err = stop(proc)
+    assert code == 0, err
+    assert err.count("poses heard") == 1
+
+
+@pytest.mark.timeout(120)
+def test_controller_beam_hold_on_hhp1_poses_on_its_udp_input(hub):
+    from tracker.transport.messages import encode_pose_udp
+    session, endpoint = hub
+    beam = Inbox(session, "rt/head/beam_hold")
+    port = free_port()
+    tx = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    heights = HeightSender(lambda r: tx.sendto(encode_udp(r), ("127.0.0.1", port)))
+    poses = PoseSender(lambda p: tx.sendto(encode_pose_udp(p), ("127.0.0.1", port)))
+    heights.start()
+    poses.start()
+    proc = start(["controller", "--setpoint-mm", "250", "--valve", "null", "--input", f"udp:127.0.0.1:{port}"],
+                 endpoint)
+    try:
+        _pose_scenario(beam, heights, poses, 2.0, 2.0)
+    finally:
+        heights.stop.set()
+        poses.stop.set()
+        tx.close()
+        code, err = stop(proc)
+    assert code == 0, err
+
+
+# ----------------------------------------------------------------------------- re-send, hold on exit
+
+@pytest.mark.timeout(120)
+def test_fault_and_beam_hold_are_re_sent_while_unchanged_and_the_valves_hold_on_exit(hub):
+    session, endpoint = hub
+    twin_ep = f"tcp/127.0.0.1:{free_port()}"
+    fault, beam, cmds = (Inbox(session, k) for k in ("rt/head/fault", "rt/head/beam_hold", "rt/valve/command"))
+    # no heights at all: the no-reading fault and beam-hold stay on, unchanged
+    proc = start(["controller", "--setpoint-mm", "250", "--valve", "sim:zenoh", "--zenoh-connect", twin_ep],
+                 endpoint)
+    try:
+        fault.wait(lambda m: m["fault"] == "no-reading", "the fault")
+        # re-sent for late subscribers: several identical messages arrive with nothing changing
+        fault.wait(lambda m: sum(1 for x in fault.items if x["fault"] == "no-reading") >= 3, "fault re-sent")
+        beam.wait(lambda m: sum(1 for x in beam.items if x["beam_hold"]) >= 3, "beam-hold re-sent")
+        cmds.wait(lambda m: m["hold"], "hold commands")
+        cmds.clear()
+    finally:
+        code, err = stop(proc)
+    assert code == 0, err
+    assert cmds.items and cmds.items[-1]["hold"] and cmds.items[-1]["fault"]   # the last word: hold
+    assert err.count("fault no-reading") == 1
+
+
+@pytest.mark.timeout(60)
+def test_bad_safety_options_exit_2(tmp_path):
+    for opt in (("--stale-s", "0"), ("--stale-s", "nan"), ("--beam-tolerance-mm", "-1"),
+                ("--beam-tolerance-deg", "0")):
+        r = subprocess.run([sys.executable, "-m", "tracker", "controller", "--setpoint-mm", "250", *opt],
+                           cwd=tmp_path, env=ENV, capture_output=True, text=True, timeout=60)
+        assert r.returncode == 2 and r.stderr.count("\n") == 1 and opt[0] in r.stderr, r.stderr
+
+
+@pytest.mark.timeout(120)
+def test_stale_s_option_sets_when_the_valves_hold(hub):
+    """With --stale-s 1.5 a 0.6 s gap in the heights does not hold the valves; a longer one does."""
+    session, endpoint = hub
+    state, fault = Inbox(session, "rt/controller/state"), Inbox(session, "rt/head/fault")
+    height_pub = JsonPublisher(session, "rt/head/height")
+    sender = HeightSender(lambda r: height_pub.put_bytes(encode_json(r)))
+    sender.start()
+    proc = start(["controller", "--setpoint-mm", "250", "--valve", "null", "--stale-s", "1.5"], endpoint)
+    try:
+        sender.height_mm = 250.0
+        fault.wait(lambda m: not m["active"], "in control")
+        n = sender.seq
+        sender.height_mm = None
+        time.sleep(0.6)    # a gap shorter than --stale-s (not a timing assertion: the gap is ours)
+        sender.height_mm = 250.0
+        state.wait(lambda m: m["counts"]["readings"] > n + 10, "readings back")
+        assert not any(m["active"] for m in fault.items if m.get("fault") == "stale")
+        sender.height_mm = None
+        fault.wait(lambda m: m["active"] and m["fault"] == "stale", "the stale fault after a long gap")
+    finally:
+        sender.stop.set()
         code, err = stop(proc)
     assert code == 0, err
