@@ -186,3 +186,23 @@ def test_commander_lease_one_writer_takeover_after_silence_and_replays():
     # seq wraps at 2**32
     wrap = CommanderLease(0.5)
     assert wrap.accept(5, 2**32 - 1, 0.0)[0] and wrap.accept(5, 0, 0.1)[0]
+
+
+def test_twin_process_refuses_old_commands_even_after_its_commander_went_quiet():
+    from tracker.control.command import ValveCommand
+    from tracker.control.plant import PlantTwin
+    from tracker.control.twin_service import TwinProcess
+    from tracker.control.valves import SentCommand
+    clock = {"mono": 0.0, "wall": 1000.0}
+    proc = TwinProcess(PlantTwin.from_model(MODEL), 0.5, clock=lambda: clock["mono"],
+                       wall=lambda: clock["wall"])
+    up = ValveCommand.from_u(100.0, MODEL.valve.u_min, MODEL.valve.u_max)
+    proc.on_sent(SentCommand(1, 0, 1000.0, up))
+    assert proc.lease.holder == 1 and proc.counts["commands"] == 1
+    clock["mono"], clock["wall"] = 2.0, 1002.0           # the commander went quiet
+    proc.tick()
+    assert proc.watchdog_hold
+    proc.on_sent(SentCommand(2, 5, 999.5, up))           # a recorded command of another controller
+    assert proc.lease.holder == 1 and proc.counts["replayed"] == 1
+    proc.on_sent(SentCommand(2, 6, 1001.9, up))          # a live one takes over
+    assert proc.lease.holder == 2 and proc.counts["commands"] == 2 and not proc.watchdog_hold

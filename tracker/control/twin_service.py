@@ -75,11 +75,15 @@ class TwinProcess:
     """The twin advanced on the monotonic clock; commands arrive on receive threads (locked).
 
     The valves follow one commander (CommanderLease): another controller's commands are
-    refused, counted and logged once per commander; replays of old commands too.
+    refused, counted and logged once per commander. A command whose send time `t` is more
+    than max_age_s from this clock (Unix s), or whose seq is not newer than its commander's
+    last, is a replay: dropped, counted, logged once.
     """
 
-    def __init__(self, twin: PlantTwin, timeout_s: float, clock=time.monotonic):
+    def __init__(self, twin: PlantTwin, timeout_s: float, clock=time.monotonic,
+                 max_age_s: float = 1.0, wall=time.time):
         self.twin, self.timeout_s, self.clock = twin, timeout_s, clock
+        self.max_age_s, self.wall = max_age_s, wall
         self.plant = RealTimePlant(twin, clock)
         self.lease = CommanderLease(timeout_s)
         self.lock = threading.Lock()
@@ -117,6 +121,15 @@ class TwinProcess:
     def on_sent(self, sent: SentCommand) -> None:
         with self.lock:
             now = self.clock()
+            age_s = self.wall() - sent.t_s
+            if abs(age_s) > self.max_age_s:
+                # sent long ago (or from the future): a replay, whoever the commander; so an old
+                # command cannot take the valves over even after their commander went quiet
+                self.counts["replayed"] += 1
+                if self.counts["replayed"] == 1:
+                    log.warning("dropped a replayed valve command (sent %.1f s ago by commander %016x); "
+                                "further replays are only counted", age_s, sent.commander)
+                return
             previous = self.lease.holder
             ok, why = self.lease.accept(sent.commander, sent.seq, now)
             if not ok:

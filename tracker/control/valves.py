@@ -17,8 +17,11 @@ controller step, 44 bytes, network byte order, Python `struct` format `!4sIdfffB
 
 At most one of inflate/deflate is non-zero. A board follows one commander (control/lease.py):
 the first one heard holds a lease that each of its commands renews for 0.5 s; commands of
-any other commander are refused while it lasts. A board should shut both valves (hold) when
-no valid datagram of its commander has come for longer than that (the twin process does).
+any other commander are refused while it lasts. A command whose `t` is more than 1 s from the
+board's clock, or whose seq is not newer than its commander's last, is a replay and is
+dropped (so controller and board need clocks within a second: same host, or NTP). A board
+should shut both valves (hold) when no valid datagram of its commander has come for longer
+than the lease (the twin process does).
 """
 
 from __future__ import annotations
