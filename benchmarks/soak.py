@@ -356,26 +356,24 @@ class FaultRun:
                     return pub_s
         return None
 
-    def first_hold_after(self, t_s: float, timeout_s: float = 5.0) -> float | None:
-        def find():
-            with self.mon.lock:
-                for sent_s, hold, _ in self.mon.commands[-300:]:
-                    if hold and sent_s > t_s:
-                        return sent_s
-            return None
-        wait_for(lambda: find() is not None, timeout_s)
-        return find()
-
     def outage(self, kind: str, act) -> dict:
-        """Stop the heights (act()), and measure the hold after the last good reading."""
+        """Stop the heights (act()); when the valves went to hold, how long after the last good
+        reading (the first hold command after the last control command, against the last ok
+        reading published before it)."""
         t_fault = time.time()
         act()
-        time.sleep(0.6)
-        last_good = self.last_good_pub_s(time.time())
-        hold_s = None if last_good is None else self.first_hold_after(last_good)
+        time.sleep(0.8)
+        with self.mon.lock:
+            cmds = [c for c in self.mon.commands if c[0] >= t_fault - 2.0]
+        switch_s = None
+        for (t_a, hold_a, _), (t_b, hold_b, _) in zip(cmds, cmds[1:]):
+            if not hold_a and hold_b and t_b >= t_fault:
+                switch_s = t_b
+                break
+        last_good = None if switch_s is None else self.last_good_pub_s(switch_s)
         return {"fault": kind, "t": t_fault,
-                "hold_after_last_good_ms": None if hold_s is None or last_good is None
-                else round((hold_s - last_good) * 1e3, 1)}
+                "hold_after_last_good_ms": None if last_good is None
+                else round((switch_s - last_good) * 1e3, 1)}
 
     def kill(self, name: str) -> dict:
         rig = self.rig

@@ -62,12 +62,12 @@ def test_watch_fires_before_the_next_tick_and_the_check_period_keeps_the_hold_wi
 
 def test_rate_far_off_the_fir_design_rate_holds_the_valves():
     s = sup()
-    t = feed(s, 0.0, 40, rate_hz=12.0)
+    t = feed(s, 0.0, 40, rate_hz=8.0)
     d = s.tick(t)
-    assert d.fault == "rate" and d.command.hold and s.rate.rate_hz == pytest.approx(12.0)
-    # 24 Hz (a loaded machine) is followed: the FIR runs on its own 30 Hz grid
+    assert d.fault == "rate" and d.command.hold and s.rate.rate_hz == pytest.approx(8.0)
+    # 14 Hz (a loaded machine) is followed: the FIR runs on its own 30 Hz grid
     s = sup()
-    t = feed(s, 0.0, 40, rate_hz=24.0)
+    t = feed(s, 0.0, 40, rate_hz=14.0)
     assert s.tick(t).fault is None
 
 

@@ -269,7 +269,7 @@ class ControllerService:
             self.fault_log.append((self.clock(), self.sup.fault))
             if self.sup.fault == "rate":
                 log.warning("fault rate: heights arrive at %.1f frames/s, but the FIR and the law are "
-                            "designed for %.1f; valves on hold until the rate is within 50 %%",
+                            "designed for %.1f; valves on hold until it is back within 1/3..5/3 of that",
                             rate or math.nan, self.sup.nominal_rate_hz)
             elif self.sup.fault:
                 log.warning("fault %s: no fresh ok height for more than %.2f s; valves on hold",

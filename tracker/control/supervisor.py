@@ -35,7 +35,7 @@ class RateCheck:
     to follow the head through the FIR's 2 Hz pass band, and the controller holds instead.
     """
 
-    def __init__(self, window: int = 31, min_intervals: int = 15, tolerance: float = 0.5):
+    def __init__(self, window: int = 31, min_intervals: int = 15, tolerance: float = 2 / 3):
         from collections import deque
         self.min_intervals, self.tolerance = min_intervals, tolerance
         self._dt: deque = deque(maxlen=window)
