@@ -2,8 +2,9 @@
 PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
-# apt packages: open3d needs libusb at import; OpenNI2 is the camera runtime.
-APT_PACKAGES := libusb-1.0-0 libopenni2-0
+# apt packages: open3d needs libusb at import; OpenNI2 is the camera runtime; openssl makes
+# the locked-down Zenoh network's certificates (python -m tracker.transport.zenoh_secure).
+APT_PACKAGES := libusb-1.0-0 libopenni2-0 openssl
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 DEMO   := recordings/step-320x240.npz
 

@@ -11,7 +11,8 @@ from numpy.testing import assert_allclose
 from tracker.errors import InputError
 from tracker.sysid.data import MIN_SAMPLES, load_npz, save_npz, validate
 from tracker.sysid.identify import detrend, fit_ar, fit_percent, identify, residual_tests, xcorr
-from tracker.sysid.model import ProcessModel, dumps_toml, load_model, simulate, state_responses
+from tracker.sysid.model import ProcessModel, load_process_model, simulate, state_responses
+from tracker.tomlio import dumps_toml
 from tracker.sysid.signals import SawtoothSpec, sawtooth_input, simulate_experiment, simulate_plant
 
 PAPER = ProcessModel(Kp=1.0015, Tz=-0.58354, Tp1=100.0, Tp2=9.7257, Td=2.0)
@@ -76,19 +77,19 @@ def test_toml_writer_round_trips_through_tomllib(tmp_path):
     assert back["controller"]["paper"]["pi_kp"] == 3.79
     p = tmp_path / "m.toml"
     p.write_text(text)
-    assert load_model(p) == PAPER
+    assert load_process_model(p) == PAPER
 
 
 def test_load_model_errors(tmp_path):
     p = tmp_path / "m.toml"
     p.write_text("[model]\nKp = 1.0\nTz = 0.0\n")
     with pytest.raises(InputError, match="lacks Tp1, Tp2, Td"):
-        load_model(p)
+        load_process_model(p)
     p.write_text("[model\n")
     with pytest.raises(InputError, match="not valid TOML"):
-        load_model(p)
+        load_process_model(p)
     with pytest.raises(InputError, match="no such file"):
-        load_model(tmp_path / "absent.toml")
+        load_process_model(tmp_path / "absent.toml")
 
 
 # --- the excitation and the simulated experiment --------------------------------------------

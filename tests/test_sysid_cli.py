@@ -12,7 +12,7 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER_TOML = REPO / "models" / "paper.toml"
+PAPER_TOML = REPO / "tracker" / "control" / "models" / "paper.toml"   # the packaged Table I model
 
 
 def tracker(*args: str, cwd: Path) -> subprocess.CompletedProcess:

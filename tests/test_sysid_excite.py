@@ -31,9 +31,17 @@ def test_resample_interpolates_and_marks_holes():
     y, holes = resample(np.array([-0.1, 0.05, 0.25, 1.0, 2.05, 2.1, 2.2]), t_rx, h)
     assert np.allclose(y[[1, 2, 4, 5]], [0.5, 2.5, 20.5, 21.0])
     assert np.isnan(y[[0, 3, 6]]).all() and holes == 3
-    assert 2.0 - 0.3 > MAX_GAP_S
+    # the rule behind the hole at t = 1.0: a gap in the heights just wider than MAX_GAP_S is
+    # a hole, one just narrower is interpolated
+    for gap, hole in ((0.9 * MAX_GAP_S, False), (1.1 * MAX_GAP_S, True)):
+        y, holes = resample(np.array([gap / 2]), np.array([0.0, gap]), np.array([0.0, 1.0]))
+        assert holes == int(hole) and np.isnan(y[0]) == hole
+        if not hole:
+            assert y[0] == pytest.approx(0.5)
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(300)
 def test_twin_dry_run_then_identify_recovers_the_twin(tmp_path):
     # The product's twin (modal form, Heun RK2, a buffer of past commands) is an independent
     # implementation of Table I: identification of its record must give Table I back.
@@ -52,6 +60,7 @@ def test_twin_dry_run_then_identify_recovers_the_twin(tmp_path):
     assert m["Td"] - m["Tz"] == pytest.approx(2.58354, abs=0.1)
 
 
+@pytest.mark.timeout(120)
 def test_excite_usage_errors_exit_2(tmp_path):
     r = tracker("sysid", "excite", "--valve", "udp:127.0.0.1:9", "--heights", "twin", "--out", "x.npz",
                 cwd=tmp_path)
@@ -70,6 +79,7 @@ def _free_port(kind: int) -> int:
         return s.getsockname()[1]
 
 
+@pytest.mark.timeout(120)
 def test_excite_drives_a_udp_board_and_records_zenoh_heights(tmp_path):
     """A stand-in valve board on a loopback UDP socket drives the twin; the twin's height goes
     out on Zenoh as the tracker's readings would; excite must record both consistently."""
@@ -96,7 +106,7 @@ def test_excite_drives_a_udp_board_and_records_zenoh_heights(tmp_path):
         while not stop.is_set():
             try:
                 data = board.recv(64)
-                _, _, cmd, _ = decode_valve(data)
+                cmd = decode_valve(data).command
                 valve.write(cmd)
                 received.append((time.monotonic(), cmd.u if not cmd.hold else float("nan")))
             except (socket.timeout, BlockingIOError):

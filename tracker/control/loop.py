@@ -179,13 +179,13 @@ def _size(text: str) -> tuple[int, int]:
 def add_arguments(parser) -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="virtual seconds to run (default 60)")
     parser.add_argument("--setpoint-mm", type=float, required=True, help="set-point after the step, mm")
-    parser.add_argument("--step-at-s", type=float, default=5.0,
-                        help="time of the set-point step from rest (default 5 s; before it the set-point is the rest height)")
+    parser.add_argument("--step-at-s", type=float, default=None,
+                        help="time of the set-point step from rest (default 5 s, or half a shorter run; before it the set-point is the rest height)")
     parser.add_argument("--controller", choices=CONTROLLERS, default="tuned")
     parser.add_argument("--comfort-mm-s", type=float, default=None, metavar="V",
                         help="tuned controller: schedule each move to last at least |move| / V "
                              "(slower, more comfortable motions; default: as fast as the valves allow)")
-    parser.add_argument("--model", default=None, help="model file (default models/paper.toml)")
+    parser.add_argument("--model", default=None, help="model file (default: the packaged Table I model)")
     parser.add_argument("--measure", default="kinect",
                         help="measurement path: kinect (synthetic Kinect frames through the real "
                              "tracker, default) or noise (Gaussian 0.2 mm, 0.1 mm quantisation)")
@@ -213,14 +213,15 @@ def run(args) -> int:
         raise InputError(f"unknown --measure {args.measure!r}: known kinds are {', '.join(MEASURES)}")
     if not args.seconds > 0:
         raise InputError("--seconds must be > 0")
-    if not 0 <= args.step_at_s < args.seconds:
-        raise InputError(f"--step-at-s {args.step_at_s} must lie within the run (0..{args.seconds:g} s)")
+    step_at_s = min(5.0, args.seconds / 2) if args.step_at_s is None else args.step_at_s
+    if not 0 <= step_at_s < args.seconds:
+        raise InputError(f"--step-at-s {step_at_s:g} must lie within the run (0..{args.seconds:g} s)")
     model.safety.check_setpoint(args.setpoint_mm)
     controller = load_controller(args.controller, model, comfort_mm_s=args.comfort_mm_s)
     plant = PlantTwin.from_model(model)
     rest = model.plant.rest_mm
     start = max(rest, model.safety.setpoint_min_mm)
-    schedule = [(0.0, start), (args.step_at_s, args.setpoint_mm)]
+    schedule = [(0.0, start), (step_at_s, args.setpoint_mm)]
     measure = MEASURES[args.measure](model, seed=args.seed, size=args.size)
     rows = _with_progress(simulate_loop(controller, plant, measure, args.seconds, schedule),
                           args.seconds, args.quiet)
@@ -240,7 +241,7 @@ def run(args) -> int:
     else:
         write_csv(keep(rows), sys.stdout)
     if not args.quiet and kept and args.setpoint_mm != start:
-        m = step_metrics(kept, args.step_at_s, start, args.setpoint_mm)
+        m = step_metrics(kept, step_at_s, start, args.setpoint_mm)
         print(f"tracker loop: {args.controller}: rise {m['rise_s']:.1f} s, 2 % settling "
               f"{m['settling_2pct_s']:.1f} s, overshoot {m['overshoot_mm']:.2f} mm, steady "
               f"deviation {m['steady_deviation_mm']:+.3f} mm, |error| from 15 s after the step "

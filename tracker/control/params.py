@@ -1,15 +1,23 @@
-"""The plant, valve, FIR, controller and safety parameters of a models/*.toml file, validated."""
+"""The one model-file reader: plant, valve, FIR, controller and safety tables of a model TOML, validated.
+
+Without a path it reads the paper's Table I model shipped in the package
+(`tracker/control/models/paper.toml`, through importlib.resources), so an installed wheel
+needs no source checkout; `models/` is for users' own files (`tracker sysid identify`).
+"""
 
 from __future__ import annotations
 
+import importlib.resources
 import math
 import tomllib
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 from ..errors import InputError
 
-DEFAULT_MODEL_PATH = Path(__file__).resolve().parents[2] / "models" / "paper.toml"
+PACKAGED_MODEL = "models/paper.toml"   # inside the tracker.control package
+PACKAGED_NAME = "the packaged paper.toml"
 
 
 @dataclass(frozen=True)
@@ -21,7 +29,7 @@ class PlantParams:
     Tp1: float
     Tp2: float
     Td: float
-    rest_mm: float
+    rest_mm: float | None    # the head's height at u = 0, mm ([rest]; None only in a partial read)
 
     @property
     def modal_gains(self) -> tuple[float, float]:
@@ -68,15 +76,17 @@ class SafetyParams:
 
 @dataclass(frozen=True)
 class ModelFile:
-    """Everything the control side reads from one models/*.toml file."""
+    """Everything one model file holds. A full read (the controller, twin, loop) has every
+    table; a partial one (identification templates, design) has None for what is absent."""
 
-    path: Path
+    path: Path | str
     plant: PlantParams
-    valve: ValveLimits
-    fir: FirParams
-    dt_s: float
+    valve: ValveLimits | None
+    fir: FirParams | None
+    dt_s: float | None
     controllers: dict
-    safety: SafetyParams
+    safety: SafetyParams | None
+    document: dict | None = None   # the parsed TOML, for tables this reader does not model
 
 
 def _table(doc: dict, name: str, path: Path) -> dict:
@@ -97,48 +107,91 @@ def _num(table: dict, key: str, where: str, positive: bool = False) -> float:
     return float(v)
 
 
-def load_model(path: str | Path | None = None) -> ModelFile:
-    """Read and validate a model file (default models/paper.toml); InputError on any defect."""
-    p = Path(path) if path is not None else DEFAULT_MODEL_PATH
+def read_model_toml(path: str | Path | None = None) -> tuple[Path | str, dict[str, Any]]:
+    """(where, document) of a model TOML: `path`, or the packaged Table I model when None.
+
+    InputError with one line for a missing file, a directory or invalid TOML.
+    """
+    if path is None:
+        text = importlib.resources.files("tracker.control").joinpath(PACKAGED_MODEL).read_text("utf-8")
+        return PACKAGED_NAME, tomllib.loads(text)
+    p = Path(path)
     try:
         with open(p, "rb") as f:
-            doc = tomllib.load(f)
+            return p, tomllib.load(f)
     except FileNotFoundError:
-        raise InputError(f"model file {p} not found") from None
-    except (OSError, tomllib.TOMLDecodeError) as exc:
-        raise InputError(f"model file {p}: {exc}") from None
-    m = _table(doc, "model", p)
+        raise InputError(f"model file {p}: no such file") from None
+    except IsADirectoryError:
+        raise InputError(f"model file {p}: is a directory, not a TOML file") from None
+    except OSError as exc:
+        raise InputError(f"model file {p}: {exc.strerror or exc}") from None
+    except tomllib.TOMLDecodeError as exc:
+        raise InputError(f"model file {p}: not valid TOML ({exc})") from None
+
+
+MODEL_KEYS = ("Kp", "Tz", "Tp1", "Tp2", "Td")
+
+
+def load_model(path: str | Path | None = None, *, partial: bool = False) -> ModelFile:
+    """Read and validate a model file (default: the packaged Table I model); InputError on any defect.
+
+    `partial`: only [model] is required (an identification template or a file to analyse);
+    tables that are present are validated just the same, absent ones are None.
+    """
+    p, doc = read_model_toml(path)
+    m = doc.get("model")
+    if not isinstance(m, dict):
+        raise InputError(f"{p}: missing table [model]")
     w = f"{p} [model]"
+    missing = [k for k in MODEL_KEYS if k not in m]
+    if missing:
+        raise InputError(f"{w} lacks {', '.join(missing)}")
+    rest = doc.get("rest")
+    if rest is None and partial:
+        rest_mm = None
+    else:
+        rest_mm = _num(_table(doc, "rest", p), "height_mm", f"{p} [rest]")
     plant = PlantParams(
         Kp=_num(m, "Kp", w), Tz=_num(m, "Tz", w), Tp1=_num(m, "Tp1", w, True),
-        Tp2=_num(m, "Tp2", w, True), Td=_num(m, "Td", w),
-        rest_mm=_num(_table(doc, "rest", p), "height_mm", f"{p} [rest]"))
-    if plant.Kp == 0 or plant.Td < 0 or abs(plant.Tp1 - plant.Tp2) < 1e-9:
-        raise InputError(f"{w}: need Kp != 0, Td >= 0 and Tp1 != Tp2")
-    v = _table(doc, "valve", p)
-    valve = ValveLimits(_num(v, "u_min", f"{p} [valve]"), _num(v, "u_max", f"{p} [valve]"))
-    if not valve.u_min < 0 < valve.u_max:
-        raise InputError(f"{p} [valve]: need u_min < 0 < u_max")
-    fr = _table(doc, "fir", p)
-    taps = fr.get("taps")
-    if not isinstance(taps, int) or isinstance(taps, bool) or taps < 1:
-        raise InputError(f"{p} [fir]: taps must be a positive integer, got {taps!r}")
-    fir = FirParams(taps, _num(fr, "sample_rate_hz", f"{p} [fir]", True),
-                    _num(fr, "cutoff_hz", f"{p} [fir]", True))
-    if fir.cutoff_hz >= fir.sample_rate_hz / 2:
-        raise InputError(f"{p} [fir]: cutoff_hz must be below half of sample_rate_hz")
-    c = _table(doc, "controller", p)
-    dt_s = _num(c, "dt_s", f"{p} [controller]", True)
-    controllers = {k: dict(t) for k, t in c.items() if isinstance(t, dict)}
-    s = _table(doc, "safety", p)
-    w = f"{p} [safety]"
-    safety = SafetyParams(_num(s, "setpoint_min_mm", w), _num(s, "setpoint_max_mm", w),
-                          _num(s, "stale_s", w, True), _num(s, "beam_hold_tolerance_mm", w, True),
-                          _num(s, "beam_hold_tolerance_deg", w, True) if "beam_hold_tolerance_deg" in s
-                          else SafetyParams.beam_hold_tolerance_deg)
-    if safety.setpoint_min_mm > safety.setpoint_max_mm:
-        raise InputError(f"{w}: setpoint_min_mm > setpoint_max_mm")
-    return ModelFile(p, plant, valve, fir, dt_s, controllers, safety)
+        Tp2=_num(m, "Tp2", w, True), Td=_num(m, "Td", w), rest_mm=rest_mm)
+    if plant.Kp == 0 or plant.Td < 0:
+        raise InputError(f"{w}: need Kp != 0 and dead time Td >= 0")
+    if not partial and abs(plant.Tp1 - plant.Tp2) < 1e-9:
+        raise InputError(f"{w}: need Tp1 != Tp2")
+
+    def present(name: str) -> bool:
+        return not partial or isinstance(doc.get(name), dict)
+    valve = fir = safety = None
+    dt_s = None
+    controllers: dict = {}
+    if present("valve"):
+        v = _table(doc, "valve", p)
+        valve = ValveLimits(_num(v, "u_min", f"{p} [valve]"), _num(v, "u_max", f"{p} [valve]"))
+        if not valve.u_min < 0 < valve.u_max:
+            raise InputError(f"{p} [valve]: need u_min < 0 < u_max")
+    if present("fir"):
+        fr = _table(doc, "fir", p)
+        taps = fr.get("taps")
+        if not isinstance(taps, int) or isinstance(taps, bool) or taps < 1:
+            raise InputError(f"{p} [fir]: taps must be a positive integer, got {taps!r}")
+        fir = FirParams(taps, _num(fr, "sample_rate_hz", f"{p} [fir]", True),
+                        _num(fr, "cutoff_hz", f"{p} [fir]", True))
+        if fir.cutoff_hz >= fir.sample_rate_hz / 2:
+            raise InputError(f"{p} [fir]: cutoff_hz must be below half of sample_rate_hz")
+    if present("controller"):
+        c = _table(doc, "controller", p)
+        dt_s = _num(c, "dt_s", f"{p} [controller]", True) if (not partial or "dt_s" in c) else None
+        controllers = {k: dict(t) for k, t in c.items() if isinstance(t, dict)}
+    if present("safety"):
+        s = _table(doc, "safety", p)
+        w = f"{p} [safety]"
+        safety = SafetyParams(_num(s, "setpoint_min_mm", w), _num(s, "setpoint_max_mm", w),
+                              _num(s, "stale_s", w, True), _num(s, "beam_hold_tolerance_mm", w, True),
+                              _num(s, "beam_hold_tolerance_deg", w, True) if "beam_hold_tolerance_deg" in s
+                              else SafetyParams.beam_hold_tolerance_deg)
+        if safety.setpoint_min_mm > safety.setpoint_max_mm:
+            raise InputError(f"{w}: setpoint_min_mm > setpoint_max_mm")
+    return ModelFile(p, plant, valve, fir, dt_s, controllers, safety, doc)
 
 
 def controller_number(model: ModelFile, name: str, key: str, positive: bool = False) -> float:

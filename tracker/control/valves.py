@@ -219,7 +219,7 @@ def open_valve(spec: str, *, model: ModelFile | None = None, session=None,
                clock: Callable[[], float] = time.monotonic, commander: int | None = None):
     """A valve driver for `spec` (see KINDS); InputError naming the known kinds otherwise.
 
-    `sim` builds a twin at rest from `model` (default models/paper.toml); `sim:zenoh` needs an
+    `sim` builds a twin at rest from `model` (default: the packaged Table I model); `sim:zenoh` needs an
     open Zenoh `session`.
     """
     if spec == "null":

@@ -9,7 +9,7 @@ from pathlib import Path
 
 from ..errors import InputError
 
-PAPER_MODEL = Path(__file__).resolve().parents[2] / "models" / "paper.toml"
+PACKAGED = "the packaged paper.toml (the paper's Table I)"
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -23,7 +23,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--report", metavar="DIR", help="also write PNG plots and summary.md here")
     p.add_argument("--template", metavar="MODEL.toml", default=None,
                    help="copy [valve], [fir], [controller.*], [safety] from this file "
-                        f"(default: {PAPER_MODEL.name} of the package, if present)")
+                        f"(default: {PACKAGED})")
     p.add_argument("--no-template", action="store_true", help="write only the identified tables")
     p.add_argument("--zero", choices=("rhp", "any", "off"), default="rhp",
                    help="the model's zero: rhp = right-half-plane (Tz <= 0) as in the paper, kept only "
@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                        description="The paper's band-limited random sawtooth on a known plant, with measurement "
                                    "noise, the record starting mid-motion.")
     p.add_argument("--out", required=True, metavar="DATA.npz")
-    p.add_argument("--model", default=str(PAPER_MODEL), metavar="MODEL.toml", help="plant ([model] table)")
+    p.add_argument("--model", default=None, metavar="MODEL.toml", help=f"plant ([model] table; default {PACKAGED})")
     p.add_argument("--seconds", type=float, default=880.0, help="record length, s (default 880)")
     p.add_argument("--dt", type=float, default=0.1, dest="dt_s", help="sample step, s (default 0.1)")
     p.add_argument("--noise-mm", type=float, default=0.3, help="measurement noise, 1-sigma mm (default 0.3)")
@@ -61,7 +61,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="valve driver: sim (in-process twin), sim:zenoh[:KEY] (twin process), udp:HOST:PORT (board)")
     p.add_argument("--out", required=True, metavar="DATA.npz")
     p.add_argument("--model", default=None, metavar="MODEL.toml",
-                   help="valve limits and the sim twin's plant (default models/paper.toml)")
+                   help=f"valve limits and the sim twin's plant (default {PACKAGED})")
     p.add_argument("--seconds", type=float, default=880.0, help="experiment length, s (default 880)")
     p.add_argument("--dt", type=float, default=0.1, dest="dt_s", help="command and sample step, s (default 0.1)")
     p.add_argument("--heights", choices=("zenoh", "twin"), default=None,
@@ -110,13 +110,12 @@ def run_identify(args: argparse.Namespace) -> int:
     from .report import write_model_file, write_report
 
     data = load_npz(args.data)
-    template = None
-    if not args.no_template:
-        template = args.template if args.template else (PAPER_MODEL if PAPER_MODEL.exists() else None)
+    template = None if args.no_template else args.template
     progress = _quiet if args.quiet else stderr_progress
     ident = identify(data, progress=progress, zero=args.zero)
     name = Path(args.data).name
-    write_model_file(args.out, ident, name, template)
+    write_model_file(args.out, ident, name, template,
+                     packaged_template=not args.no_template and template is None)
     progress(f"wrote {args.out}")
     if args.report:
         files = write_report(args.report, ident, name)
@@ -129,18 +128,19 @@ def run_identify(args: argparse.Namespace) -> int:
 
 def run_simulate(args: argparse.Namespace) -> int:
     from .data import save_npz
-    from .model import load_model, read_toml
+    from ..control.params import load_model
+    from .model import MODEL_KEYS, ProcessModel
     from .signals import simulate_experiment
 
     for name in ("seconds", "dt_s"):
         _check_positive(f"--{name.replace('_s', '')}", getattr(args, name))
     if not (math.isfinite(args.noise_mm) and args.noise_mm >= 0):
         raise InputError(f"--noise-mm must be >= 0, got {args.noise_mm}")
-    model = load_model(args.model)
+    plant = load_model(args.model, partial=True).plant
+    model = ProcessModel(**{k: getattr(plant, k) for k in MODEL_KEYS})
     rest = args.rest_mm
     if rest is None:
-        rest_table = read_toml(args.model).get("rest", {})
-        rest = float(rest_table.get("height_mm", 245.1)) if isinstance(rest_table, dict) else 245.1
+        rest = plant.rest_mm if plant.rest_mm is not None else 245.1
     exp = simulate_experiment(model, seconds=args.seconds, dt_s=args.dt_s, noise_mm=args.noise_mm,
                               seed=args.seed, rest_mm=rest, warmup_s=args.warmup_s,
                               spec=_sawtooth_spec(args))

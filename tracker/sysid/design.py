@@ -12,7 +12,7 @@ import numpy as np
 import scipy.signal
 
 from ..errors import InputError
-from .model import ProcessModel, load_model, read_toml
+from .model import MODEL_KEYS, ProcessModel
 
 # The paper's gains, used when a model file has no [controller.paper] table.
 PAPER_GAINS = {"pi_kp": 3.79, "pi_ki": 0.0344, "pid_kp": 3.4993, "pid_ki": 0.054765,
@@ -35,9 +35,11 @@ class LoopSetup:
 
 
 def load_setup(path: str | Path) -> LoopSetup:
-    model = load_model(path)
-    doc = read_toml(path)
-    ctrl = doc.get("controller", {}) if isinstance(doc.get("controller"), dict) else {}
+    """What the analysis needs from a model file (control.params.load_model, partial: the
+    controller tables, [fir] and [valve] may be absent)."""
+    from ..control.params import load_model
+    mf = load_model(path, partial=True)
+    model = ProcessModel(**{k: getattr(mf.plant, k) for k in MODEL_KEYS})
 
     def numbers(table: Any, keys: tuple[str, ...], where: str) -> dict[str, float] | None:
         if not isinstance(table, dict):
@@ -50,24 +52,18 @@ def load_setup(path: str | Path) -> LoopSetup:
             out[k] = float(v)
         return out
 
-    paper = numbers(ctrl.get("paper"), tuple(PAPER_GAINS), "[controller.paper]")
-    tuned = numbers(ctrl.get("tuned"), ("kp", "ti_s", "extra_delay_s", "mismatch_filter_s"),
+    paper = numbers(mf.controllers.get("paper"), tuple(PAPER_GAINS), "[controller.paper]")
+    tuned = numbers(mf.controllers.get("tuned"), ("kp", "ti_s", "extra_delay_s", "mismatch_filter_s"),
                     "[controller.tuned]")
     if paper is not None and paper["derivative_filter_s"] <= 0:
         raise InputError(f"{path}: [controller.paper] derivative_filter_s must be > 0")
     if tuned is not None and (tuned["ti_s"] <= 0 or tuned["mismatch_filter_s"] <= 0):
         raise InputError(f"{path}: [controller.tuned] ti_s and mismatch_filter_s must be > 0")
-    fir = doc.get("fir", {})
-    fir_delay = 0.0
-    if isinstance(fir, dict) and isinstance(fir.get("taps"), int) and fir.get("sample_rate_hz"):
-        fir_delay = (fir["taps"] - 1) / 2.0 / float(fir["sample_rate_hz"])
-    valve = doc.get("valve", {})
-    limits = None
-    if isinstance(valve, dict) and "u_min" in valve and "u_max" in valve:
-        limits = (float(valve["u_min"]), float(valve["u_max"]))
-    dt = float(ctrl.get("dt_s", 0.1)) if isinstance(ctrl.get("dt_s", 0.1), (int, float)) else 0.1
+    fir_delay = 0.0 if mf.fir is None else (mf.fir.taps - 1) / 2.0 / mf.fir.sample_rate_hz
+    limits = None if mf.valve is None else (mf.valve.u_min, mf.valve.u_max)
     return LoopSetup(model=model, paper=paper or dict(PAPER_GAINS), paper_from_file=paper is not None,
-                     tuned=tuned, fir_delay_s=fir_delay, dt_s=dt, u_limits=limits)
+                     tuned=tuned, fir_delay_s=fir_delay, dt_s=mf.dt_s if mf.dt_s is not None else 0.1,
+                     u_limits=limits)
 
 
 # --- transfer functions -------------------------------------------------------------------

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Mapping
@@ -62,66 +61,11 @@ class ProcessModel:
         return np.polyval(num, s) / np.polyval(den, s) * np.exp(-s * self.Td)
 
 
-def load_model(path: str | Path) -> ProcessModel:
-    """Read the [model] table of a model TOML file (models/paper.toml layout)."""
-    data = read_toml(path)
-    table = data.get("model")
-    if not isinstance(table, dict):
-        raise InputError(f"{path}: no [model] table")
-    missing = [k for k in MODEL_KEYS if k not in table]
-    if missing:
-        raise InputError(f"{path}: [model] lacks {', '.join(missing)}")
-    values = {}
-    for k in MODEL_KEYS:
-        v = table[k]
-        if isinstance(v, bool) or not isinstance(v, (int, float)):
-            raise InputError(f"{path}: [model] {k} must be a number, got {v!r}")
-        values[k] = float(v)
-    return ProcessModel(**values)
-
-
-def read_toml(path: str | Path) -> dict[str, Any]:
-    """A TOML file as a dict; a missing or malformed file is an InputError."""
-    try:
-        with open(path, "rb") as fh:
-            return tomllib.load(fh)
-    except FileNotFoundError:
-        raise InputError(f"{path}: no such file") from None
-    except IsADirectoryError:
-        raise InputError(f"{path}: is a directory, not a TOML file") from None
-    except tomllib.TOMLDecodeError as exc:
-        raise InputError(f"{path}: not valid TOML ({exc})") from None
-
-
-def _toml_value(value: Any) -> str:
-    if isinstance(value, bool):
-        return "true" if value else "false"
-    if isinstance(value, int):
-        return str(value)
-    if isinstance(value, float):
-        if math.isnan(value):
-            return "nan"
-        if math.isinf(value):
-            return "inf" if value > 0 else "-inf"
-        return repr(value)
-    if isinstance(value, str):
-        escaped = value.replace("\\", "\\\\").replace('"', '\\"').replace("\n", "\\n")
-        return f'"{escaped}"'
-    if isinstance(value, (list, tuple)):
-        return "[" + ", ".join(_toml_value(v) for v in value) + "]"
-    raise TypeError(f"cannot write {type(value).__name__} to TOML")
-
-
-def dumps_toml(tables: Mapping[str, Mapping[str, Any]], header: str = "") -> str:
-    """Flat tables of scalars / lists as TOML text; `header` lines become leading comments."""
-    lines = [f"# {line}" if line else "#" for line in header.splitlines()]
-    for name, table in tables.items():
-        if lines:
-            lines.append("")
-        lines.append(f"[{name}]")
-        for key, value in table.items():
-            lines.append(f"{key} = {_toml_value(value)}")
-    return "\n".join(lines) + "\n"
+def load_process_model(path: str | Path | None = None) -> ProcessModel:
+    """The [model] table of a model file (control.params.load_model, the one reader, partial)."""
+    from ..control.params import load_model
+    plant = load_model(path, partial=True).plant
+    return ProcessModel(**{k: getattr(plant, k) for k in MODEL_KEYS})
 
 
 # --- discretisation with a fractional dead time -------------------------------------------

@@ -10,7 +10,9 @@ import scipy.signal
 
 from ..errors import InputError
 from .identify import AR_ORDER, POOR_FIT_PERCENT, Identification
-from .model import ProcessModel, dumps_toml, read_toml
+from ..control.params import read_model_toml
+from ..tomlio import write_toml
+from .model import ProcessModel
 
 # Tables of a template model file that identification does not produce but the control side
 # reads (valve limits, FIR, controllers, safety); copied so the new file is usable as it is.
@@ -60,14 +62,16 @@ def model_tables(ident: Identification, data_name: str) -> dict[str, dict[str, A
 
 
 def write_model_file(path: str | Path, ident: Identification, data_name: str,
-                     template: str | Path | None = None) -> None:
-    """Write models/NAME.toml; tables of `template` the identification does not make are copied."""
+                     template: str | Path | None = None, *, packaged_template: bool = False) -> None:
+    """Write models/NAME.toml; tables of `template` (or, with packaged_template, of the packaged
+    Table I model) that the identification does not make are copied."""
     tables = model_tables(ident, data_name)
     header = ("Identified by `tracker sysid identify` (Ogunmolu et al., CASE 2015, Section IV).\n"
               "G(s) = Kp (1 + s Tz) / ((1 + s Tp1)(1 + s Tp2)) e^(-s Td); u: valve command, "
               "y: head height, mm; s.")
-    if template is not None:
-        tpl = read_toml(template)
+    if template is not None or packaged_template:
+        where, tpl = read_model_toml(template)
+        template = where
         copied = []
         for name in TEMPLATE_TABLES:
             if isinstance(tpl.get(name), dict):
@@ -75,14 +79,7 @@ def write_model_file(path: str | Path, ident: Identification, data_name: str,
                 copied.append(name)
         if copied:
             header += f"\n[{'], ['.join(copied)}] copied from {template}."
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    try:
-        path.parent.mkdir(parents=True, exist_ok=True)
-        tmp.write_text(dumps_toml(tables, header), encoding="utf-8")
-        tmp.replace(path)
-    except OSError as exc:
-        raise InputError(f"cannot write {path}: {exc.strerror or exc}") from None
+    write_toml(path, tables, header)
 
 
 # --- plots -------------------------------------------------------------------------------
