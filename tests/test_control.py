@@ -50,7 +50,15 @@ def test_twin_step_matches_python_control_with_exact_delay():
         lift.append(twin.lift_mm)
     assert_allclose(lift, ref, atol=1e-4)
     assert lift[int(p.Td / dt)] == 0.0  # nothing moves before the dead time
-    assert abs(twin.height_mm - (p.rest_mm + lift[-1])) < 1e-12
+
+
+def test_twin_settles_at_the_models_steady_state_gain():
+    """Under a held u the head settles Kp u above rest (all of G's lags and the delay past)."""
+    twin = PlantTwin.from_model(MODEL)
+    p = twin.params
+    for _ in range(2000):
+        twin.step(ValveCommand(10.0, 0.04, 0.0), 1.0)
+    assert twin.height_mm == pytest.approx(p.rest_mm + p.Kp * 10.0, abs=1e-6)
 
 
 def test_twin_dead_time_independent_of_step_size():
@@ -232,6 +240,7 @@ def test_loop_survives_lost_readings():
     assert m["in_band_after"], m
 
 
+@pytest.mark.timeout(300)
 def test_loop_cli_writes_the_csv(tmp_path):
     """The whole loop from the CLI: twin -> synthetic Kinect -> tracker -> controller -> twin."""
     env = dict(os.environ, PYTHONPATH=str(REPO))

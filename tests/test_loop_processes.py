@@ -12,6 +12,8 @@ import sys
 import threading
 import time
 
+import pytest
+
 from tracker.transport import zenoh_io
 
 from .test_publish import free_port
@@ -34,6 +36,8 @@ def wait_for(predicate, timeout_s: float) -> bool:
     return predicate()
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(300)
 def test_killed_tracker_fails_safe_and_a_restarted_one_resumes_control():
     heights = f"tcp/127.0.0.1:{free_port()}"   # the tracker listens here
     twin_ep = f"tcp/127.0.0.1:{free_port()}"   # the twin listens here

@@ -15,6 +15,10 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER_TOML = REPO / "tracker" / "control" / "models" / "paper.toml"   # the packaged Table I model
 
 
+# every test here runs the CLI in a subprocess
+pytestmark = pytest.mark.timeout(300)
+
+
 def tracker(*args: str, cwd: Path) -> subprocess.CompletedProcess:
     env = dict(os.environ, PYTHONPATH=str(REPO), MPLBACKEND="Agg")
     return subprocess.run([sys.executable, "-m", "tracker", *args], cwd=cwd, env=env,

@@ -574,3 +574,15 @@ def test_fanout_inline_contains_errors_and_real_transports_work_together(endpoin
         fan.close()
     sub.close()
     session.close()
+
+
+def test_put_on_a_closed_session_is_a_tracker_error_with_one_line():
+    from tracker.errors import TrackerError
+    session = open_session(make_config(None))
+    pub = ZenohPublisher(session)
+    json_pub = zenoh_io.JsonPublisher(session, "rt/test/closed")
+    session.close()
+    for call in (lambda: pub.publish(reading(1)), lambda: json_pub.put({"a": 1})):
+        with pytest.raises(TrackerError) as info:
+            call()
+        assert "\n" not in str(info.value) and "rt/" in str(info.value)

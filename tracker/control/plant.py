@@ -10,7 +10,7 @@ from typing import Callable
 
 import numpy as np
 
-from .command import ValveCommand, heun_step
+from .command import ValveCommand
 from .params import ModelFile, PlantParams, ValveLimits, load_model
 
 # Times within this of each other count as the same instant (float sums of dt_s drift).
@@ -37,8 +37,9 @@ class PlantTwin:
     The dead time is a buffer of past commands (no Pade). The valve limit clips u. A command
     with `hold` freezes the bladder at once (no air in or out) and, as it comes out of the delay
     buffer Td later, again: air that starts to flow after a hold reaches the head Td late, like
-    any other command. Input is held constant over each step (zero-order hold), integrated
-    with Heun's RK2.
+    any other command. Input is held constant over each step (zero-order hold) and each of
+    the two modes is stepped exactly, x <- u + (x - u) exp(-dt / T): the twin is the plant,
+    not an integrator's approximation of it (the controllers keep the paper's RK2).
     """
 
     params: PlantParams
@@ -89,8 +90,9 @@ class PlantTwin:
             self._history.append((self.t_s, u, bool(cmd.hold)))
         now_hold = bool(self._history[-1][2]) if self._history else False
         u_d, hold_d = self.delayed_input()
-        frozen = now_hold or hold_d
-        self.x = heun_step(lambda x: plant_derivative(x, u_d, self.params, frozen), self.x, dt_s)
+        if not (now_hold or hold_d) and dt_s > 0:
+            decay = np.exp(-dt_s / np.array([self.params.Tp1, self.params.Tp2]))
+            self.x = u_d + (self.x - u_d) * decay
         self.t_s += dt_s
         return self.height_mm
 
