@@ -68,9 +68,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                    help="where heights come from: the tracker on Zenoh (default), or the in-process twin "
                         "(--valve sim only; a dry run without camera or tracker)")
     p.add_argument("--key", default="rt/head/height", help="Zenoh key of the heights (default rt/head/height)")
-    p.add_argument("--zenoh-config", metavar="PATH", default=None, help="a Zenoh JSON5 configuration file")
-    p.add_argument("--zenoh-endpoint", metavar="ENDPOINT", default="tcp/127.0.0.1:7447",
-                   help="without a config file: connect to the tracker here (default tcp/127.0.0.1:7447)")
+    from ..transport.zenoh_io import add_zenoh_arguments
+    add_zenoh_arguments(p, publisher=False)   # the shared --zenoh-config / --zenoh-endpoint pair
     p.add_argument("--seed", type=int, default=0, help="random seed of the sawtooth (default 0)")
     p.add_argument("--realtime", action=argparse.BooleanOptionalAction, default=True,
                    help="pace the commands by the wall clock (default); --no-realtime runs the twin dry "

@@ -140,8 +140,7 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
         if heights == "zenoh" or args.valve.startswith("sim:zenoh"):
             from ..transport import zenoh_io
 
-            config = zenoh_io.make_config(args.zenoh_config, connect=args.zenoh_endpoint
-                                          if not args.zenoh_config else None)
+            config = zenoh_io.config_from_args(args, publisher=False)
             session = zenoh_io.open_session(config)
         valve = open_valve(args.valve, model=model, session=session, clock=clock)
         twin = getattr(valve, "twin", None)
