@@ -1,6 +1,6 @@
 """Control figures: the tuned and the paper's law in the twin loop, python-control analysis, latencies.
 
-Run: python benchmarks/bench_control.py [--seeds N] [--no-latency]
+Run: python benchmarks/bench_control.py [--seeds N] [--no-latency | --latency-only]
 """
 
 from __future__ import annotations
@@ -114,11 +114,11 @@ def latency(samples=60):
     for _ in range(60):
         send(250.0)
         time.sleep(1 / 30)
-    beam_lat, valve_lat = [], []
+    beam_lat, valve_lat, pose_lat = [], [], []
     rng = np.random.default_rng(0)
     try:
         for i in range(samples):
-            h = 252.0 if i % 2 == 0 else 250.0
+            h = 253.0 if i % 2 == 0 else 250.0   # beyond / within the 2 mm tolerance
             with cond:
                 n0 = len(beam_events)
             # drain the board socket so the next datagram is one sent after this frame
@@ -146,6 +146,27 @@ def latency(samples=60):
             for _ in range(6):
                 send(h)
                 time.sleep(1 / 30)
+        # pose frame -> beam-hold: heights at the set-point, poses in and out of tolerance
+        from tracker.transport.messages import Pose, encode_pose_json
+        pose_pub = JsonPublisher(session, "rt/head/pose")
+        for i in range(samples):
+            out = i % 2 == 0
+            for _ in range(3):
+                send(250.0)
+                time.sleep(1 / 30)
+            time.sleep(rng.uniform(0.0, 0.1))
+            with cond:
+                n0 = len(beam_events)
+            t_sent = time.perf_counter()
+            pose_pub.put_bytes(encode_pose_json(Pose(i, time.time(), "ok", 2.5 if out else 0.0,
+                                                     0.0, 0.0, 0.0, 0.0, 0.0, 0.1)))
+            with cond:
+                cond.wait_for(lambda: any(m.get("beam_hold") == out for _, m in beam_events[n0:]),
+                              timeout=2.0)
+                hit = [t for t, m in beam_events[n0:] if m.get("beam_hold") == out]
+            if hit:
+                pose_lat.append(hit[0] - t_sent)
+        pose_pub.close()
     finally:
         proc.send_signal(signal.SIGINT)
         proc.wait(15)
@@ -153,14 +174,18 @@ def latency(samples=60):
         pub.close()
         session.close()
         board.close()
-    return np.array(beam_lat) * 1e3, np.array(valve_lat) * 1e3
+    return np.array(beam_lat) * 1e3, np.array(valve_lat) * 1e3, np.array(pose_lat) * 1e3
 
 
 def main():
     ap = argparse.ArgumentParser()
     ap.add_argument("--seeds", type=int, default=10)
     ap.add_argument("--no-latency", action="store_true")
+    ap.add_argument("--latency-only", action="store_true", help="only the Zenoh latency figures")
     a = ap.parse_args()
+    if a.latency_only:
+        _latency(a)
+        return
     model = load_model()
     print(f"valve limit u {model.valve.u_min:g}..{model.valve.u_max:g}; step {START_MM} -> {TARGET_MM} mm at "
           f"t = {STEP_AT_S} s; Kinect stand-in: Gaussian sigma 0.2 mm, 0.1 mm quantisation, 30 Hz")
@@ -214,9 +239,16 @@ def main():
                         f"{m['max_dev_after_mm']:.2f} mm, settling(2%) {m['settling_2pct_s']:.0f} s")
         print(f"{str(change):14s} " + " | ".join(line))
 
+    _latency(a)
+
+
+def _latency(a) -> None:
     if not a.no_latency:
         print("\n== latency over real Zenoh on loopback (controller subprocess, UDP valve board socket) ==")
-        beam, valve = latency()
+        beam, valve, pose = latency()
+        if pose.size:
+            print(f"pose frame -> beam-hold message received: p50 {np.percentile(pose, 50):.2f} ms, "
+                  f"p99 {np.percentile(pose, 99):.2f} ms, max {pose.max():.2f} ms (n={pose.size}; limit 50 ms)")
         if beam.size:
             print(f"height frame -> beam-hold message received: p50 {np.percentile(beam, 50):.2f} ms, "
                   f"p99 {np.percentile(beam, 99):.2f} ms, max {beam.max():.2f} ms (n={beam.size}; limit 50 ms)")
