@@ -25,6 +25,13 @@ LOOPBACK_ANY = "tcp/127.0.0.1:0"  # an ephemeral loopback port
 # quickly: the controller's watchdog (0.5 s) already fails safe meanwhile, this bounds recovery.
 _RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
+# Zenoh's default transmit queue holds 2 batches of "data" priority and drops a sample after
+# waiting 1 ms for room: a publisher thread starved for ~70 ms on a loaded machine (express:
+# one batch per sample at 30 Hz) then loses readings. 16 batches (~0.5 s) and a 10 ms wait
+# keep every reading through such stalls; a subscriber gone for longer still cannot block us.
+TX_QUEUE = {"transport/link/tx/queue/size/data": 16,
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 10_000}
+
 
 def one_line(exc: BaseException) -> str:
     """Zenoh's error text without Rust source locations and line breaks."""
@@ -100,6 +107,8 @@ def make_config(config_path: str | os.PathLike | None = None, *, listen: str | N
             config.insert_json5(f"{name}/endpoints", json.dumps([endpoint] if endpoint else []))
         if connect:
             config.insert_json5("connect/retry", json.dumps(_RETRY))
+        for key, value in TX_QUEUE.items():
+            config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
         raise InputError(f"bad Zenoh endpoint: {one_line(exc)}") from None
     return config

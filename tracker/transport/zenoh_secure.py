@@ -112,7 +112,10 @@ def role_config(role: str, folder: Path, host: str = "127.0.0.1", tracker_port: 
         "connect": {"endpoints": connect,
                     "retry": {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}},
         "scouting": {"multicast": {"enabled": False}, "gossip": {"enabled": True}},
-        "transport": {"link": {"tls": {
+        "transport": {"link": {
+            "tx": {"queue": {"size": {"data": 16},
+                             "congestion_control": {"drop": {"wait_before_drop": 10000}}}},
+            "tls": {
             "root_ca_certificate": str(f / "ca.pem"),
             "listen_private_key": str(f / f"{role}.key"), "listen_certificate": str(f / f"{role}.pem"),
             "connect_private_key": str(f / f"{role}.key"), "connect_certificate": str(f / f"{role}.pem"),
