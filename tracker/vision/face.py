@@ -25,10 +25,14 @@ class FaceConfig:
     peak_radius_mm: float = 25.0       # ring on which the nose tip stands out toward the camera
     min_peak_mm: float = 6.0           # a nose stands at least this much out of that ring
     min_ring_known: int = 6            # of 8 ring samples; unknown ones are no evidence
+    max_ring_drop_mm: float = 60.0     # a ring sample further behind is off the face (falls away)
     min_depth_mm: float = 350.0        # a Kinect v1 sees 0.4-3.5 m
     max_depth_mm: float = 3500.0
     max_candidates: int = 6            # the strongest few are verified by the face fit
-    head_radius_mm: float = 90.0       # half the face box shown in the view
+    depth_noise_at_1m_mm: float = 1.6  # Kinect v1: one depth reading's sigma at 1 m (grows as Z^2)
+    noise_sigmas: float = 3.0          # a nose stands out of its ring by this many of them
+    head_radius_mm: float = 90.0       # half the face box shown in the view, and a face's reach
+    max_ahead_mm: float = 5.0          # no candidate of the same face stands further forward
     coarse_step: int = 2               # detection runs on every 2nd pixel
     verify: VerifyConfig = field(default_factory=VerifyConfig)
 
@@ -104,13 +108,52 @@ class Candidate:
     u: float            # full-resolution pixel column of the candidate tip
     v: float
     z_mm: float         # its (smoothed) depth
-    peak_mm: float      # how far it stands out toward the camera of its ring (smallest known)
+    peak_mm: float      # how far it stands out toward the camera of its ring (`ring_peak`)
     n_known: int        # ring samples that were known (unknown ones are no evidence)
     fit: FaceFit | None = None   # the face-template fit, when verified
 
     @property
     def face_score(self) -> float:
         return float("nan") if self.fit is None else self.fit.score
+
+
+def ring_peak(drops: np.ndarray) -> np.ndarray:
+    """How far a point stands out of its ring: the third smallest of the known drops (..., 8).
+
+    A nose tip stands out in every direction of a face seen from the front; with the head
+    pitched or turned by 30 deg, the direction toward the chin (or the far cheek) drops
+    little, so two directions are let off. Unknown samples are never counted as drops.
+    """
+    d = np.where(np.isfinite(drops), drops, np.inf)
+    third = np.partition(d, 2, axis=-1)[..., 2]
+    return np.where(np.isfinite(third), third, np.nan)
+
+
+def detrend_ring(drops: np.ndarray, max_drop_mm: float = 60.0) -> np.ndarray:
+    """Ring drops (..., 8) less the tilt of the plane through the known ones.
+
+    A face turned or pitched toward the camera tilts its surroundings: the chin side comes
+    nearer, the forehead side goes away. Protrusion is measured from the plane that the ring
+    itself lies on, so that a nose stands out along the face's own normal, not the camera's.
+    A sample more than `max_drop_mm` behind (past a turned face's outline, the pillow) is
+    known to fall away but does not tilt the plane. NaN (no reading) stays unknown.
+    """
+    w = np.isfinite(drops) & (drops <= max_drop_mm)
+    d = np.where(w, drops, 0.0)
+    cx, cy = _DIRS[:, 0], _DIRS[:, 1]
+    wf = w.astype(np.float64)
+    g = np.empty(drops.shape[:-1] + (3, 3))
+    basis = (np.ones(8), cx, cy)
+    for i in range(3):
+        for j in range(3):
+            g[..., i, j] = (wf * basis[i] * basis[j]).sum(-1)
+    h = np.stack([(d * b).sum(-1) for b in basis], -1)
+    g += np.eye(3) * 1e-6
+    p = np.linalg.solve(g, h[..., None])[..., 0]
+    # Too few samples on the face to tell a tilt: none.
+    p = np.where((w.sum(-1) >= 4)[..., None], p, 0.0)
+    tilt = p[..., 1:2] * cx + p[..., 2:3] * cy
+    return np.where(w, drops - tilt, np.where(np.isfinite(drops), np.inf, np.nan))
 
 
 def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrinsics,
@@ -120,8 +163,8 @@ def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrin
     `z` is a smoothed depth map sampled every `step` pixels from full-resolution `origin`.
     Protrusion toward the camera is what a nose tip has whether the person lies under the
     camera or sits facing it; no table plane is needed. A ring sample outside the image or
-    without depth is unknown: a candidate needs `min_ring_known` of 8 known samples, and
-    every known one must lie at least `min_peak_mm` behind it.
+    without depth is unknown: a candidate needs `min_ring_known` of 8 known samples, and all
+    but two of the known ones must lie at least `min_peak_mm` behind it (`ring_peak`).
     """
     filled = np.where(np.isfinite(z), z, np.float32(1e6))
     local_min = filled <= cv2.erode(filled, np.ones((5, 5), np.uint8))
@@ -139,10 +182,14 @@ def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrin
     ring[inside] = z[ry[inside], rx[inside]]
     drops = ring - zc[:, None]
     n_known = np.isfinite(drops).sum(1)
-    with np.errstate(invalid="ignore"):
-        peak = np.nanmin(np.where(np.isfinite(drops), drops, np.inf), axis=1)
-    good = (n_known >= cfg.min_ring_known) & (peak >= cfg.min_peak_mm)
-    order = np.flatnonzero(good)[np.argsort(-peak[good])]
+    peak = ring_peak(detrend_ring(drops, cfg.max_ring_drop_mm))
+    # Far away, noise alone makes bumps of several mm: a nose must stand out of the noise too,
+    # and the candidates are ranked by how far they do.
+    noise = cfg.depth_noise_at_1m_mm * (zc / 1000.0) ** 2
+    good = ((n_known >= cfg.min_ring_known) & (peak >= cfg.min_peak_mm)
+            & (peak >= cfg.noise_sigmas * noise))
+    strength = peak / np.maximum(noise, 1.0)
+    order = np.flatnonzero(good)[np.argsort(-strength[good])]
     out: list[Candidate] = []
     for i in order:
         u = origin[0] + ix[i] * step
@@ -168,8 +215,28 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
     cands = find_candidates(z, s, origin, k, cfg)
     for c in cands:
         c.fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, cfg.verify, origin=origin)
+    _not_behind(cands, k, cfg)
     cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
     return cands
+
+
+def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:
+    """Refuse a face whose tip has another candidate on the same face in front of it.
+
+    The nose tip is the face's most forward point: when a chin, a lip or a brow fits the face
+    (the real tip missed, or seen edge-on on a turned head), another candidate within the
+    face lies ahead of it along the fitted face's own forward direction.
+    """
+    pts = {id(c): c.z_mm * np.array([(c.u - k.cx) / k.fx, (c.v - k.cy) / k.fy, 1.0]) for c in cands}
+    for c in cands:
+        if not c.fit.accepted:
+            continue
+        a = np.array(c.fit.anterior)
+        for o in cands:
+            d = pts[id(o)] - pts[id(c)]
+            if o is not c and np.linalg.norm(d) < cfg.head_radius_mm and d @ a > cfg.max_ahead_mm:
+                c.fit.accepted = False
+                break
 
 
 def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
@@ -187,14 +254,32 @@ def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
     return None
 
 
-def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float) -> tuple[float, int]:
-    """Smallest depth step from (iy, ix) back to 8 ring points of radius_px (positive: the
-    point stands out toward the camera), and how many ring points were known."""
+_EYE3 = 1e-6 * np.eye(3)
+
+
+def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
+               max_drop_mm: float = 60.0) -> tuple[float, int]:
+    """`ring_peak` of the detrended drops from (iy, ix) to a ring of radius_px in a smoothed
+    depth crop (positive: it stands out), and how many ring points were known."""
     hh, ww = z_smooth.shape
-    c = z_smooth[iy, ix]
-    drops = []
+    c = float(z_smooth[iy, ix])
+    pts, n_far = [], 0
     for cx, cy in _DIRS:
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
-        if 0 <= y < hh and 0 <= x < ww and np.isfinite(z_smooth[y, x]):
-            drops.append(z_smooth[y, x] - c)
-    return (min(drops) if drops else float("nan")), len(drops)
+        if 0 <= y < hh and 0 <= x < ww:
+            d = float(z_smooth[y, x]) - c
+            if d > max_drop_mm:
+                n_far += 1          # past the face's outline: falls away, tilts nothing
+            elif d == d:
+                pts.append((d, cx, cy))
+    n = len(pts) + n_far
+    if n < 3:
+        return float("nan"), n
+    d = np.array([p[0] for p in pts])
+    if len(pts) >= 4:
+        # The ring's own plane (least squares over the known points), as detrend_ring does.
+        a = np.array([[1.0, cx, cy] for _, cx, cy in pts])
+        coef = np.linalg.solve(a.T @ a + _EYE3, a.T @ d)
+        d = d - a[:, 1:] @ coef[1:]
+    rest = np.sort(np.concatenate([d, np.full(n_far, np.inf)]))
+    return float(rest[2]), n
