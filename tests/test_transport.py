@@ -43,7 +43,7 @@ def wait_until(predicate, poke=None, timeout_s=WAIT_S) -> bool:
 
 
 def reading(seq, h=250.0, status="ok", t=None):
-    # a lost reading carries no depth either (spec/messages.md)
+    # A lost reading has no tip: its depth is null on the wire, like its height.
     return Reading(seq, 1000.0 + seq / 30 if t is None else t, h, status,
                    None if status == "lost" else 700.0)
 
