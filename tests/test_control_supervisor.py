@@ -206,3 +206,25 @@ def test_twin_process_refuses_old_commands_even_after_its_commander_went_quiet()
     assert proc.lease.holder == 1 and proc.counts["replayed"] == 1
     proc.on_sent(SentCommand(2, 6, 1001.9, up))          # a live one takes over
     assert proc.lease.holder == 2 and proc.counts["commands"] == 2 and not proc.watchdog_hold
+
+
+def test_fixed_rate_keeps_its_deadlines_and_skips_what_a_stall_missed():
+    from tracker.control.process import fixed_rate
+    now = {"t": 0.0}
+    slept = []
+
+    def sleep(s):
+        slept.append(s)
+        now["t"] += s
+    ticks = []
+    for k in fixed_rate(0.1, 1.0, clock=lambda: now["t"], sleep=sleep):
+        ticks.append((k, round(now["t"], 6)))
+        now["t"] += 0.01                      # work
+        if k == 3:
+            now["t"] += 0.35                  # a stall of 3.5 periods
+    assert ticks[:4] == [(0, 0.0), (1, 0.1), (2, 0.2), (3, 0.3)]
+    # after the stall: one iteration at once with the index jumped past what was missed (no
+    # burst of catch-up iterations), then back on the 0.1 s grid
+    assert ticks[4] == (6, pytest.approx(0.66))
+    assert [t for _, t in ticks[5:]] == pytest.approx([0.7, 0.8, 0.9])
+    assert [k for k, _ in ticks[5:]] == [7, 8, 9]
