@@ -333,42 +333,47 @@ class ControllerService:
                 p.close()
 
 
-def _udp_dispatch(service: ControllerService, host: str, port: int):
-    """One UDP port for HHT1 heights and HHP1 poses, each through its own SeqFilter."""
-    from ..transport.messages import POSE_UDP_MAGIC, decode_pose_udp
-    from ..transport.udp_io import DatagramReceiver, SeqFilter
+class UdpInput:
+    """One UDP port for HHT1 heights and HHP1 poses (by magic), each through its own SeqFilter.
 
-    heights, poses = SeqFilter(), SeqFilter(decode=decode_pose_udp)
-    logged: set[str] = set()
+    `counts` sums both filters' drop kinds (and `handler`, a handler that raised); the first
+    drop of each kind is logged once.
+    """
 
-    def on_datagram(datagram: bytes) -> None:
-        f, handler = (poses, service.on_pose) if datagram[:4] == POSE_UDP_MAGIC else (heights, service.on_reading)
+    def __init__(self, service: ControllerService, host: str, port: int):
+        from ..transport.messages import POSE_UDP_MAGIC, decode_pose_udp
+        from ..transport.udp_io import DatagramReceiver, SeqFilter
+        self._pose_magic = POSE_UDP_MAGIC
+        self.service = service
+        self.heights, self.poses = SeqFilter(), SeqFilter(decode=decode_pose_udp)
+        self._logged: set[str] = set()
+        self._rx = DatagramReceiver(host, port, self._on_datagram, max_size=2048, name="controller-udp")
+        self.host, self.port = self._rx.host, self._rx.port
+
+    def _on_datagram(self, datagram: bytes) -> None:
+        if datagram[:4] == self._pose_magic:
+            f, handler = self.poses, self.service.on_pose
+        else:
+            f, handler = self.heights, self.service.on_reading
         msg = f.accept(datagram)
         if msg is not None:
             handler(msg)
             return
         kind = f.last_error.kind
-        if kind not in logged:
-            logged.add(kind)
+        if kind not in self._logged:
+            self._logged.add(kind)
             log.warning("UDP :%d: dropped a datagram (%s: %s); further %s drops are only counted",
-                        rx.port, kind, f.last_error, kind)
+                        self.port, kind, f.last_error, kind)
 
-    rx = DatagramReceiver(host, port, on_datagram, max_size=2048, name="controller-udp")
+    @property
+    def counts(self) -> dict:
+        h, p = self.heights.counts, self.poses.counts
+        out = {k: h.get(k, 0) + p.get(k, 0) for k in set(h) | set(p)}
+        out["handler"] = self._rx.counts["handler"]
+        return out
 
-    class Counts:
-        @property
-        def counts(self) -> dict:
-            out = {k: heights.counts.get(k, 0) + poses.counts.get(k, 0)
-                   for k in set(heights.counts) | set(poses.counts)}
-            out["handler"] = rx.counts["handler"]
-            return out
-
-        port = rx.port
-        host = rx.host
-
-        def close(self) -> None:
-            rx.close()
-    return Counts()
+    def close(self) -> None:
+        self._rx.close()
 
 
 def build_supervisor(s: ControllerSettings, model) -> Supervisor:
@@ -417,7 +422,7 @@ def serve(s: ControllerSettings, rerun_args: argparse.Namespace | None = None) -
         if s.udp_input is None:
             service.receivers.append(ZenohSubscriber(session, s.keys.height, service.on_reading))
         else:
-            rx = _udp_dispatch(service, *s.udp_input)
+            rx = UdpInput(service, *s.udp_input)
             log.info("heights and poses from UDP %s:%d", rx.host, rx.port)
             service.receivers.append(rx)
         service.receivers.append(PoseSubscriber(session, s.keys.pose, service.on_pose))
