@@ -42,3 +42,15 @@ def test_sim_source_renders_the_twins_head(tmp_path):
                    cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert '"ok_share": 1.0' in (tmp_path / "e.json").read_text()
+
+
+@pytest.mark.timeout(120)
+def test_sim_source_mode_sets_the_grid_and_a_bad_one_exits_2(tmp_path):
+    proc = run_cli("record", "--source", f"sim:tcp/127.0.0.1:{free_port()}", "--mode", "160x120@15",
+                   "--out", "s.npz", "--max-frames", "3", cwd=tmp_path, timeout=90)
+    assert proc.returncode == 0, proc.stderr
+    with RecordingReader(tmp_path / "s.npz") as r:
+        assert (r.header.intrinsics.width, r.header.intrinsics.height) == (160, 120)
+    bad = run_cli("--source", "sim", "--mode", "huge", "--no-zenoh", "--max-frames", "1", cwd=tmp_path,
+                  timeout=60)
+    assert bad.returncode == 2 and bad.stderr.count("\n") == 1 and "--mode" in bad.stderr

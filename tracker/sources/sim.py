@@ -7,7 +7,8 @@ with the synthetic Kinect, so the perception path in the loop is the real one.
 
 Frames are ray-cast at 320x240 by default (a Kinect's 640x480 intrinsics scaled by 1/2): on a
 2-core machine 640x480 takes ~33 ms a frame and cannot keep 30 Hz; 320x240 takes ~9 ms.
-`size=(W, H)` renders another grid; depth only unless `colour=True`.
+`--mode WxH[@FPS]` (or `size=(W, H)`) renders another grid at another rate; depth only
+unless `colour=True`.
 """
 
 from __future__ import annotations
@@ -30,11 +31,13 @@ class SimSource(Source):
     def __init__(self, endpoint: str = "", *, fps: float = 30.0, camera_height_mm: float = 710.0,
                  tilt_deg: float = 0.0, seed: int = 0, max_wait_s: float = 2.0,
                  size: tuple[int, int] | None = None, colour: bool = False,
-                 zenoh_config=None, **_options):
+                 zenoh_config=None, mode: str | None = None, **_options):
         from ..synth import HeadPose, KinectRig
         from ..transport import zenoh_io
 
         self._HeadPose = HeadPose
+        if mode:   # --mode WxH[@FPS], as for the cameras
+            size, fps = _parse_mode(mode, fps)
         width, height = size or DEFAULT_SIZE
         self.colour = colour
         self.rig = KinectRig(camera_height_mm=camera_height_mm, tilt_deg=tilt_deg, seed=seed,
@@ -91,3 +94,17 @@ class SimSource(Source):
     def close(self) -> None:
         self._sub.close()
         self._session.close()
+
+
+def _parse_mode(mode: str, fps: float) -> tuple[tuple[int, int], float]:
+    """'320x240@30' or '640x480' -> ((w, h), fps); InputError otherwise."""
+    from ..errors import InputError
+    size_text, _, fps_text = mode.partition("@")
+    try:
+        w, h = (int(v) for v in size_text.lower().split("x"))
+        rate = float(fps_text) if fps_text else fps
+    except ValueError:
+        raise InputError(f"--mode {mode!r}: expected WIDTHxHEIGHT[@FPS], e.g. 320x240@30") from None
+    if not (16 <= w <= 1280 and 12 <= h <= 1024 and 1 <= rate <= 120):
+        raise InputError(f"--mode {mode!r}: size 16x12..1280x1024 and 1..120 frames/s")
+    return (w, h), rate
