@@ -3,8 +3,9 @@ PYTHON ?= python3
 VENV   := .venv
 BIN    := $(VENV)/bin
 # apt packages: open3d needs libusb at import; camera runtimes: OpenNI2, and libfreenect
-# (Kinect v1, with its fakenect player, which the tests use).
-APT_PACKAGES := libusb-1.0-0 libopenni2-0 libfreenect0.5
+# (Kinect v1, with its fakenect player, which the tests use); openssl makes the locked-down
+# Zenoh network's certificates (python -m tracker.transport.zenoh_secure).
+APT_PACKAGES := libusb-1.0-0 libopenni2-0 libfreenect0.5 openssl
 SUDO   := $(shell [ "$$(id -u)" = 0 ] || echo sudo)
 DEMO   := recordings/step-320x240.npz
 

@@ -12,7 +12,11 @@ import numpy as np
 import pytest
 
 REPO = Path(__file__).resolve().parents[1]
-PAPER_TOML = REPO / "models" / "paper.toml"
+PAPER_TOML = REPO / "tracker" / "control" / "models" / "paper.toml"   # the packaged Table I model
+
+
+# every test here runs the CLI in a subprocess
+pytestmark = pytest.mark.timeout(300)
 
 
 def tracker(*args: str, cwd: Path) -> subprocess.CompletedProcess:

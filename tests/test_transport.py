@@ -320,12 +320,14 @@ def test_seq_order_wraps_at_2_to_32():
 def test_seq_filter_accepts_across_the_wrap_and_drops_stale():
     f = SeqFilter()
     seqs = [2**32 - 3, 2**32 - 2, 2**32 - 1, 0, 1, 2]
-    assert [f.accept(encode_udp(reading(s))).seq for s in seqs] == seqs
-    assert f.accept(encode_udp(reading(2**32 - 1))) is None  # late, from before the wrap
+    t = {s: 1000.0 + i / 30 for i, s in enumerate(seqs + [3, 4])}
+    assert [f.accept(encode_udp(reading(s, t=t[s]))).seq for s in seqs] == seqs
+    # late, from before the wrap, sent again now (a newer capture time): seq order drops it
+    assert f.accept(encode_udp(reading(2**32 - 1, t=t[4] + 1))) is None
     assert f.last_error.kind == "stale" and "late" in str(f.last_error)
-    assert f.accept(encode_udp(reading(2))) is None  # duplicated
-    assert "duplicated" in str(f.last_error)
-    assert f.accept(encode_udp(reading(4))).seq == 4  # a gap is fine: 3 was lost
+    assert f.accept(encode_udp(reading(2, t=t[2]))) is None  # duplicated: its time is not newer
+    assert "replayed" in str(f.last_error)
+    assert f.accept(encode_udp(reading(4, t=t[4] + 1))).seq == 4  # a gap is fine: 3 was lost
     assert f.counts["accepted"] == 7 and f.counts["stale"] == 2
 
 
@@ -357,8 +359,18 @@ def test_seq_filter_follows_a_restarted_sender_but_not_replays():
     # the same datagram replayed many times in a row is not a new stream either
     for _ in range(10):
         assert f.accept(encode_udp(reading(50))) is None
-    # a restarted sender counts from 0: dropped at first, followed after 5 in order
-    out = [f.accept(encode_udp(reading(s))) for s in range(8)]
+    # nor is a replay whose seq is ahead of the live one (an earlier run that counted further)
+    assert f.accept(encode_udp(reading(5000, t=1000.0 + 150 / 30))) is None
+    assert "replayed" in str(f.last_error)
+    # an old stretch of the stream replayed in order, however long, is not a new stream: its
+    # capture times are from the past
+    for s in range(100, 160):
+        assert f.accept(encode_udp(reading(s))) is None
+    assert f.counts["resync"] == 0
+    # a restarted sender counts from 0 on a clock that went on: dropped at first, followed
+    # after 5 in order
+    t_now = 1000.0 + live / 30
+    out = [f.accept(encode_udp(reading(s, t=t_now + s / 30))) for s in range(8)]
     assert [r is None for r in out] == [True] * 4 + [False] * 4
     assert [r.seq for r in out[4:]] == [4, 5, 6, 7]
     assert f.counts["resync"] == 1 and f.last_seq == 7
@@ -406,14 +418,41 @@ def test_udp_seq_wraparound_end_to_end():
         assert rx.counts["stale"] == 0
 
 
-def test_udp_publish_never_raises_when_nobody_listens():
+def test_udp_publish_never_raises_when_nobody_listens_and_the_live_target_gets_everything():
     dead = free_port(socket.SOCK_DGRAM)
-    pub = UdpPublisher([("127.0.0.1", dead), ("127.0.0.1", free_port(socket.SOCK_DGRAM))])
-    for seq in range(300):
-        pub.publish(reading(seq))
-    assert sum(pub.counts.values()) == 600
-    assert sum(pub.target_counts[("127.0.0.1", dead)].values()) == 300
-    pub.close()
+    got = []
+    with UdpReceiver("127.0.0.1", 0, got.append) as rx:
+        pub = UdpPublisher([("127.0.0.1", dead), ("127.0.0.1", rx.port)])
+        for seq in range(300):
+            pub.publish(reading(seq))
+            if seq % 50 == 49:
+                assert wait_until(lambda: len(got) == seq + 1)  # pace: never overrun rx's buffer
+        assert [r.seq for r in got] == list(range(300))
+        assert pub.target_counts[("127.0.0.1", rx.port)] == {"sent": 300, "dropped": 0, "error": 0}
+        pub.close()
+
+
+class _FullSocket(socket.socket):
+    """A real UDP socket whose send buffer is always full (loopback never fills one)."""
+
+    def sendto(self, *_args):
+        raise BlockingIOError(11, "Resource temporarily unavailable")
+
+
+def test_udp_sender_counts_a_full_buffer_as_dropped():
+    from tracker.transport.udp_io import UdpSender
+    sender = UdpSender([("127.0.0.1", free_port(socket.SOCK_DGRAM))])
+    target, sock, addr = sender._dest[0]
+    full = _FullSocket(socket.AF_INET, socket.SOCK_DGRAM)
+    sender._dest[0] = (target, full, addr)
+    try:
+        for _ in range(3):
+            sender.send(b"x" * 28)
+        assert sender.counts == {"sent": 0, "dropped": 3, "error": 0}
+        assert sender.target_counts[target]["dropped"] == 3
+    finally:
+        full.close()
+        sender.close()
 
 
 def test_udp_bad_host_and_busy_port_are_input_errors():
@@ -535,3 +574,15 @@ def test_fanout_inline_contains_errors_and_real_transports_work_together(endpoin
         fan.close()
     sub.close()
     session.close()
+
+
+def test_put_on_a_closed_session_is_a_tracker_error_with_one_line():
+    from tracker.errors import TrackerError
+    session = open_session(make_config(None))
+    pub = ZenohPublisher(session)
+    json_pub = zenoh_io.JsonPublisher(session, "rt/test/closed")
+    session.close()
+    for call in (lambda: pub.publish(reading(1)), lambda: json_pub.put({"a": 1})):
+        with pytest.raises(TrackerError) as info:
+            call()
+        assert "\n" not in str(info.value) and "rt/" in str(info.value)

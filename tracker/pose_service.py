@@ -92,7 +92,7 @@ class _UdpPose:
         self._udp = UdpPublisher(targets)
 
     def publish(self, pose: Pose) -> None:
-        self._udp.send_datagram(encode_pose_udp(pose))
+        self._udp.send(encode_pose_udp(pose))
 
     def close(self) -> None:
         self._udp.close()

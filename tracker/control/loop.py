@@ -12,7 +12,8 @@ import numpy as np
 
 from ..errors import InputError
 from ..transport.messages import Reading
-from .fir import HeightFir
+from .fir import ResampledFir
+from .metrics import step_response_metrics
 from .laws import CONTROLLERS, Controller, load_controller
 from .params import load_model
 from .plant import PlantTwin
@@ -99,7 +100,7 @@ def simulate_loop(controller: Controller, plant: PlantTwin,
     sp = schedule_function(setpoint)
     model = controller.model
     if supervisor is None:
-        supervisor = Supervisor(controller, HeightFir(model.fir), model.safety, sp(0.0))
+        supervisor = Supervisor(controller, ResampledFir(model.fir), model.safety, sp(0.0))
     frame_s = 1.0 / frame_rate_hz
     n_frames = int(math.floor(seconds * frame_rate_hz + 1e-9))
     cmd = None
@@ -128,34 +129,16 @@ def simulate_loop(controller: Controller, plant: PlantTwin,
 
 def step_metrics(rows: Sequence[LoopRow], t_step_s: float, start_mm: float, target_mm: float,
                  band_mm: float = 0.5, after_s: float = 15.0) -> dict:
-    """Rise time (10-90 %), 2 % settling, overshoot and steady deviation of the TRUE height.
+    """metrics.step_response_metrics of the rows' TRUE height, plus the valve command's range.
 
-    Times from t_step_s, s; overshoot and deviations in mm; `in_band_after` is whether the
-    true height stays within +-band_mm of target from after_s past the step to the end.
+    `settling_2pct_s` is the 2 % settling time; see step_response_metrics for the rest.
     """
-    t = np.array([r.t for r in rows])
-    y = np.array([r.true_height_mm for r in rows])
-    sel = t >= t_step_s
-    t, y = t[sel] - t_step_s, y[sel]
-    span = target_mm - start_mm
-    frac = (y - start_mm) / span
-
-    def first(cond: np.ndarray) -> float:
-        idx = np.flatnonzero(cond)
-        return float(t[idx[0]]) if idx.size else math.nan
-
-    rise = first(frac >= 0.9) - first(frac >= 0.1)
-    outside = np.flatnonzero(np.abs(y - target_mm) > 0.02 * abs(span))
-    settle = float(t[outside[-1] + 1]) if outside.size and outside[-1] + 1 < t.size else (
-        0.0 if not outside.size else math.nan)
-    overshoot = float(max(0.0, np.max((y - target_mm) * np.sign(span))))
-    late = t >= after_s
-    tail = t >= max(t[-1] - 10.0, 0.0)
-    return {"rise_s": rise, "settling_2pct_s": settle, "overshoot_mm": overshoot,
-            "steady_deviation_mm": float(np.mean(y[tail] - target_mm)),
-            "max_dev_after_mm": float(np.max(np.abs(y[late] - target_mm))) if late.any() else math.nan,
-            "in_band_after": bool(late.any() and np.all(np.abs(y[late] - target_mm) <= band_mm)),
-            "u_min": float(min(r.valve_u for r in rows)), "u_max": float(max(r.valve_u for r in rows))}
+    m = step_response_metrics(np.array([r.t for r in rows]), np.array([r.true_height_mm for r in rows]),
+                              t_step_s, start_mm, target_mm, band_mm, after_s)
+    m["settling_2pct_s"] = m["settling_s"]
+    m["u_min"] = float(min(r.valve_u for r in rows))
+    m["u_max"] = float(max(r.valve_u for r in rows))
+    return m
 
 
 def write_csv(rows: Iterable[LoopRow], out) -> int:
@@ -170,7 +153,7 @@ def write_csv(rows: Iterable[LoopRow], out) -> int:
 
 
 def _kinect(model, seed: int = 0, size: tuple[int, int] = (640, 480)):
-    from ..sources.sim import KinectMeasure
+    from .camera import KinectMeasure
     return KinectMeasure(model.plant.rest_mm, seed=seed, width=size[0], height=size[1])
 
 
@@ -196,13 +179,13 @@ def _size(text: str) -> tuple[int, int]:
 def add_arguments(parser) -> None:
     parser.add_argument("--seconds", type=float, default=60.0, help="virtual seconds to run (default 60)")
     parser.add_argument("--setpoint-mm", type=float, required=True, help="set-point after the step, mm")
-    parser.add_argument("--step-at-s", type=float, default=5.0,
-                        help="time of the set-point step from rest (default 5 s; before it the set-point is the rest height)")
+    parser.add_argument("--step-at-s", type=float, default=None,
+                        help="time of the set-point step from rest (default 5 s, or half a shorter run; before it the set-point is the rest height)")
     parser.add_argument("--controller", choices=CONTROLLERS, default="tuned")
     parser.add_argument("--comfort-mm-s", type=float, default=None, metavar="V",
                         help="tuned controller: schedule each move to last at least |move| / V "
                              "(slower, more comfortable motions; default: as fast as the valves allow)")
-    parser.add_argument("--model", default=None, help="model file (default models/paper.toml)")
+    parser.add_argument("--model", default=None, help="model file (default: the packaged Table I model)")
     parser.add_argument("--measure", default="kinect",
                         help="measurement path: kinect (synthetic Kinect frames through the real "
                              "tracker, default) or noise (Gaussian 0.2 mm, 0.1 mm quantisation)")
@@ -230,14 +213,15 @@ def run(args) -> int:
         raise InputError(f"unknown --measure {args.measure!r}: known kinds are {', '.join(MEASURES)}")
     if not args.seconds > 0:
         raise InputError("--seconds must be > 0")
-    if not 0 <= args.step_at_s < args.seconds:
-        raise InputError(f"--step-at-s {args.step_at_s} must lie within the run (0..{args.seconds:g} s)")
+    step_at_s = min(5.0, args.seconds / 2) if args.step_at_s is None else args.step_at_s
+    if not 0 <= step_at_s < args.seconds:
+        raise InputError(f"--step-at-s {step_at_s:g} must lie within the run (0..{args.seconds:g} s)")
     model.safety.check_setpoint(args.setpoint_mm)
     controller = load_controller(args.controller, model, comfort_mm_s=args.comfort_mm_s)
     plant = PlantTwin.from_model(model)
     rest = model.plant.rest_mm
     start = max(rest, model.safety.setpoint_min_mm)
-    schedule = [(0.0, start), (args.step_at_s, args.setpoint_mm)]
+    schedule = [(0.0, start), (step_at_s, args.setpoint_mm)]
     measure = MEASURES[args.measure](model, seed=args.seed, size=args.size)
     rows = _with_progress(simulate_loop(controller, plant, measure, args.seconds, schedule),
                           args.seconds, args.quiet)
@@ -257,7 +241,7 @@ def run(args) -> int:
     else:
         write_csv(keep(rows), sys.stdout)
     if not args.quiet and kept and args.setpoint_mm != start:
-        m = step_metrics(kept, args.step_at_s, start, args.setpoint_mm)
+        m = step_metrics(kept, step_at_s, start, args.setpoint_mm)
         print(f"tracker loop: {args.controller}: rise {m['rise_s']:.1f} s, 2 % settling "
               f"{m['settling_2pct_s']:.1f} s, overshoot {m['overshoot_mm']:.2f} mm, steady "
               f"deviation {m['steady_deviation_mm']:+.3f} mm, |error| from 15 s after the step "

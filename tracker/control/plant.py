@@ -2,13 +2,15 @@
 
 from __future__ import annotations
 
+import time
 from collections import deque
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Callable
 
 import numpy as np
 
-from .command import ValveCommand, heun_step
+from .command import ValveCommand
 from .params import ModelFile, PlantParams, ValveLimits, load_model
 
 # Times within this of each other count as the same instant (float sums of dt_s drift).
@@ -35,8 +37,9 @@ class PlantTwin:
     The dead time is a buffer of past commands (no Pade). The valve limit clips u. A command
     with `hold` freezes the bladder at once (no air in or out) and, as it comes out of the delay
     buffer Td later, again: air that starts to flow after a hold reaches the head Td late, like
-    any other command. Input is held constant over each step (zero-order hold), integrated
-    with Heun's RK2.
+    any other command. Input is held constant over each step (zero-order hold) and each of
+    the two modes is stepped exactly, x <- u + (x - u) exp(-dt / T): the twin is the plant,
+    not an integrator's approximation of it (the controllers keep the paper's RK2).
     """
 
     params: PlantParams
@@ -87,8 +90,9 @@ class PlantTwin:
             self._history.append((self.t_s, u, bool(cmd.hold)))
         now_hold = bool(self._history[-1][2]) if self._history else False
         u_d, hold_d = self.delayed_input()
-        frozen = now_hold or hold_d
-        self.x = heun_step(lambda x: plant_derivative(x, u_d, self.params, frozen), self.x, dt_s)
+        if not (now_hold or hold_d) and dt_s > 0:
+            decay = np.exp(-dt_s / np.array([self.params.Tp1, self.params.Tp2]))
+            self.x = u_d + (self.x - u_d) * decay
         self.t_s += dt_s
         return self.height_mm
 
@@ -98,3 +102,25 @@ class PlantTwin:
         last = self._history[-1] if self._history else (self.t_s, self._initial_u, False)
         return {"t": self.t_s, "lift_mm": self.lift_mm, "height_mm": self.height_mm,
                 "u": last[1], "hold": bool(last[2]), "u_delayed": u_d, "rest_mm": self.params.rest_mm}
+
+
+class RealTimePlant:
+    """A PlantTwin advanced on a clock (monotonic s): `advance()` catches it up to now, `apply(cmd)`
+    records a command at this instant. Shared by the in-process valve and the twin process."""
+
+    max_step_s = 0.02  # integration step while catching up, s
+
+    def __init__(self, twin: PlantTwin, clock: Callable[[], float] = time.monotonic):
+        self.twin, self.clock = twin, clock
+        self.t_s = clock()
+
+    def advance(self) -> None:
+        now = self.clock()
+        while now - self.t_s > _EPS_S:
+            dt = min(self.max_step_s, now - self.t_s)
+            self.twin.step(None, dt)
+            self.t_s += dt
+
+    def apply(self, cmd: ValveCommand) -> None:
+        self.advance()
+        self.twin.step(cmd, 0.0)  # time moves only in advance()

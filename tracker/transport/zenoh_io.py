@@ -13,7 +13,7 @@ from typing import Any, Callable
 import zenoh
 
 from ..errors import InputError, TrackerError
-from .messages import MessageError, Reading, decode_json, encode_json
+from .messages import MessageError, Pose, Reading, decode_json, decode_pose_json, encode_json
 
 log = logging.getLogger("tracker.transport.zenoh")
 
@@ -24,6 +24,13 @@ LOOPBACK_ANY = "tcp/127.0.0.1:0"  # an ephemeral loopback port
 # A subscriber started before its publisher, or left behind by one that restarted, retries
 # quickly: the controller's watchdog (0.5 s) already fails safe meanwhile, this bounds recovery.
 _RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
+
+# Zenoh's default transmit queue holds 2 batches of "data" priority and drops a sample after
+# waiting 1 ms for room: a publisher thread starved for ~70 ms on a loaded machine (express:
+# one batch per sample at 30 Hz) then loses readings. 16 batches (~0.5 s) and a 10 ms wait
+# keep every reading through such stalls; a subscriber gone for longer still cannot block us.
+TX_QUEUE = {"transport/link/tx/queue/size/data": 16,
+            "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 10_000}
 
 
 def one_line(exc: BaseException) -> str:
@@ -100,6 +107,8 @@ def make_config(config_path: str | os.PathLike | None = None, *, listen: str | N
             config.insert_json5(f"{name}/endpoints", json.dumps([endpoint] if endpoint else []))
         if connect:
             config.insert_json5("connect/retry", json.dumps(_RETRY))
+        for key, value in TX_QUEUE.items():
+            config.insert_json5(key, json.dumps(value))
     except zenoh.ZError as exc:
         raise InputError(f"bad Zenoh endpoint: {one_line(exc)}") from None
     return config
@@ -112,7 +121,8 @@ def open_session(config: zenoh.Config) -> zenoh.Session:
     except zenoh.ZError as exc:
         text = one_line(exc)
         if "Address already in use" in text:
-            text += " -- is another tracker running? choose another --zenoh-endpoint"
+            text += (" -- is another tracker running? choose another --zenoh-endpoint (or the "
+                     "listen endpoint of the --zenoh-config file)")
         raise InputError(f"cannot open a Zenoh session: {text}") from None
 
 
@@ -189,6 +199,14 @@ def _decode_any_json(payload: bytes) -> Any:
         raise MessageError("json", f"not JSON ({exc})") from None
 
 
+class PoseSubscriber(_Subscription):
+    """Calls `handler(pose)` for each valid Pose on `key` (default rt/head/pose); counts as ZenohSubscriber."""
+
+    def __init__(self, session: zenoh.Session, key: str, handler: Callable[[Pose], None],
+                 on_error: Callable[[MessageError], None] | None = None):
+        super().__init__(session, key, decode_pose_json, handler, on_error, ("json", "field"))
+
+
 class JsonSubscriber(_Subscription):
     """Calls `handler(value)` with each sample on `key` parsed as JSON (any JSON value).
 
@@ -205,10 +223,14 @@ class JsonPublisher:
     """Puts JSON values on one key as application/json; never blocks (congestion control DROP).
 
     `express` sends each sample at once instead of batching it: lower latency for 30 Hz data.
+    Each sample carries the session's timestamp of the put (`sample.timestamp` on the receive
+    side), so a subscriber can measure publish -> receive. A put on a closed session (or any
+    other Zenoh failure) raises TrackerError with one line.
     """
 
     def __init__(self, session: zenoh.Session, key: str, *, express: bool = True):
         self.key = key
+        self._session = session
         try:
             self._pub = session.declare_publisher(
                 key, encoding=zenoh.Encoding.APPLICATION_JSON,
@@ -218,13 +240,13 @@ class JsonPublisher:
 
     def put_bytes(self, payload: bytes) -> None:
         try:
-            self._pub.put(payload)
+            self._pub.put(payload, timestamp=self._session.new_timestamp())
         except zenoh.ZError as exc:  # e.g. the session was closed under us
             raise TrackerError(f"Zenoh put on {self.key!r} failed: {one_line(exc)}") from None
 
     def put(self, value: Any) -> None:
         """Publish `value` as JSON; NaN is refused (ValueError): send None for a missing number."""
-        self._pub.put(json.dumps(value, allow_nan=False, separators=(", ", ": ")).encode("utf-8"))
+        self.put_bytes(json.dumps(value, allow_nan=False, separators=(", ", ": ")).encode("utf-8"))
 
     @property
     def matching(self) -> bool:
