@@ -44,18 +44,22 @@ def _quad_design(ri: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 
 def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
-                   r: float, valid: np.ndarray | None = None) -> tuple[float, float, float] | None:
+                   r: float, w: np.ndarray | None = None) -> tuple[float, float, float] | None:
     """Fit z = quadratic(u, v) to the valid pixels within r of (u0, v0); its minimum (u, v, z).
 
-    `raw` is a depth crop (0: no reading) whose pixel [0, 0] is image pixel (x0, y0). None
+    `raw` is a depth crop (0: no reading) whose pixel [0, 0] is image pixel (x0, y0); `w`
+    (broadcastable to it) turns depth into depth along the face's backward direction. None
     when the surface there is not a cap facing the camera (no minimum inside the disc)."""
     ri = max(2, int(round(r)))
     iu, iv = int(round(u0)) - x0, int(round(v0)) - y0
     hh, ww = raw.shape
     if iv - ri < 0 or iu - ri < 0 or iv + ri >= hh or iu + ri >= ww:
         return None   # too near the crop's edge to fit (the crop reaches well beyond the tip)
-    win = raw[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
-    ok = (win > 0) if valid is None else valid[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
+    rows, cols = slice(iv - ri, iv + ri + 1), slice(iu - ri, iu + ri + 1)
+    win = raw[rows, cols].ravel()
+    ok = win > 0
+    if w is not None:
+        win = win * np.broadcast_to(w, raw.shape)[rows, cols].ravel()
     dy, dx, a = _quad_design(ri)
     m = ok & (dx * dx + dy * dy <= ri * ri)
     if m.sum() < 12:
@@ -104,10 +108,11 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     # Depth along the face's backward direction: Z w(u, v) with w = -anterior . ray(u, v).
     n = anterior
     if k is None or (n[0] == 0.0 and n[1] == 0.0):
-        w = np.ones(zs.shape)
+        w = None
+        zd = zs
     else:
         w = -(n[0] * (xs - k.cx) / k.fx + n[1] * (ys - k.cy) / k.fy + n[2])
-    zd = zs * w
+        zd = zs * w
     cand = np.where((dy * dy + dx * dx <= r * r) & fin, zd, np.inf)
     j = int(np.argmin(cand))
     if not np.isfinite(cand.flat[j]):
@@ -122,14 +127,13 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
         cos_turn = -float(np.dot(n, ray)) / float(np.linalg.norm(ray))
         turn = np.degrees(np.arccos(min(1.0, max(-1.0, cos_turn))))
         rf_mm *= 1.0 - (1.0 - cfg.turned_fit_share) * min(1.0, max(0.0, (turn - 10.0) / 10.0))
-    back = np.where(raw > 0, raw * w, 0.0)
     u_s, v_s = u, v
     q = None
     for radius_mm in dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm)):   # the full disc if need be
         rf = max(2.5, radius_mm * px_per_mm)
         u, v = u_s, v_s
         for _ in range(2):   # re-centred once: the fit is best balanced around its own minimum
-            q2 = _quadratic_min(back, x0, y0, u, v, rf, valid=raw > 0)
+            q2 = _quadratic_min(raw, x0, y0, u, v, rf, w)
             if q2 is None:
                 break
             moved = abs(q2[0] - u) + abs(q2[1] - v)
@@ -141,9 +145,12 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
             break
     if q is None:
         return None
-    wy = min(max(int(round(v)) - y0, 0), w.shape[0] - 1) if w.ndim == 2 else 0
-    wx = min(max(int(round(u)) - x0, 0), w.shape[1] - 1) if w.ndim == 2 else 0
-    z_tip = q[2] / float(np.broadcast_to(w, zs.shape)[wy, wx])
+    if w is None:
+        z_tip = q[2]
+    else:
+        wy = min(max(int(round(v)) - y0, 0), zs.shape[0] - 1)
+        wx = min(max(int(round(u)) - x0, 0), zs.shape[1] - 1)
+        z_tip = q[2] / float(np.broadcast_to(w, zs.shape)[wy, wx])
     peak, n = peak_check(zs, int(round(v)) - y0, int(round(u)) - x0, peak_radius_mm * px_per_mm)
     # A verified face is followed with one ring sample fewer than a new candidate needs.
     return TipFix(u, v, z_tip, peak if n >= 5 else float("nan"))
