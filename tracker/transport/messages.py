@@ -58,8 +58,8 @@ def encode_json(r: Reading) -> bytes:
     return json.dumps(r.to_dict(), separators=(", ", ": ")).encode("utf-8")
 
 
-def decode_json(payload: bytes | str) -> Reading:
-    """Parse one Zenoh sample; raises MessageError naming what is wrong."""
+def _json_header(payload: bytes | str) -> tuple[dict, int, float, str]:
+    """The object and the fields every message shares (v, seq, t, status), checked."""
     try:
         obj = json.loads(payload)
     except (UnicodeDecodeError, json.JSONDecodeError) as exc:
@@ -76,6 +76,12 @@ def decode_json(payload: bytes | str) -> Reading:
         raise MessageError("field", f"bad t {t!r}")
     if status not in STATUSES:
         raise MessageError("field", f"bad status {status!r}")
+    return obj, seq, float(t), status
+
+
+def decode_json(payload: bytes | str) -> Reading:
+    """Parse one Zenoh sample; raises MessageError naming what is wrong."""
+    obj, seq, t, status = _json_header(payload)
     h, z = _num(obj.get("height_mm"), "height_mm"), _num(obj.get("z_mm"), "z_mm")
     region = _num(obj.get("region_height_mm"), "region_height_mm")
     if status != "lost" and h is None:
@@ -174,22 +180,7 @@ def encode_pose_json(p: Pose) -> bytes:
 
 def decode_pose_json(payload: bytes | str) -> Pose:
     """Parse one `rt/head/pose` sample; raises MessageError naming what is wrong."""
-    try:
-        obj = json.loads(payload)
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise MessageError("json", f"not JSON ({exc})") from None
-    if not isinstance(obj, dict):
-        raise MessageError("json", "not a JSON object")
-    v = obj.get("v")
-    if not isinstance(v, int) or isinstance(v, bool) or v != VERSION:
-        raise MessageError("field", f"unsupported message version {obj.get('v')!r}")
-    seq, t, status = obj.get("seq"), obj.get("t"), obj.get("status")
-    if not isinstance(seq, int) or isinstance(seq, bool) or seq < 0:
-        raise MessageError("field", f"bad seq {seq!r}")
-    if not isinstance(t, (int, float)) or isinstance(t, bool) or not math.isfinite(t):
-        raise MessageError("field", f"bad t {t!r}")
-    if status not in STATUSES:
-        raise MessageError("field", f"bad status {status!r}")
+    obj, seq, t, status = _json_header(payload)
     if status == "lost":
         return Pose(seq, float(t), status)
     vals = [_num(obj.get(name), name) for name in POSE_FIELDS]
