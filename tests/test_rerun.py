@@ -132,6 +132,7 @@ def test_served_viewer_listens_on_loopback_only_and_stops_with_the_tracker(tmp_p
     assert not listening_addresses(port), "the viewer server outlived the tracker"
 
 
+@pytest.mark.timeout(180)
 def test_controller_logs_on_the_trackers_capture_clock(tmp_path):
     """Set-point and valve rows carry the capture time of the heights they acted on."""
     import subprocess
@@ -154,9 +155,14 @@ def test_controller_logs_on_the_trackers_capture_clock(tmp_path):
         cwd=tmp_path, env={"PYTHONPATH": str(REPO), "PATH": "/usr/bin:/bin"},
         stderr=subprocess.PIPE, text=True)
     t0 = 5000.0   # a recording's clock, far from the wall clock
+    i = 0
     try:
-        for i in range(120):
+        # Publish at 30 Hz for as long as the controller runs (its start-up time varies with
+        # the machine's load), bounded in time.
+        end = time.monotonic() + 90
+        while ctl.poll() is None and time.monotonic() < end:
             pub.publish(Reading(i, t0 + i / 30, 246.0, "ok", 464.0))
+            i += 1
             time.sleep(1 / 30)
         _, err = ctl.communicate(timeout=30)
     finally:
@@ -171,4 +177,4 @@ def test_controller_logs_on_the_trackers_capture_clock(tmp_path):
                 col = rb.column("capture_time").cast("int64")   # nanoseconds
                 times += [v / 1e9 for v in col.to_pylist() if v is not None]
     assert len(times) >= 10, err
-    assert all(t0 <= t <= t0 + 4.0 for t in times), times[:5]
+    assert all(t0 <= t <= t0 + i / 30 for t in times), times[:5]

@@ -96,7 +96,7 @@ def test_a_hard_kill_leaves_a_folder_that_recover_turns_into_the_recording(tmp_p
     with RecordingReader(tmp_path / "live.npz") as r:
         n = r.header.n_frames
         frames = list(r.frames())
-        assert r.header.has_rgb and r.header.table_plane is not None
+        assert r.header.table_plane is not None  # the sim source renders depth only
     assert n >= 5 and len(frames) == n
     assert all(abs(f.truth_height_mm - 245.1) < 0.01 for f in frames)  # the head at rest
     assert f"{n} frames" in proc.stderr

@@ -135,10 +135,14 @@ class _RgbAt:
     def __call__(self) -> np.ndarray:
         n = self.shape[0] * self.shape[1] * 3
         try:
-            buf = os.pread(self.fp.fileno(), n, self.offset)
+            if not self.fp.closed:
+                buf = os.pread(self.fp.fileno(), n, self.offset)
+            else:
+                # A frame kept after its recording was closed still shows its colour.
+                with open(self.path, "rb") as fp:
+                    buf = os.pread(fp.fileno(), n, self.offset)
         except (OSError, ValueError) as exc:
-            raise _fail(self.path, f"colour can no longer be read ({exc}): ask for a frame's "
-                                   "rgb while its recording is playing") from None
+            raise _fail(self.path, f"colour can no longer be read ({exc})") from None
         if len(buf) != n:
             raise _fail(self.path, "truncated archive: rgb ends early")
         return np.frombuffer(buf, dtype=np.uint8).reshape(self.shape)

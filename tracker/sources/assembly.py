@@ -171,6 +171,30 @@ class FrameQueue:
         """The next item; raises queue.Empty after `timeout_s`."""
         return self._q.get(timeout=timeout_s)
 
+    def drain(self, first_timeout_s: float, timeout_s: float, silence, on_silence=None):
+        """Yield the queued frames, numbered from 0, until END; re-raise what the producer posted.
+
+        No item for `first_timeout_s` (then `timeout_s` after the first frame) raises
+        DeviceError(silence(frames_delivered, seconds_waited)); `on_silence()` runs first (a
+        source marks a wedged runtime there).
+        """
+        index, wait_s = 0, first_timeout_s
+        while True:
+            try:
+                item = self._q.get(timeout=wait_s)
+            except queue.Empty:
+                if on_silence is not None:
+                    on_silence()
+                raise DeviceError(silence(index, wait_s)) from None
+            if item is END:
+                return
+            if isinstance(item, BaseException):
+                raise item
+            item.index = index
+            index += 1
+            wait_s = timeout_s
+            yield item
+
 
 class EndOfStream:
     """Posted after the last frame of a file."""

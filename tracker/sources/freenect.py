@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import ctypes
 import os
-import queue
 import re
 import shutil
 import subprocess
@@ -41,7 +40,7 @@ import numpy as np
 from ..errors import DeviceError, InputError
 from ..recording import Frame, Intrinsics
 from . import freenect_raw as raw
-from .assembly import END, FrameAssembler, FrameQueue, StampClock
+from .assembly import FrameAssembler, FrameQueue, StampClock
 from .base import Source
 
 SONAME = "libfreenect.so.0.5"
@@ -436,20 +435,7 @@ class FreenectSource(Source):
         self._pump = threading.Thread(target=self._run_pump, args=(q, errors),
                                       name="freenect-pump", daemon=True)
         self._pump.start()
-        index = 0
-        timeout = self.first_frame_timeout_s
-        while True:
-            try:
-                item = q.get(timeout)
-            except queue.Empty:
-                raise DeviceError(self._silence_text(index, timeout)) from None
-            if item is END:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            item.index = index
-            index += 1
-            timeout = self.frame_timeout_s
+        for item in q.drain(self.first_frame_timeout_s, self.frame_timeout_s, self._silence_text):
             self.dropped_frames = q.dropped
             yield item
 

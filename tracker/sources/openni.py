@@ -30,7 +30,6 @@ from __future__ import annotations
 import atexit
 import ctypes
 import math
-import queue
 import re
 import shutil
 import tempfile
@@ -458,23 +457,12 @@ class OpenNISource(Source):
         if self._started:
             raise InputError(f"{self._label}: frames() can be iterated once")
         self._start()
-        index = 0
-        timeout = self.first_frame_timeout_s
-        while True:
-            try:
-                item = self._queue.get(timeout)
-            except queue.Empty:
-                if self._pump is not None and self._pump.is_alive() and self._pump_in_call():
-                    openni_runtime.mark_wedged()
-                raise DeviceError(self._silence_text(index, timeout)) from None
-            if item is END:
-                return
-            if isinstance(item, BaseException):
-                raise item
-            item.index = index
-            index += 1
-            timeout = self.frame_timeout_s
-            yield item
+
+        def wedged() -> None:
+            if self._pump is not None and self._pump.is_alive() and self._pump_in_call():
+                openni_runtime.mark_wedged()
+        yield from self._queue.drain(self.first_frame_timeout_s, self.frame_timeout_s,
+                                     self._silence_text, wedged)
 
     def _silence_text(self, delivered: int, waited_s: float) -> str:
         if self.is_file:

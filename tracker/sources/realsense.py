@@ -17,7 +17,6 @@ frame when the consumer is slow.
 
 from __future__ import annotations
 
-import queue
 import threading
 import time
 from pathlib import Path
@@ -328,23 +327,11 @@ class RealSenseSource(Source):
         return self._read()
 
     def _read(self) -> Iterator[Frame]:
-        index = 0
-        timeout = self.first_frame_timeout_s
-        while True:
-            try:
-                item = self._queue.get(timeout)
-            except queue.Empty:
-                raise DeviceError(self._silence_text(index, timeout)) from None
-            if item is END:
-                self.meta.update(self._assembler.stats.notes)
-                return
-            if isinstance(item, BaseException):
-                raise item
-            item.index = index
-            index += 1
-            timeout = self.frame_timeout_s
+        for item in self._queue.drain(self.first_frame_timeout_s, self.frame_timeout_s,
+                                      self._silence_text):
             self.dropped_frames = self._queue.dropped
             yield item
+        self.meta.update(self._assembler.stats.notes)
 
     def _silence_text(self, delivered: int, waited_s: float) -> str:
         if self.is_file:
