@@ -387,8 +387,10 @@ def build_supervisor(s: ControllerSettings, model) -> Supervisor:
         safety = replace(safety, beam_hold_tolerance_deg=s.beam_tolerance_deg)
     safety.check_setpoint(s.setpoint_mm)
     controller = load_controller(s.controller, model, comfort_mm_s=s.comfort_mm_s)
+    # two check periods of margin: the hold goes out no later than stale_s after the last good
+    # reading even when a check runs a period late (a loaded machine)
     return Supervisor(controller, ResampledFir(model.fir), safety, s.setpoint_mm,
-                      stale_check_period_s=WATCH_S)
+                      stale_check_period_s=2 * WATCH_S)
 
 
 def run(args: argparse.Namespace) -> int:
