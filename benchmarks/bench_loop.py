@@ -4,7 +4,8 @@
 
 Both take the paper's step from rest (245.1 mm) to 253.2 mm with the tuned controller, through
 the synthetic Kinect and the real tracker; the set-point is the nose tip's height in both.
-Prints rise (10-90 %), 2 % settling, overshoot, steady deviation (mean over the last 10 s) and
+Prints rise (10-90 %), 2 % settling (to the set-point, and to the run's own final value: the
+dynamics apart from a measurement bias), overshoot, steady deviation (mean over the last 10 s) and
 the worst |error| from 15 s after the step, of the twin's TRUE height; for `tracker loop`
 over several noise seeds and for the paper's law, and for `tracker --source sim` + `tracker
 twin` + `tracker controller` on loopback (the step starts when the controller takes control).
@@ -32,12 +33,13 @@ from tracker.control.params import load_model  # noqa: E402
 from tracker.control.plant import PlantTwin  # noqa: E402
 
 START_MM, TARGET_MM, STEP_S = 245.1, 253.2, 5.0
-HEADER = (f"{'run':34} {'rise s':>7} {'settle s':>8} {'over mm':>8} {'steady mm':>9} {'|e|>15s':>8} "
-          f"{'x realtime':>10}")
+HEADER = (f"{'run':34} {'rise s':>7} {'settle s':>8} {'to final':>8} {'over mm':>8} {'steady mm':>9} "
+          f"{'|e|>15s':>8} {'x realtime':>10}")
 
 
 def row(name: str, m: dict, speed: float) -> str:
-    return (f"{name:34} {m['rise_s']:7.2f} {m['settling_s']:8.2f} {m['overshoot_mm']:8.3f} "
+    return (f"{name:34} {m['rise_s']:7.2f} {m['settling_s']:8.2f} {m['settling_to_final_s']:8.2f} "
+            f"{m['overshoot_mm']:8.3f} "
             f"{m['steady_deviation_mm']:+9.3f} {m['max_dev_after_mm']:8.3f} {speed:10.1f}")
 
 

@@ -13,7 +13,8 @@ def step_response_metrics(t_s: np.ndarray, y_mm: np.ndarray, t_step_s: float, st
 
     Times from the step, s: `rise_s` (10-90 %), `settling_s` (the last time outside 2 % of the
     step, nan if never settled); `overshoot_mm` and `overshoot_percent` of the step;
-    `steady_deviation_mm` (mean of y - target over the last 10 s); `final_error_percent`
+    `settling_to_final_s` (the same 2 % band about the trace's own final value, the mean of its
+    last 10 s); `steady_deviation_mm` (mean of y - target over the last 10 s); `final_error_percent`
     ((target - y_end) / step); `max_dev_after_mm` (worst |y - target| from after_s past the
     step) and `in_band_after` (whether that stays within band_mm).
     """
@@ -36,7 +37,14 @@ def step_response_metrics(t_s: np.ndarray, y_mm: np.ndarray, t_step_s: float, st
     overshoot = float(max(0.0, np.max((y - target_mm) * np.sign(span))))
     late = t >= after_s
     tail = t >= max(t[-1] - 10.0, 0.0)
+    # the same 2 % band about where the trace ends up (its last 10 s): the dynamics alone,
+    # apart from a steady offset (a measurement bias)
+    final = float(np.mean(y[tail]))
+    away = np.flatnonzero(np.abs(y - final) > 0.02 * abs(span))
+    settle_final = float(t[away[-1] + 1]) if away.size and away[-1] + 1 < t.size else (
+        0.0 if not away.size else math.nan)
     return {"rise_s": first(frac >= 0.9) - first(frac >= 0.1), "settling_s": settle,
+            "settling_to_final_s": settle_final,
             "overshoot_mm": overshoot, "overshoot_percent": overshoot / abs(span) * 100,
             "steady_deviation_mm": float(np.mean(y[tail] - target_mm)),
             "final_error_percent": float((target_mm - y[-1]) / span * 100),
