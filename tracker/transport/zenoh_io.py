@@ -26,9 +26,9 @@ LOOPBACK_ANY = "tcp/127.0.0.1:0"  # an ephemeral loopback port
 _RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 # Zenoh's default transmit queue holds 2 batches of "data" priority and drops a sample after
-# waiting 1 ms for room: a publisher thread starved for ~70 ms on a loaded machine (express:
-# one batch per sample at 30 Hz) then loses readings. 16 batches (~0.5 s) and a 10 ms wait
-# keep every reading through such stalls; a subscriber gone for longer still cannot block us.
+# waiting 1 ms for room: a transmit task starved for a few frames (express: one batch per
+# sample) drops readings. 16 batches and a 10 ms wait ride out longer stalls; a subscriber
+# gone for good still cannot block the publisher for more than 10 ms a sample.
 TX_QUEUE = {"transport/link/tx/queue/size/data": 16,
             "transport/link/tx/queue/congestion_control/drop/wait_before_drop": 10_000}
 
