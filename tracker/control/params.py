@@ -1,13 +1,13 @@
 """The one model-file reader: plant, valve, FIR, controller and safety tables of a model TOML, validated.
 
 Without a path it reads the paper's Table I model shipped in the package
-(`tracker/control/models/paper.toml`, through importlib.resources), so an installed wheel
+(`tracker/control/models/paper.toml`, package data read through pkgutil), so an installed wheel
 needs no source checkout; `models/` is for users' own files (`tracker sysid identify`).
 """
 
 from __future__ import annotations
 
-import importlib.resources
+import pkgutil
 import math
 import tomllib
 from dataclasses import dataclass
@@ -113,7 +113,10 @@ def read_model_toml(path: str | Path | None = None) -> tuple[Path | str, dict[st
     InputError with one line for a missing file, a directory or invalid TOML.
     """
     if path is None:
-        text = importlib.resources.files("tracker.control").joinpath(PACKAGED_MODEL).read_text("utf-8")
+        data = pkgutil.get_data("tracker.control", PACKAGED_MODEL)
+        if data is None:
+            raise InputError(f"{PACKAGED_NAME} is missing from the installed package")
+        text = data.decode("utf-8")
         return PACKAGED_NAME, tomllib.loads(text)
     p = Path(path)
     try:
