@@ -18,6 +18,11 @@ from numpy.lib import format as npformat
 
 from .errors import RecordingError
 
+try:  # ISA-L's CRC-32 is ~25x zlib's: checking every depth byte then costs ~0.01 ms a frame
+    from isal.isal_zlib import crc32 as _crc32
+except ImportError:  # pragma: no cover - isal is a dependency; zlib gives the same value
+    from zlib import crc32 as _crc32
+
 FORMAT_VERSION = 1
 REQUIRED = ("format_version", "depth", "timestamps", "intrinsics")
 
@@ -296,6 +301,9 @@ class RecordingReader:
         poses = hd.truth_camera_from_head
         # An uncompressed colour member is read in place, only for the frames that ask for it.
         lazy = rgb_m is not None and rgb_m.info.compress_type == zipfile.ZIP_STORED
+        if _is_stored(depth_m.info) and (rgb_m is None or lazy):
+            yield from self._frames_stored(depth_m, rgb_m)
+            return
         try:
             with depth_m.open_data() as dfp, \
                     (rgb_m.open_data() if rgb_m and not lazy else nullcontext()) as cfp, \
@@ -320,6 +328,51 @@ class RecordingReader:
                     yield Frame(i, t, depth, rgb, float(truth[i]) if truth is not None else float("nan"),
                                 None if poses is None else poses[i], loader)
         except (zipfile.BadZipFile, EOFError, OSError) as exc:
+            raise _fail(self.path, f"corrupt archive while playing ({exc})") from None
+
+    def _frames_stored(self, depth_m: "_Member", rgb_m: "_Member | None") -> Iterator[Frame]:
+        """Frames of an uncompressed depth member, read straight into their arrays.
+
+        The member's CRC-32 is still checked over every byte, as zipfile would, and a
+        mismatch stops play at the last frame, before it is yielded."""
+        hd = self.header
+        shape = (hd.height, hd.width)
+        d_bytes = hd.height * hd.width * 2
+        d_dtype = depth_m.dtype
+        swap = d_dtype.byteorder == ">"
+        truth = hd.truth_height_mm
+        poses = hd.truth_camera_from_head
+        ts = hd.timestamps_s.tolist()
+        tr = truth.tolist() if truth is not None else None
+        nan = float("nan")
+        c_shape = (hd.height, hd.width, 3)
+        c_bytes = hd.height * hd.width * 3
+        try:
+            d0 = self._stored_data_start(depth_m)
+            c0 = self._stored_data_start(rgb_m) if rgb_m is not None else 0
+            with open(self.path, "rb", buffering=0) as fp:
+                fp.seek(d0 - depth_m.data_offset)
+                crc = _crc32(fp.read(depth_m.data_offset))
+                last = hd.n_frames - 1
+                for i in range(hd.n_frames):
+                    depth = np.empty(shape, dtype=d_dtype)
+                    if fp.readinto(depth) != d_bytes:
+                        raise _fail(self.path, f"truncated archive: depth ends at frame {i}")
+                    crc = _crc32(depth, crc)
+                    if i == last:
+                        rest = depth_m.info.file_size - depth_m.data_offset - hd.n_frames * d_bytes
+                        if rest > 0:
+                            crc = _crc32(fp.read(rest), crc)
+                        if crc != depth_m.info.CRC:
+                            raise _fail(self.path, "corrupt archive while playing (Bad CRC-32 for "
+                                                   f"member {depth_m.name!r})")
+                    if swap:
+                        depth = depth.astype(np.uint16)
+                    depth.flags.writeable = False   # as the bytes-backed arrays were
+                    loader = _RgbAt(fp, c0 + i * c_bytes, c_shape, self.path) if rgb_m else None
+                    yield Frame(i, ts[i], depth, None, tr[i] if tr is not None else nan,
+                                None if poses is None else poses[i], loader)
+        except (EOFError, OSError) as exc:
             raise _fail(self.path, f"corrupt archive while playing ({exc})") from None
 
     def _stored_data_start(self, m: "_Member") -> int:
@@ -354,6 +407,11 @@ class RecordingReader:
 
     def __exit__(self, *exc) -> None:
         self.close()
+
+
+def _is_stored(info: zipfile.ZipInfo) -> bool:
+    """An uncompressed, unencrypted member: its bytes can be read in place."""
+    return info.compress_type == zipfile.ZIP_STORED and not info.flag_bits & 0x1
 
 
 def _itemsize(dtype_text: str) -> int:
