@@ -141,6 +141,13 @@ class PoseOutput:
             self._sub = _RawSubscriber(session, CAPTURE_KEY, self._capture_requested.set)
             stack.callback(self._sub.close)
 
+    @property
+    def idle(self) -> bool:
+        """No reference, no pose CSV, no transport and no way to ask for a capture: a frame
+        has nothing to do here (the frame loop then skips `process`)."""
+        return (self.tracker is None and self._csv is None and self._net is None
+                and self._sub is None and not self._capture_requested.is_set())
+
     def request_capture(self) -> None:
         self._capture_requested.set()
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import math
 import signal
 import sys
 import time
@@ -174,6 +175,13 @@ def _cells(cells: list) -> str:
                     for c in cells) + "\n"
 
 
+def _cell4(v: float | None) -> str:
+    """A CSV cell of messages._round(v): 4 decimals, empty for None and NaN/inf."""
+    if v is None or not math.isfinite(v):
+        return ""
+    return repr(round(float(v), 4))
+
+
 def _open_out(option: str, path: str, line_buffered: bool):
     try:
         # In real time each row reaches the file at once, so even a hard kill loses none.
@@ -193,9 +201,14 @@ class CsvSink:
         self._fp.write(self.HEADER + "\n")
 
     def publish(self, r: Reading) -> None:
-        d = r.to_dict()
-        self._fp.write(_cells([d["seq"], d["t"], d["height_mm"], d["status"], d["z_mm"],
-                               d["region_height_mm"]]))
+        # The cells of `Reading.to_dict()` (rounded to 4 decimals, null when lost or not
+        # finite) without building the dict: this runs for every frame.
+        t = "" if r.t_s is None else repr(r.t_s) if isinstance(r.t_s, float) else str(r.t_s)
+        if r.status == "lost":
+            self._fp.write(f"{r.seq},{t},,lost,,\n")
+        else:
+            self._fp.write(f"{r.seq},{t},{_cell4(r.height_mm)},{r.status},{_cell4(r.z_mm)},"
+                           f"{_cell4(r.region_height_mm)}\n")
 
     def close(self) -> None:
         self._fp.close()
@@ -300,6 +313,9 @@ def run(args: argparse.Namespace) -> int:
             debug_csv = stack.enter_context(closing(
                 DebugCsv(args.debug_csv, line_buffered=source.live or not args.fast)))
         progress = Progress(args.quiet)
+        # Nothing can start pose work later (no reference, no pose output, no Zenoh to ask
+        # for a capture), and no view wants the pose: skip it per frame.
+        pose_idle = poses.idle and rerun_log is None
         if not args.quiet:
             print(f"tracker: {source.description}; calibration: {tracker.calibration.origin} "
                   f"(camera {tracker.calibration.camera_height_mm:.1f} mm above the table, "
@@ -310,7 +326,7 @@ def run(args: argparse.Namespace) -> int:
                 reading = to_reading(m)
                 for sink in sinks:
                     sink.publish(reading)
-                pose = poses.process(frame, m)
+                pose = None if pose_idle else poses.process(frame, m)
                 if debug_csv is not None:
                     dbg = tracker.debug
                     debug_csv.write(m, sum(c.fit.accepted for c in dbg.candidates)

@@ -86,7 +86,7 @@ class HeightField:
 def nan_box_mean(a: np.ndarray, size: int) -> np.ndarray:
     """Mean of the valid values in a size x size box around each pixel (NaN: none valid)."""
     valid = np.isfinite(a)
-    filled = np.where(valid, a, 0).astype(np.float32)
+    filled = np.where(valid, a, 0).astype(np.float32, copy=False)
     s = cv2.boxFilter(filled, -1, (size, size), normalize=False, borderType=cv2.BORDER_CONSTANT)
     n = cv2.boxFilter(valid.astype(np.float32), -1, (size, size), normalize=False,
                       borderType=cv2.BORDER_CONSTANT)
@@ -261,6 +261,7 @@ def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
 
 
 _EYE3 = 1e-6 * np.eye(3)
+_DIRS_F = tuple((float(cx), float(cy)) for cx, cy in _DIRS)   # Python floats: same values, faster
 
 
 def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
@@ -270,7 +271,7 @@ def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
     hh, ww = z_smooth.shape
     c = float(z_smooth[iy, ix])
     pts, n_far = [], 0
-    for cx, cy in _DIRS:
+    for cx, cy in _DIRS_F:
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
         if 0 <= y < hh and 0 <= x < ww:
             d = float(z_smooth[y, x]) - c
