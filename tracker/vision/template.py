@@ -250,20 +250,37 @@ def _grids_of(full: FaceTemplates) -> tuple[FaceTemplates, FaceTemplates]:
     return got[1], got[2]
 
 
+_DESIGNS: dict[tuple[int, int], tuple] = {}
+
+
+def _design_of(full: FaceTemplates, m: int) -> tuple[np.ndarray, int, np.ndarray, int]:
+    """Template `m`'s known samples (N,) bool, their count, its robust-fit design (N, 5)
+    float64 (face less nose, nose, 1, x/50, y/50) and its grid point nearest the tip: they
+    depend on the template only, so each is made once (verification runs every few frames)."""
+    key = (id(full), m)
+    got = _DESIGNS.get(key)
+    if got is None or got[0] is not full:
+        templ = full.depth_mm[m]
+        tn = np.nan_to_num(full.nose_mm[m]).astype(np.float64)
+        tf = np.nan_to_num(templ).astype(np.float64) - tn
+        a_all = np.column_stack([tf, tn, np.ones(len(templ)), full.xy_mm / 50.0])
+        known = np.isfinite(templ)
+        i0 = int(np.argmin(np.hypot(full.xy_mm[:, 0], full.xy_mm[:, 1])))
+        got = _DESIGNS[key] = (full, known, int(known.sum()), a_all, i0)
+    return got[1], got[2], got[3], got[4]
+
+
 def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, roll: float,
                 cfg: VerifyConfig, origin) -> FaceFit:
     templ = full.depth_mm[m]
     obs = _sample(z_map, step, u, v, z_c, fx, fy, full.xy_mm, np.array([roll]),
                   origin)[0] - np.float32(z_c)
-    n_templ = int(np.isfinite(templ).sum())
-    known = np.isfinite(templ) & np.isfinite(obs)
+    templ_known, n_templ, a_all, i0 = _design_of(full, m)
+    known = templ_known & np.isfinite(obs)
     fail = FaceFit(0.0, False, known.sum() / max(n_templ, 1), float("nan"), float("nan"),
                    float(np.degrees(roll)), full.names[m], 0.0)
     if known.sum() < 10:
         return fail
-    tn = np.nan_to_num(full.nose_mm[m]).astype(np.float64)
-    tf = np.nan_to_num(templ).astype(np.float64) - tn
-    a_all = np.column_stack([tf, tn, np.ones(len(templ)), full.xy_mm / 50.0])
     y_all = np.nan_to_num(obs).astype(np.float64)
     use = known
     p, res = _lsq(y_all[use], a_all[use])
@@ -283,7 +300,6 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
     explained = 1.0 - float(np.sum(res ** 2)) / max(float(np.sum(res0 ** 2)), 1e-6)
     scale, nose = float(p[0]), float(p[1])
     # Where the fitted face puts its nose tip, relative to the candidate (template origin).
-    i0 = int(np.argmin(np.hypot(full.xy_mm[:, 0], full.xy_mm[:, 1])))
     offset = float(a_all[i0] @ p)
     score = max(0.0, explained) * min(1.0, coverage / 0.8) * float(np.exp(-(rms / 6.0) ** 2))
     accepted = (coverage >= cfg.min_coverage and rms <= cfg.max_rms_mm
