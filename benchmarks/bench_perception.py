@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import argparse
 import os
+import resource
 import subprocess
 import sys
 import tempfile
@@ -135,11 +136,17 @@ def main() -> int:
     long = tmp / "long.npz"
     long_copy(first, long, 3000)
     cmd = [sys.executable, "-m", "tracker", "--source", str(long), "--fast", "--no-zenoh", "--quiet"]
+    cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
     subprocess.run(cmd, check=True, env=dict(os.environ, PYTHONPATH=str(REPO)))
     dt = time.monotonic() - t0
+    cpu1 = resource.getrusage(resource.RUSAGE_CHILDREN)
+    # CPU seconds too: on a loaded machine the wall clock also counts the other processes.
+    cpu = (cpu1.ru_utime - cpu0.ru_utime) + (cpu1.ru_stime - cpu0.ru_stime)
     print(f"playback --fast, 3000 frames 640x480 uncompressed ({long.stat().st_size / 2**20:.0f} MiB): "
-          f"{3000 / dt:.0f} frames/s whole process (target >= {TARGETS['playback_fps']:.0f})")
+          f"{3000 / dt:.0f} frames/s whole process, wall clock (target >= "
+          f"{TARGETS['playback_fps']:.0f}); {3000 / cpu:.0f} frames per CPU second "
+          f"({1e3 * cpu / 3000:.3f} ms CPU a frame, start-up included)")
 
     short = tmp / "short.npz"
     long_copy(first, short, 100)
