@@ -194,3 +194,25 @@ def test_a_file_corrupt_mid_play_keeps_what_was_published(tmp_path, step_recordi
     rows = (tmp_path / "h.csv").read_text().splitlines()
     assert rows[0] == "seq,t,height_mm,status,z_mm,region_height_mm"
     assert len(rows) > 10 and all(r.count(",") == 5 for r in rows)
+
+
+def test_damage_in_the_last_frame_stops_before_it_is_published(tmp_path, step_recording):
+    """The depth member's CRC-32 covers every byte, the last frame's too: the damage is
+    found before that frame is played, so the CSV has a row for every frame but the last."""
+    data = bytearray(step_recording.read_bytes())
+    with zipfile.ZipFile(step_recording) as zf:
+        info = zf.getinfo("depth.npy")
+    with RecordingReader(step_recording) as r:
+        n_frames = r.header.n_frames
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    end = start + info.compress_size
+    data[end - 40:end - 8] = bytes(b ^ 0x5A for b in data[end - 40:end - 8])
+    bad = tmp_path / "damaged-end.npz"
+    bad.write_bytes(bytes(data))
+    proc = run_cli("--source", str(bad), "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
+                   cwd=tmp_path)
+    assert proc.returncode == 2, proc.stderr
+    lines = proc.stderr.strip().splitlines()
+    assert len(lines) == 1 and "corrupt" in lines[0] and "Traceback" not in proc.stderr, proc.stderr
+    rows = (tmp_path / "h.csv").read_text().splitlines()
+    assert len(rows) == 1 + n_frames - 1
