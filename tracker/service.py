@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import math
 import signal
 import sys
 import time
@@ -175,13 +174,6 @@ def _cells(cells: list) -> str:
                     for c in cells) + "\n"
 
 
-def _cell4(v: float | None) -> str:
-    """A CSV cell of messages._round(v): 4 decimals, empty for None and NaN/inf."""
-    if v is None or not math.isfinite(v):
-        return ""
-    return repr(round(float(v), 4))
-
-
 def _open_out(option: str, path: str, line_buffered: bool):
     try:
         # In real time each row reaches the file at once, so even a hard kill loses none.
@@ -201,14 +193,9 @@ class CsvSink:
         self._fp.write(self.HEADER + "\n")
 
     def publish(self, r: Reading) -> None:
-        # The cells of `Reading.to_dict()` (rounded to 4 decimals, null when lost or not
-        # finite) without building the dict: this runs for every frame.
-        t = "" if r.t_s is None else repr(r.t_s) if isinstance(r.t_s, float) else str(r.t_s)
-        if r.status == "lost":
-            self._fp.write(f"{r.seq},{t},,lost,,\n")
-        else:
-            self._fp.write(f"{r.seq},{t},{_cell4(r.height_mm)},{r.status},{_cell4(r.z_mm)},"
-                           f"{_cell4(r.region_height_mm)}\n")
+        d = r.to_dict()
+        self._fp.write(_cells([d["seq"], d["t"], d["height_mm"], d["status"], d["z_mm"],
+                               d["region_height_mm"]]))
 
     def close(self) -> None:
         self._fp.close()
