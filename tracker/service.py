@@ -300,6 +300,9 @@ def run(args: argparse.Namespace) -> int:
             debug_csv = stack.enter_context(closing(
                 DebugCsv(args.debug_csv, line_buffered=source.live or not args.fast)))
         progress = Progress(args.quiet)
+        # Nothing can start pose work later (no reference, no pose output, no Zenoh to ask
+        # for a capture), and no view wants the pose: skip it per frame.
+        pose_idle = poses.idle and rerun_log is None
         if not args.quiet:
             print(f"tracker: {source.description}; calibration: {tracker.calibration.origin} "
                   f"(camera {tracker.calibration.camera_height_mm:.1f} mm above the table, "
@@ -310,7 +313,7 @@ def run(args: argparse.Namespace) -> int:
                 reading = to_reading(m)
                 for sink in sinks:
                     sink.publish(reading)
-                pose = poses.process(frame, m)
+                pose = None if pose_idle else poses.process(frame, m)
                 if debug_csv is not None:
                     dbg = tracker.debug
                     debug_csv.write(m, sum(c.fit.accepted for c in dbg.candidates)
