@@ -15,7 +15,7 @@ from .calibration import Calibration
 from .errors import InputError
 from .recording import Frame, Intrinsics
 from .reference import DEFAULT_SECONDS, Reference, check_compatible, from_frames, load
-from .transport.fanout import FanOut
+from .transport.fanout import LIVE_MAILBOX, FanOut
 from .transport.messages import Pose, encode_pose_json, encode_pose_udp
 from .vision.pose import PoseConfig, PoseResult, PoseTracker
 
@@ -132,7 +132,7 @@ class PoseOutput:
         if args.udp:
             from .transport.udp_io import parse_hostport
             network["udp-pose"] = _UdpPose([parse_hostport(t) for t in args.udp])
-        self._net = stack.enter_context(closing(FanOut(network, threaded=live))) if network else None
+        self._net = stack.enter_context(closing(FanOut(network, threaded=live, depth=LIVE_MAILBOX))) if network else None
         # A live capture: requested from a Zenoh thread, run in the frame loop.
         self._capture_requested = threading.Event()
         self._capturing: dict | None = None

@@ -17,7 +17,7 @@ from .sources import add_camera_arguments, camera_options, open_source
 from .sources.base import Source
 from . import viz
 from .transport import zenoh_io
-from .transport.fanout import FanOut
+from .transport.fanout import LIVE_MAILBOX, FanOut
 from .transport.messages import Reading
 from .vision.face import FaceConfig, Roi
 from .vision.pipeline import HeightTracker, Measurement, TrackerConfig
@@ -270,7 +270,7 @@ def open_sinks(args: argparse.Namespace, stack: ExitStack, live: bool,
         from .transport import udp_io
         network["udp"] = udp_io.UdpPublisher([udp_io.parse_hostport(t) for t in args.udp])
     if network:
-        sinks.append(stack.enter_context(closing(FanOut(network, threaded=live))))
+        sinks.append(stack.enter_context(closing(FanOut(network, threaded=live, depth=LIVE_MAILBOX))))
     return sinks
 
 

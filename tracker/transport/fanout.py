@@ -11,6 +11,11 @@ from .messages import Reading
 
 log = logging.getLogger("tracker.transport")
 
+# A live tracker's mailbox per transport: 4 readings (133 ms at 30 Hz) ride out a sending
+# thread that the scheduler kept waiting, which a one-slot mailbox turned into lost readings
+# on a loaded machine; a transport stuck for longer still loses the oldest, never the newest.
+LIVE_MAILBOX = 4
+
 
 @runtime_checkable
 class Publisher(Protocol):
