@@ -213,6 +213,11 @@ class TipHeightConfig:
     min_valid_fraction: float = 0.4   # of the disc, after symmetry and outliers
     reference_frames: int = 30        # the reference shape follows the face over about this many
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
+    # The displacement at the tip from a small rigid motion of the reference shape, not the
+    # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
+    # moves the region's mean by ~0.2 mm per degree while the tip stays.
+    rigid: bool = True
+    max_slope: float | None = 0.5      # the fit keeps to the face this flat (mm per mm)
 
 
 class TipHeight:
@@ -239,6 +244,37 @@ class TipHeight:
         self.n_tip = 0
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
+
+    def _rigid_fit(self, res_h: np.ndarray, use: np.ndarray, px_per_mm: float
+                   ) -> tuple[float, np.ndarray] | None:
+        """Height change mm at the tip from a least-squares small rigid motion of the
+        reference shape f onto this frame (point-to-plane, linearised): res = t_z
+        + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip.
+        Returns t_z and the motion's height change over the whole crop, or None."""
+        r = self.r_px
+        f = self.ref_h - self.ref_h[r, r]
+        fy, fx = np.gradient(f)
+        fx *= px_per_mm   # per mm
+        fy *= px_per_mm
+        ok = self.ref_n > 0
+        # A gradient is only known where its neighbours are too.
+        inner = np.zeros_like(ok)
+        inner[1:-1, 1:-1] = (ok[1:-1, 1:-1] & ok[:-2, 1:-1] & ok[2:, 1:-1]
+                             & ok[1:-1, :-2] & ok[1:-1, 2:])
+        m = use & inner
+        if self.cfg.max_slope is not None:
+            # Where the face is steep a small turn moves it by more than its gradient says.
+            m &= fx * fx + fy * fy <= self.cfg.max_slope ** 2
+        if m.sum() < 50:
+            return None
+        yy, xx = _grid_mm(r, px_per_mm)
+        cols = [np.ones_like(f), yy + f * fy, xx + f * fx, fx, fy]
+        a = np.column_stack([cc[m] for cc in cols]).astype(np.float64)
+        ata = a.T @ a
+        ata[np.diag_indices(5)] += 1e-6
+        coef = np.linalg.solve(ata, a.T @ res_h[m].astype(np.float64))
+        model = sum(float(ci) * cc for ci, cc in zip(coef, cols))
+        return float(coef[0]), np.where(inner, model, np.float32(coef[0]))
 
     def radius_mm(self, z_mm: float) -> float:
         c = self.cfg
@@ -291,9 +327,21 @@ class TipHeight:
                     break
             else:
                 return None
-            d_h = float(res_h[use].mean())
+            if c.rigid:
+                fit = self._rigid_fit(res_h, use, px_per_mm)
+                if fit is not None:
+                    # Outliers judged again from the moved shape: a turn moves the steep sides
+                    # of the face by more than the outlier margin.
+                    use2 = known & (np.abs(res_h - fit[1]) <= c.outlier_mm)
+                    use2 &= use2[::-1, ::-1]
+                    if use2.sum() >= n_min:
+                        fit = self._rigid_fit(res_h, use2, px_per_mm) or fit
+                d_h = fit[0] if fit is not None else float(res_h[use].mean())
+                model = fit[1] if fit is not None else d_h
+            else:
+                d_h = model = float(res_h[use].mean())
             # The reference follows the face's shape (a slow turn) but not its displacement.
-            upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
+            upd = valid & ((self.ref_n == 0) | (np.abs(res_h - model) <= c.outlier_mm))
             n = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
             self.ref_h += np.where(upd, (h - d_h - self.ref_h) / n, np.float32(0))
             self.ref_n = np.where(upd, n, self.ref_n)
@@ -318,3 +366,9 @@ def _disc_count(r: int) -> int:
 def _disc(r: int) -> np.ndarray:
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     return xx * xx + yy * yy <= r * r
+
+
+@lru_cache(maxsize=16)
+def _grid_mm(r: int, px_per_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    yy, xx = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
+    return yy / px_per_mm, xx / px_per_mm
