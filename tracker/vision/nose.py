@@ -217,18 +217,19 @@ class TipHeightConfig:
     # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
     rigid: bool = True
-    max_slope: float | None = 0.5      # the fit keeps to the face this flat (mm per mm)
+    max_slope: float | None = None     # the fit keeps to the face this flat (mm per mm)
+    fit_stride: int = 2                # the fit uses every n-th pixel (the noise is correlated)
 
 
 class TipHeight:
     """The nose tip's height over one track: a wide face region's displacement, plus the tip.
 
     Each frame, the region around the tip (pixel offsets from it) is compared with the
-    track's own reference shape of that region: the mean of the differences, over pixels
-    valid at both an offset and its mirror through the tip (so a small rotation of the head
-    changes the mean only to second order) and within `outlier_mm` of the shape (a hand or
-    a blanket edge moving in is left out), is the region's displacement `D` since the
-    reference. The tip's height is `D` plus the tip's height in the reference, which is the
+    track's own reference shape of that region: over pixels valid at both an offset and its
+    mirror through the tip and within `outlier_mm` of the moved shape (a hand or a blanket
+    edge moving in is left out), a small rigid motion of the reference shape is fitted to
+    the differences (`_rigid_fit`); its height shift at the tip is the region's displacement
+    `D` since the reference. The tip's height is `D` plus the tip's height in the reference, which is the
     track's average of (quadratic tip fit - D): averaging many pixels makes it quiet, the
     tip fit makes it the tip's.
     """
@@ -261,7 +262,7 @@ class TipHeight:
         inner = np.zeros_like(ok)
         inner[1:-1, 1:-1] = (ok[1:-1, 1:-1] & ok[:-2, 1:-1] & ok[2:, 1:-1]
                              & ok[1:-1, :-2] & ok[1:-1, 2:])
-        m = use & inner
+        m = use & inner & _stride_mask(r, self.cfg.fit_stride)
         if self.cfg.max_slope is not None:
             # Where the face is steep a small turn moves it by more than its gradient says.
             m &= fx * fx + fy * fy <= self.cfg.max_slope ** 2
@@ -372,3 +373,10 @@ def _disc(r: int) -> np.ndarray:
 def _grid_mm(r: int, px_per_mm: float) -> tuple[np.ndarray, np.ndarray]:
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
     return yy / px_per_mm, xx / px_per_mm
+
+
+@lru_cache(maxsize=16)
+def _stride_mask(r: int, stride: int) -> np.ndarray:
+    m = np.zeros((2 * r + 1, 2 * r + 1), bool)
+    m[r % stride::stride, r % stride::stride] = True   # the tip's own pixel included
+    return m
