@@ -217,7 +217,6 @@ class TipHeightConfig:
     # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
     rigid: bool = True
-    max_slope: float | None = None     # the fit keeps to the face this flat (mm per mm)
     fit_stride: int = 2                # the fit uses every n-th pixel (the noise is correlated)
 
 
@@ -246,36 +245,42 @@ class TipHeight:
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
 
-    def _rigid_fit(self, res_h: np.ndarray, use: np.ndarray, px_per_mm: float
-                   ) -> tuple[float, np.ndarray] | None:
+    def _rigid_fit(self, res_h: np.ndarray, known: np.ndarray, use: np.ndarray,
+                   px_per_mm: float) -> float | None:
         """Height change mm at the tip from a least-squares small rigid motion of the
-        reference shape f onto this frame (point-to-plane, linearised): res = t_z
-        + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip.
-        Returns t_z and the motion's height change over the whole crop, or None."""
-        r = self.r_px
-        f = self.ref_h - self.ref_h[r, r]
-        fy, fx = np.gradient(f)
-        fx *= px_per_mm   # per mm
-        fy *= px_per_mm
-        ok = self.ref_n > 0
+        reference shape f onto this frame (point to plane, linearised): res = t_z
+        + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip, on a
+        grid of every `fit_stride`-th pixel through the tip (the noise is correlated over
+        ~1.5 px, so the others add little). Fitted on `use`, then again on the pixels of
+        `known` within `outlier_mm` of the moved shape (a turn moves the face's steep sides
+        by more than the margin around the plain shift). None when too few pixels."""
+        r, st = self.r_px, self.cfg.fit_stride
+        idx = r + st * np.arange(-((r - 1) // st), (r - 1) // st + 1)
+        at = np.ix_(idx, idx)
+        f, ok = self.ref_h, self.ref_n > 0
+        left, right = np.ix_(idx, idx - 1), np.ix_(idx, idx + 1)
+        up, down = np.ix_(idx - 1, idx), np.ix_(idx + 1, idx)
         # A gradient is only known where its neighbours are too.
-        inner = np.zeros_like(ok)
-        inner[1:-1, 1:-1] = (ok[1:-1, 1:-1] & ok[:-2, 1:-1] & ok[2:, 1:-1]
-                             & ok[1:-1, :-2] & ok[1:-1, 2:])
-        m = use & inner & _stride_mask(r, self.cfg.fit_stride)
-        if self.cfg.max_slope is not None:
-            # Where the face is steep a small turn moves it by more than its gradient says.
-            m &= fx * fx + fy * fy <= self.cfg.max_slope ** 2
-        if m.sum() < 50:
-            return None
-        yy, xx = _grid_mm(r, px_per_mm)
-        cols = [np.ones_like(f), yy + f * fy, xx + f * fx, fx, fy]
-        a = np.column_stack([cc[m] for cc in cols]).astype(np.float64)
-        ata = a.T @ a
-        ata[np.diag_indices(5)] += 1e-6
-        coef = np.linalg.solve(ata, a.T @ res_h[m].astype(np.float64))
-        model = sum(float(ci) * cc for ci, cc in zip(coef, cols))
-        return float(coef[0]), np.where(inner, model, np.float32(coef[0]))
+        inner = ok[at] & ok[left] & ok[right] & ok[up] & ok[down]
+        fx = (f[right] - f[left]) * np.float32(0.5 * px_per_mm)   # per mm
+        fy = (f[down] - f[up]) * np.float32(0.5 * px_per_mm)
+        fc = f[at] - f[r, r]
+        yy, xx = _grid_mm(len(idx), st / px_per_mm)
+        cols = (np.ones_like(fc), yy + fc * fy, xx + fc * fx, fx, fy)
+        res = res_h[at]
+        coef = None
+        for m in (use[at] & inner, None):
+            if m is None:   # the second pass: outliers judged from the moved shape
+                model = sum(float(ci) * cc for ci, cc in zip(coef, cols))
+                m = known[at] & inner & (np.abs(res - model) <= self.cfg.outlier_mm)
+                m &= m[::-1, ::-1]
+            if m.sum() < 50:
+                break
+            a = np.column_stack([cc[m] for cc in cols]).astype(np.float64)
+            ata = a.T @ a
+            ata[np.diag_indices(len(cols))] += 1e-6
+            coef = np.linalg.solve(ata, a.T @ res[m].astype(np.float64))
+        return None if coef is None else float(coef[0])
 
     def radius_mm(self, z_mm: float) -> float:
         c = self.cfg
@@ -328,21 +333,11 @@ class TipHeight:
                     break
             else:
                 return None
-            if c.rigid:
-                fit = self._rigid_fit(res_h, use, px_per_mm)
-                if fit is not None:
-                    # Outliers judged again from the moved shape: a turn moves the steep sides
-                    # of the face by more than the outlier margin.
-                    use2 = known & (np.abs(res_h - fit[1]) <= c.outlier_mm)
-                    use2 &= use2[::-1, ::-1]
-                    if use2.sum() >= n_min:
-                        fit = self._rigid_fit(res_h, use2, px_per_mm) or fit
-                d_h = fit[0] if fit is not None else float(res_h[use].mean())
-                model = fit[1] if fit is not None else d_h
-            else:
-                d_h = model = float(res_h[use].mean())
+            d_h = self._rigid_fit(res_h, known, use, px_per_mm) if c.rigid else None
+            if d_h is None:
+                d_h = float(res_h[use].mean())
             # The reference follows the face's shape (a slow turn) but not its displacement.
-            upd = valid & ((self.ref_n == 0) | (np.abs(res_h - model) <= c.outlier_mm))
+            upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
             n = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
             self.ref_h += np.where(upd, (h - d_h - self.ref_h) / n, np.float32(0))
             self.ref_n = np.where(upd, n, self.ref_n)
@@ -370,13 +365,7 @@ def _disc(r: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-def _grid_mm(r: int, px_per_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1].astype(np.float64)
-    return yy / px_per_mm, xx / px_per_mm
-
-
-@lru_cache(maxsize=16)
-def _stride_mask(r: int, stride: int) -> np.ndarray:
-    m = np.zeros((2 * r + 1, 2 * r + 1), bool)
-    m[r % stride::stride, r % stride::stride] = True   # the tip's own pixel included
-    return m
+def _grid_mm(n: int, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
+    """(n, n) y and x mm of an odd grid of `step_mm` centred on the tip."""
+    yy, xx = np.mgrid[:n, :n].astype(np.float32) - np.float32((n - 1) // 2)
+    return yy * np.float32(step_mm), xx * np.float32(step_mm)
