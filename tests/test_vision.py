@@ -132,3 +132,26 @@ def test_before_any_face_the_reading_is_lost():
     tr = HeightTracker(K, Calibration(np.array([0.0, 0.0, -1.0, 710.0]), "t"))
     r = tr.process(Frame(0, 0.0, np.full((480, 640), 710, np.uint16)))
     assert (r.status, r.height_mm) == ("lost", None)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_tip_height_follows_a_nod_of_a_real_head():
+    """The scanned head nodding +-5 deg about its nose tip: the face is not symmetric above
+    and below the nose, so the wide region's plain mean moves with the nod by about 1 mm;
+    the rigid fit of its reference shape keeps the tip's height within 0.55 mm."""
+    from tracker.synth import HeadPose, KinectRig
+    from tracker.vision.nose import TipHeightConfig
+    rig = KinectRig(seed=5, face="scan", camera_height_mm=800.0, disparity_noise_px=0.0)
+    frames = [rig.render(HeadPose(roll_deg=5.0 * np.sin(i / 15 * 2 * np.pi)), colour=False)
+              for i in range(16)]
+    worst = {}
+    for rigid in (True, False):
+        cfg = TrackerConfig(tip=TipHeightConfig(rigid=rigid))
+        tr = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "test"), cfg)
+        out = [tr.process(Frame(i, i / 30, d)) for i, (d, _, _) in enumerate(frames)]
+        assert all(r.status == "ok" for r in out)
+        err = np.array([r.height_mm - t for r, (_, _, t) in zip(out, frames)])
+        worst[rigid] = float(np.max(np.abs(err - err[0])))
+    assert worst[True] < 0.55, worst
+    assert worst[False] > 0.8, worst   # the scene does show what the fit is for
