@@ -255,31 +255,37 @@ class TipHeight:
         `known` within `outlier_mm` of the moved shape (a turn moves the face's steep sides
         by more than the margin around the plain shift). None when too few pixels."""
         r, st = self.r_px, self.cfg.fit_stride
-        idx = r + st * np.arange(-((r - 1) // st), (r - 1) // st + 1)
-        at = np.ix_(idx, idx)
+        k = (r - 1) // st
+        n = 2 * k + 1
+        a0 = r - st * k
+
+        def grid(dr: int, dc: int) -> tuple[slice, slice]:   # the grid moved by (dr, dc) px
+            return (slice(a0 + dr, a0 + dr + st * (n - 1) + 1, st),
+                    slice(a0 + dc, a0 + dc + st * (n - 1) + 1, st))
+
+        at, left, right, up, down = grid(0, 0), grid(0, -1), grid(0, 1), grid(-1, 0), grid(1, 0)
         f, ok = self.ref_h, self.ref_n > 0
-        left, right = np.ix_(idx, idx - 1), np.ix_(idx, idx + 1)
-        up, down = np.ix_(idx - 1, idx), np.ix_(idx + 1, idx)
         # A gradient is only known where its neighbours are too.
         inner = ok[at] & ok[left] & ok[right] & ok[up] & ok[down]
         fx = (f[right] - f[left]) * np.float32(0.5 * px_per_mm)   # per mm
         fy = (f[down] - f[up]) * np.float32(0.5 * px_per_mm)
         fc = f[at] - f[r, r]
-        yy, xx = _grid_mm(len(idx), st / px_per_mm)
-        cols = (np.ones_like(fc), yy + fc * fy, xx + fc * fx, fx, fy)
-        res = res_h[at]
+        yy, xx = _grid_mm(n, st / px_per_mm)
+        cols = np.stack((np.ones_like(fc), yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
+        cols = cols.astype(np.float64)
+        res = res_h[at].ravel().astype(np.float64)
         coef = None
-        for m in (use[at] & inner, None):
-            if m is None:   # the second pass: outliers judged from the moved shape
-                model = sum(float(ci) * cc for ci, cc in zip(coef, cols))
-                m = known[at] & inner & (np.abs(res - model) <= self.cfg.outlier_mm)
-                m &= m[::-1, ::-1]
+        m = (use[at] & inner).ravel()
+        for second in (False, True):
+            if second:   # outliers judged again from the moved shape
+                m2 = (known[at] & inner).ravel() & (np.abs(res - coef @ cols) <= self.cfg.outlier_mm)
+                m = m2 & m2[::-1]   # the grid is symmetric through the tip: its mirror
             if m.sum() < 50:
                 break
-            a = np.column_stack([cc[m] for cc in cols]).astype(np.float64)
-            ata = a.T @ a
-            ata[np.diag_indices(len(cols))] += 1e-6
-            coef = np.linalg.solve(ata, a.T @ res[m].astype(np.float64))
+            aw = cols * m
+            ata = aw @ cols.T
+            ata[np.diag_indices(5)] += 1e-6
+            coef = np.linalg.solve(ata, aw @ res)
         return None if coef is None else float(coef[0])
 
     def radius_mm(self, z_mm: float) -> float:
