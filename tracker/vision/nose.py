@@ -270,7 +270,8 @@ class TipHeight:
         fx = (f[right] - f[left]) * np.float32(0.5 * px_per_mm)   # per mm
         fy = (f[down] - f[up]) * np.float32(0.5 * px_per_mm)
         fc = f[at] - f[r, r]
-        yy, xx = _grid_mm(n, st / px_per_mm)
+        step_mm = np.float32(st / px_per_mm)
+        yy, xx = (g * step_mm for g in _grid(n))
         cols = np.stack((np.ones_like(fc), yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
         cols = cols.astype(np.float64)
         res = res_h[at].ravel().astype(np.float64)
@@ -371,7 +372,7 @@ def _disc(r: int) -> np.ndarray:
 
 
 @lru_cache(maxsize=16)
-def _grid_mm(n: int, step_mm: float) -> tuple[np.ndarray, np.ndarray]:
-    """(n, n) y and x mm of an odd grid of `step_mm` centred on the tip."""
+def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, n) float32 row and column offsets of an odd grid from its centre."""
     yy, xx = np.mgrid[:n, :n].astype(np.float32) - np.float32((n - 1) // 2)
-    return yy * np.float32(step_mm), xx * np.float32(step_mm)
+    return yy, xx
