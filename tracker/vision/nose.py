@@ -217,7 +217,7 @@ class TipHeightConfig:
     # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
     rigid: bool = True
-    fit_stride: int = 2                # the fit uses every n-th pixel (the noise is correlated)
+    fit_stride: int = 2               # the fit uses every n-th pixel (the noise is correlated)
 
 
 class TipHeight:
@@ -228,9 +228,9 @@ class TipHeight:
     mirror through the tip and within `outlier_mm` of the moved shape (a hand or a blanket
     edge moving in is left out), a small rigid motion of the reference shape is fitted to
     the differences (`_rigid_fit`); its height shift at the tip is the region's displacement
-    `D` since the reference. The tip's height is `D` plus the tip's height in the reference, which is the
-    track's average of (quadratic tip fit - D): averaging many pixels makes it quiet, the
-    tip fit makes it the tip's.
+    `D` since the reference. The tip's height is `D` plus the tip's height in the reference,
+    which is the track's average of (quadratic tip fit - D): averaging many pixels makes it
+    quiet, the tip fit makes it the tip's.
     """
 
     def __init__(self, cfg: TipHeightConfig | None = None):
@@ -279,7 +279,8 @@ class TipHeight:
         m = (use[at] & inner).ravel()
         for second in (False, True):
             if second:   # outliers judged again from the moved shape
-                m2 = (known[at] & inner).ravel() & (np.abs(res - coef @ cols) <= self.cfg.outlier_mm)
+                near = np.abs(res - coef @ cols) <= self.cfg.outlier_mm
+                m2 = (known[at] & inner).ravel() & near
                 m = m2 & m2[::-1]   # the grid is symmetric through the tip: its mirror
             if m.sum() < 50:
                 break
