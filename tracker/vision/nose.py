@@ -213,19 +213,24 @@ class TipHeightConfig:
     min_valid_fraction: float = 0.4   # of the disc, after symmetry and outliers
     reference_frames: int = 30        # the reference shape follows the face over about this many
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
+    # The displacement at the tip from a small rigid motion of the reference shape, not the
+    # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
+    # moves the region's mean by ~0.2 mm per degree while the tip stays.
+    rigid: bool = True
+    fit_stride: int = 2               # the fit uses every n-th pixel (the noise is correlated)
 
 
 class TipHeight:
     """The nose tip's height over one track: a wide face region's displacement, plus the tip.
 
     Each frame, the region around the tip (pixel offsets from it) is compared with the
-    track's own reference shape of that region: the mean of the differences, over pixels
-    valid at both an offset and its mirror through the tip (so a small rotation of the head
-    changes the mean only to second order) and within `outlier_mm` of the shape (a hand or
-    a blanket edge moving in is left out), is the region's displacement `D` since the
-    reference. The tip's height is `D` plus the tip's height in the reference, which is the
-    track's average of (quadratic tip fit - D): averaging many pixels makes it quiet, the
-    tip fit makes it the tip's.
+    track's own reference shape of that region: over pixels valid at both an offset and its
+    mirror through the tip and within `outlier_mm` of the moved shape (a hand or a blanket
+    edge moving in is left out), a small rigid motion of the reference shape is fitted to
+    the differences (`_rigid_fit`); its height shift at the tip is the region's displacement
+    `D` since the reference. The tip's height is `D` plus the tip's height in the reference,
+    which is the track's average of (quadratic tip fit - D): averaging many pixels makes it
+    quiet, the tip fit makes it the tip's.
     """
 
     def __init__(self, cfg: TipHeightConfig | None = None):
@@ -239,6 +244,51 @@ class TipHeight:
         self.n_tip = 0
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
+
+    def _rigid_fit(self, res_h: np.ndarray, known: np.ndarray, use: np.ndarray,
+                   px_per_mm: float) -> float | None:
+        """Height change mm at the tip from a least-squares small rigid motion of the
+        reference shape f onto this frame (point to plane, linearised): res = t_z
+        + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip, on a
+        grid of every `fit_stride`-th pixel through the tip (the noise is correlated over
+        ~1.5 px, so the others add little). Fitted on `use`, then again on the pixels of
+        `known` within `outlier_mm` of the moved shape (a turn moves the face's steep sides
+        by more than the margin around the plain shift). None when too few pixels."""
+        r, st = self.r_px, self.cfg.fit_stride
+        k = (r - 1) // st
+        n = 2 * k + 1
+        a0 = r - st * k
+
+        def grid(dr: int, dc: int) -> tuple[slice, slice]:   # the grid moved by (dr, dc) px
+            return (slice(a0 + dr, a0 + dr + st * (n - 1) + 1, st),
+                    slice(a0 + dc, a0 + dc + st * (n - 1) + 1, st))
+
+        at, left, right, up, down = grid(0, 0), grid(0, -1), grid(0, 1), grid(-1, 0), grid(1, 0)
+        f, ok = self.ref_h, self.ref_n > 0
+        # A gradient is only known where its neighbours are too.
+        inner = ok[at] & ok[left] & ok[right] & ok[up] & ok[down]
+        fx = (f[right] - f[left]) * np.float32(0.5 * px_per_mm)   # per mm
+        fy = (f[down] - f[up]) * np.float32(0.5 * px_per_mm)
+        fc = f[at] - f[r, r]
+        step_mm = np.float32(st / px_per_mm)
+        yy, xx = (g * step_mm for g in _grid(n))
+        cols = np.stack((np.ones_like(fc), yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
+        cols = cols.astype(np.float64)
+        res = res_h[at].ravel().astype(np.float64)
+        coef = None
+        m = (use[at] & inner).ravel()
+        for second in (False, True):
+            if second:   # outliers judged again from the moved shape
+                near = np.abs(res - coef @ cols) <= self.cfg.outlier_mm
+                m2 = (known[at] & inner).ravel() & near
+                m = m2 & m2[::-1]   # the grid is symmetric through the tip: its mirror
+            if m.sum() < 50:
+                break
+            aw = cols * m
+            ata = aw @ cols.T
+            ata[np.diag_indices(5)] += 1e-6
+            coef = np.linalg.solve(ata, aw @ res)
+        return None if coef is None else float(coef[0])
 
     def radius_mm(self, z_mm: float) -> float:
         c = self.cfg
@@ -291,7 +341,9 @@ class TipHeight:
                     break
             else:
                 return None
-            d_h = float(res_h[use].mean())
+            d_h = self._rigid_fit(res_h, known, use, px_per_mm) if c.rigid else None
+            if d_h is None:
+                d_h = float(res_h[use].mean())
             # The reference follows the face's shape (a slow turn) but not its displacement.
             upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
             n = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
@@ -318,3 +370,10 @@ def _disc_count(r: int) -> int:
 def _disc(r: int) -> np.ndarray:
     yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
     return xx * xx + yy * yy <= r * r
+
+
+@lru_cache(maxsize=16)
+def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """(n, n) float32 row and column offsets of an odd grid from its centre."""
+    yy, xx = np.mgrid[:n, :n].astype(np.float32) - np.float32((n - 1) // 2)
+    return yy, xx
