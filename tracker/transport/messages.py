@@ -99,6 +99,24 @@ def _num(v, name: str) -> float | None:
     return float(v)
 
 
+def _udp_fields(datagram: bytes, fmt: str, magic_expected: bytes) -> tuple[int, float, list, str]:
+    """(seq, t, payload values, status name) of a datagram laid out as magic, seq, t, ...,
+    status, padding, crc; MessageError (length, magic, crc, field) when a rule is broken."""
+    size = struct.calcsize(fmt)
+    if len(datagram) != size:
+        raise MessageError("length", f"datagram of {len(datagram)} bytes, expected {size}")
+    magic, seq, t, *vals, status, crc = struct.unpack(fmt, datagram)
+    if magic != magic_expected:
+        raise MessageError("magic", f"bad magic {magic!r}")
+    if zlib.crc32(datagram[:size - 4]) != crc:
+        raise MessageError("crc", "CRC mismatch")
+    if status >= len(STATUSES):
+        raise MessageError("field", f"bad status code {status}")
+    if not math.isfinite(t):
+        raise MessageError("field", f"bad t {t!r}")
+    return seq, t, vals, STATUSES[status]
+
+
 def encode_udp(r: Reading) -> bytes:
     h = r.height_mm if r.height_mm is not None and r.status != "lost" else math.nan
     body = _UDP_BODY.pack(UDP_MAGIC, r.seq & 0xFFFFFFFF, r.t_s, h, STATUSES.index(r.status))
@@ -110,18 +128,7 @@ def decode_udp(datagram: bytes) -> Reading:
 
     The UDP message carries no `z_mm`: it decodes as None.
     """
-    if len(datagram) != UDP_SIZE:
-        raise MessageError("length", f"datagram of {len(datagram)} bytes, expected {UDP_SIZE}")
-    magic, seq, t, h, status, crc = struct.unpack(UDP_FORMAT, datagram)
-    if magic != UDP_MAGIC:
-        raise MessageError("magic", f"bad magic {magic!r}")
-    if zlib.crc32(datagram[:24]) != crc:
-        raise MessageError("crc", "CRC mismatch")
-    if status >= len(STATUSES):
-        raise MessageError("field", f"bad status code {status}")
-    if not math.isfinite(t):
-        raise MessageError("field", f"bad t {t!r}")
-    name = STATUSES[status]
+    seq, t, (h,), name = _udp_fields(datagram, UDP_FORMAT, UDP_MAGIC)
     if math.isinf(h):
         raise MessageError("field", f"bad height_mm {h!r}")
     if name == "lost" or math.isnan(h):
@@ -201,19 +208,7 @@ def decode_pose_udp(datagram: bytes) -> Pose:
 
     The datagram carries no `rms_mm`: it decodes as None.
     """
-    if len(datagram) != POSE_UDP_SIZE:
-        raise MessageError("length", f"datagram of {len(datagram)} bytes, expected {POSE_UDP_SIZE}")
-    magic, seq, t, *rest = struct.unpack(POSE_UDP_FORMAT, datagram)
-    vals, status, crc = rest[:6], rest[6], rest[7]
-    if magic != POSE_UDP_MAGIC:
-        raise MessageError("magic", f"bad magic {magic!r}")
-    if zlib.crc32(datagram[:44]) != crc:
-        raise MessageError("crc", "CRC mismatch")
-    if status >= len(STATUSES):
-        raise MessageError("field", f"bad status code {status}")
-    if not math.isfinite(t):
-        raise MessageError("field", f"bad t {t!r}")
-    name = STATUSES[status]
+    seq, t, vals, name = _udp_fields(datagram, POSE_UDP_FORMAT, POSE_UDP_MAGIC)
     if name == "lost":
         return Pose(seq, t, name)
     if not all(math.isfinite(x) for x in vals):
