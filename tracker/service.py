@@ -44,7 +44,10 @@ def source_options(args: argparse.Namespace) -> dict:
     """The options of add_source_arguments, as open_source takes them."""
     if args.frame_timeout is not None and not args.frame_timeout > 0:
         raise InputError(f"--frame-timeout must be positive, got {args.frame_timeout}")
-    return {"mode": args.mode, "frame_timeout_s": args.frame_timeout, **camera_options(args)}
+    # --source sim opens a session of its own to the twin: on a locked-down network it needs
+    # the tracker's certificate and access control from --zenoh-config
+    return {"mode": args.mode, "frame_timeout_s": args.frame_timeout,
+            "zenoh_config_path": getattr(args, "zenoh_config", None), **camera_options(args)}
 
 
 def add_tracking_arguments(parser: argparse.ArgumentParser) -> None:

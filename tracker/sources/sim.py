@@ -5,6 +5,12 @@ The twin (`tracker twin`) publishes its state on Zenoh (`rt/twin/state`, from
 with the synthetic Kinect, so the perception path in the loop is the real one.
 `sim:ENDPOINT` connects elsewhere. With no twin heard, the head lies at rest.
 
+On a locked-down network (`--zenoh-config FILE`, tracker.transport.zenoh_secure) the source
+opens its own session with the file's certificate and access control, listening nowhere (the
+tracker's publishing session has the file's listen port) and connecting to `sim:ENDPOINT`, or
+else to the file's connect endpoints (the twin's `tls/HOST:7448` in the generated
+tracker.json5).
+
 Frames are ray-cast at 320x240 by default (a Kinect's 640x480 intrinsics scaled by 1/2): on a
 2-core machine 640x480 takes ~33 ms a frame and cannot keep 30 Hz; 320x240 takes ~9 ms.
 `--mode WxH[@FPS]` (or `size=(W, H)`) renders another grid at another rate; depth only
@@ -31,7 +37,7 @@ class SimSource(Source):
     def __init__(self, endpoint: str = "", *, fps: float = 30.0, camera_height_mm: float = 710.0,
                  tilt_deg: float = 0.0, seed: int = 0, max_wait_s: float = 2.0,
                  size: tuple[int, int] | None = None, colour: bool = False,
-                 zenoh_config=None, mode: str | None = None, **_options):
+                 zenoh_config=None, zenoh_config_path=None, mode: str | None = None, **_options):
         from ..synth import HeadPose, KinectRig
         from ..transport import zenoh_io
 
@@ -47,6 +53,9 @@ class SimSource(Source):
         self.table_plane = self.rig.table_plane
         self.camera_height_mm = self.rig.camera_height_mm
         self.nominal_fps = fps
+        if zenoh_config is None and zenoh_config_path is not None:
+            zenoh_config, endpoints = zenoh_io.companion_config(zenoh_config_path, endpoint or None)
+            endpoint = ", ".join(endpoints)
         self.endpoint = endpoint or TWIN_ENDPOINT
         self.description = f"sim: synthetic Kinect following the twin on {self.endpoint}"
         self.meta = {"device": "synthetic Kinect v1 following the twin", "twin": self.endpoint}

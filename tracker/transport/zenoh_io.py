@@ -114,6 +114,37 @@ def make_config(config_path: str | os.PathLike | None = None, *, listen: str | N
     return config
 
 
+def companion_config(config_path: str | os.PathLike, connect: str | None = None
+                     ) -> tuple[zenoh.Config, list[str]]:
+    """A second session of the same identity as the file's: (config, its connect endpoints).
+
+    The file's TLS certificates and access control unchanged, but listening nowhere (the
+    file's listen port belongs to the process's main session) and connecting to `connect`,
+    or else to the file's own connect endpoints. InputError (one line) when the file cannot
+    be read or names no endpoint to connect to.
+    """
+    config = make_config(config_path)
+    if connect:
+        check_endpoint(connect)
+        endpoints = [connect]
+    else:
+        try:
+            endpoints = json.loads(config.get_json("connect/endpoints"))
+        except (zenoh.ZError, ValueError):
+            endpoints = []
+        if isinstance(endpoints, dict):   # per-mode form {"peer": [...], "router": [...]}
+            endpoints = endpoints.get(json.loads(config.get_json("mode")) or "peer", [])
+    if not endpoints:
+        raise InputError(f"Zenoh config {os.fspath(config_path)} connects to no endpoint: name one "
+                         "(e.g. --source sim:tls/HOST:PORT)")
+    try:
+        config.insert_json5("listen/endpoints", "[]")
+        config.insert_json5("connect/endpoints", json.dumps(list(endpoints)))
+    except zenoh.ZError as exc:
+        raise InputError(f"bad Zenoh endpoint: {one_line(exc)}") from None
+    return config, list(endpoints)
+
+
 def open_session(config: zenoh.Config) -> zenoh.Session:
     """zenoh.open, with a one-line InputError when the endpoint is busy or the config is refused."""
     try:

@@ -19,8 +19,8 @@ Anything else is denied (default_permission deny); any known identity may subscr
 Use: `tracker --source ... --zenoh-config calib/zenoh/tracker.json5`, `tracker twin
 --zenoh-config calib/zenoh/twin.json5`, `tracker controller ... --zenoh-config
 calib/zenoh/controller.json5`; an operator's program opens `operator.json5`. The endpoints
-(tracker listens on tls/HOST:7447, the twin on tls/HOST:7448, the others connect to both)
-are in the files; edit them for other hosts, and give each certificate the host it runs on
+(tracker listens on tls/HOST:7447, the twin on tls/HOST:7448, the others connect to both;
+the tracker connects to the twin, for `--source sim`) are in the files; edit them for other hosts, and give each certificate the host it runs on
 (`--host`).
 """
 
@@ -104,7 +104,9 @@ def role_config(role: str, folder: Path, host: str = "127.0.0.1", tracker_port: 
     """One role's Zenoh configuration: peer, no multicast, mTLS with its certificate, the ACL."""
     tracker_ep, twin_ep = f"tls/{host}:{tracker_port}", f"tls/{host}:{twin_port}"
     listen = {"tracker": [tracker_ep], "twin": [twin_ep]}.get(role, [f"tls/{host}:0"])
-    connect = {"tracker": [], "twin": [tracker_ep]}.get(role, [tracker_ep, twin_ep])
+    # the tracker connects to the twin for `--source sim` (its own session, which takes these
+    # endpoints); with a camera nobody listens there and Zenoh just keeps retrying, quietly
+    connect = {"tracker": [twin_ep], "twin": [tracker_ep]}.get(role, [tracker_ep, twin_ep])
     f = folder.resolve()
     return {
         "mode": "peer",
