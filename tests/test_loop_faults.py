@@ -117,3 +117,61 @@ def test_fault_run_kills_stops_garbage_second_controller_and_storm(tmp_path):
     assert storm["setpoint_after"] == pytest.approx(253.2)
     kills = [x for x in s["results"] if x["fault"] == "SIGKILL controller"]
     assert all(x["twin_watchdog_hold"] for x in kills)
+
+
+@pytest.mark.timeout(120)
+def test_valves_hold_on_the_watchdog_when_the_controller_is_killed(hub):
+    """The controller re-sends its command between 0.1 s steps (keepalives); SIGKILLed while it
+    inflates, the twin's watchdog (0.2 s by default) puts the valves on hold, once, and the
+    head stays put. (benchmarks/bench_watchdog.py measures how soon.)"""
+    session, endpoint = hub
+    twin_ep = f"tcp/127.0.0.1:{free_port()}"
+    twin_state = Inbox(session, "rt/twin/state")
+    commands = Inbox(session, "rt/valve/command")
+    ctl_state = Inbox(session, "rt/controller/state")
+    height_pub = JsonPublisher(session, "rt/head/height")
+    sender = HeightSender(lambda r: height_pub.put_bytes(encode_json(r)))
+    sender.height_mm = 250.0          # below the set-point: the controller inflates
+    sender.start()
+    twin = start(["twin", "--zenoh-listen", twin_ep], endpoint)
+    ctl = start(["controller", "--setpoint-mm", "252", "--valve", "sim:zenoh", "--zenoh-connect", twin_ep],
+                endpoint)
+    try:
+        m = twin_state.wait(lambda m: m.get("commander") is not None and not m["hold"] and m["u"] > 0,
+                            "the twin inflating for a commander")
+        commander = m["commander"]
+        assert m["command_timeout_s"] == pytest.approx(0.2)
+        # keepalives: about three commands per control step, the step's command repeated
+        commands.clear()
+        ctl_state.clear()
+        ctl_state.wait(lambda s: len(ctl_state.items) >= 20, "20 control steps")
+        with commands.cond:
+            sent = [c for c in commands.items if c["commander"] == commander]
+        steps = len(ctl_state.items)
+        assert len(sent) >= 2 * steps, (len(sent), steps)
+        assert all(b["seq"] == a["seq"] + 1 for a, b in zip(sent, sent[1:]))
+        assert sum(a["u"] == b["u"] for a, b in zip(sent, sent[1:])) >= len(sent) / 2
+        twin_state.clear()
+        before = twin_state.wait(lambda m: True, "a twin state before the kill")
+        assert before["counts"]["watchdog"] == 0 and not before["watchdog_hold"]   # none spurious
+
+        t_kill = time.time()
+        ctl.send_signal(signal.SIGKILL)
+        ctl.wait(10)
+        held = twin_state.wait(lambda m: m["watchdog_hold"], "the watchdog hold after the kill")
+        assert held["hold"] and held["u"] == 0.0        # both valves shut
+        assert held["counts"]["watchdog"] == 1 and held["commander"] == commander
+        assert held["last_command_t"] <= held["watchdog_t"]
+        print(f"hold {1e3 * (held['watchdog_t'] - t_kill):.1f} ms after the kill, "
+              f"{1e3 * (held['watchdog_t'] - held['last_command_t']):.1f} ms after the last command")
+        twin_state.clear()
+        later = twin_state.wait(lambda m: m["t"] > held["t"] + 0.5, "a later state")
+        assert later["lift_mm"] == pytest.approx(held["lift_mm"], abs=1e-9)
+        assert later["counts"]["commands"] == held["counts"]["commands"]
+    finally:
+        sender.stop.set()
+        if ctl.poll() is None:
+            stop(ctl)
+        tcode, terr = stop(twin)
+    assert tcode == 0, terr
+    assert terr.count("no valve command for 0.20 s: holding") == 1

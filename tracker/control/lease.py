@@ -28,7 +28,7 @@ class CommanderLease:
     replay or a duplicate and is refused too.
     """
 
-    lease_s: float = 0.5
+    lease_s: float = 0.2   # the valve board's watchdog: a live controller re-sends every 40 ms
     holder: int | None = None
     last_s: float | None = None
     last_seq: int | None = None

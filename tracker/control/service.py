@@ -39,6 +39,10 @@ REPEAT_S = 1.0
 # The main loop's period: staleness is looked at this often between control ticks, so the
 # valves go on hold within stale_s (+ this) of the last good reading, not on the next 0.1 s tick.
 WATCH_S = 0.01
+# Between control steps the current command is sent again at least this often (new seq and
+# time): the valves' watchdog (0.2 s, the twin's --command-timeout-s) then holds within 0.2 s
+# of a controller's death, and a live one misses four keepalives in a row before it trips.
+KEEPALIVE_S = 0.04
 # Before its first command, a controller listens this long on the command key for another one.
 COMMANDER_QUIET_S = 1.0
 # A controller that still hears another commander after this long refuses to run.
@@ -316,6 +320,13 @@ class ControllerService:
                     if d.fault != self._logged_fault else None)
                 self._logged_fault = d.fault
 
+    def keepalive(self) -> None:
+        """Between ticks: the last tick's command again, so the valves hear a live commander."""
+        with self.lock:
+            d = self.decision
+            if d is not None:
+                self.valve.write(d.command, d.fault is not None)
+
     def publish_twin(self) -> None:
         if self.twin_pub is not None:
             with self.lock:
@@ -435,17 +446,21 @@ def serve(s: ControllerSettings, rerun_args: argparse.Namespace | None = None) -
                  s.setpoint_mm, valve.kind, commander)
         tick_every = max(1, round(model.dt_s / WATCH_S))
         twin_every = max(1, round(1.0 / 30.0 / WATCH_S))  # the in-process twin's state at ~30 Hz
-        last_tick = -tick_every
+        keep_every = max(1, round(KEEPALIVE_S / WATCH_S))
+        last_tick = last_write = -tick_every
         for k in fixed_rate(WATCH_S, s.seconds):
             now = time.monotonic()
             with service.lock:
                 due = sup.watch(now)
             if k - last_tick >= tick_every or due:
                 service.tick()
-                last_tick = k
+                last_tick = last_write = k
                 if guard_subs and guard.refused(now):
                     raise InputError(f"the valves on {valve.key} follow another controller (commander "
                                      f"{guard.holder:016x}); this one ({commander:016x}) is refused")
+            elif k - last_write >= keep_every:
+                service.keepalive()
+                last_write = k
             if k % twin_every == 0:
                 service.publish_twin()
         return 0

@@ -23,6 +23,13 @@ from .valves import SentCommand, command_from_dict, decode_valve
 log = logging.getLogger("tracker.control.twin")
 
 DEFAULT_STATE_KEY = TWIN_STATE_KEY
+# The valve board's watchdog and lease (s): a live controller writes at least every 40 ms (its
+# 0.1 s step and keepalives between), so a dead one has the valves on hold within 0.2 s.
+COMMAND_TIMEOUT_S = 0.2
+# The watchdog looks this often (s), on its own thread, not only at the state's 30 Hz, and
+# judges two periods early: the hold comes within (timeout - 2 periods, timeout] of the last
+# command even when a look runs a period late.
+WATCH_S = 0.01
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -35,9 +42,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help=f"Zenoh key of the published head state (default {DEFAULT_STATE_KEY})")
     parser.add_argument("--rate-hz", type=float, default=30.0, help="state publication rate (default 30)")
     parser.add_argument("--lift-mm", type=float, default=0.0, help="initial lift above rest, mm (default 0)")
-    parser.add_argument("--command-timeout-s", type=float, default=0.5,
+    parser.add_argument("--command-timeout-s", type=float, default=COMMAND_TIMEOUT_S,
                         help="like a valve board's watchdog and lease: hold when the commander sent "
-                             "nothing for this long; then another commander may take over (default 0.5)")
+                             "nothing for this long (looked at every 10 ms); then another commander "
+                             f"may take over (default {COMMAND_TIMEOUT_S:g}; a controller re-sends "
+                             "its command at least every 40 ms)")
     parser.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
     add_zenoh_multi_arguments(parser, listen_default=TWIN_ENDPOINT)
 
@@ -81,14 +90,18 @@ class TwinProcess:
     """
 
     def __init__(self, twin: PlantTwin, timeout_s: float, clock=time.monotonic,
-                 max_age_s: float = 1.0, wall=time.time):
+                 max_age_s: float = 1.0, wall=time.time, check_period_s: float = 0.0):
         self.twin, self.timeout_s, self.clock = twin, timeout_s, clock
         self.max_age_s, self.wall = max_age_s, wall
+        # a caller that looks every P s sets P here: the hold then comes no later than timeout_s
+        self.check_period_s = check_period_s
         self.plant = RealTimePlant(twin, clock)
         self.lease = CommanderLease(timeout_s)
         self.lock = threading.Lock()
         self.last_cmd_s: float | None = None
+        self.last_cmd_wall_s: float | None = None   # Unix s, when the last command was taken
         self.watchdog_hold = False
+        self.watchdog_wall_s: float | None = None   # Unix s, when the watchdog last held
         self.counts = {"commands": 0, "bad": 0, "watchdog": 0, "refused": 0, "replayed": 0}
         self._bad_logged: set[str] = set()
 
@@ -150,24 +163,42 @@ class TwinProcess:
                 log.info("valves follow commander %016x%s", sent.commander,
                          "" if previous is None else f" (commander {previous:016x} went quiet)")
             self.plant.apply(sent.command)
-            self.last_cmd_s = now
+            self.last_cmd_s, self.last_cmd_wall_s = now, self.wall()
             self.counts["commands"] += 1
             if self.watchdog_hold:
                 log.warning("valve commands are back")
             self.watchdog_hold = False
 
+    def watch(self) -> bool:
+        """The watchdog (call every check_period_s): hold the valves when the commander has been
+        quiet for timeout_s (judged check_period_s early); True when it held just now."""
+        with self.lock:
+            return self._watch()
+
+    def _watch(self) -> bool:
+        if self.last_cmd_s is None or self.watchdog_hold:
+            return False
+        if self.clock() - self.last_cmd_s <= self.timeout_s - self.check_period_s:
+            return False
+        self.watchdog_hold = True
+        self.watchdog_wall_s = self.wall()
+        self.counts["watchdog"] += 1
+        log.warning("no valve command for %.2f s: holding (valves shut)", self.timeout_s)
+        self.plant.apply(ValveCommand.hold_command())
+        return True
+
     def tick(self) -> dict:
+        """Advance the twin to now (and look at the watchdog); the state to publish.
+
+        `last_command_t` and `watchdog_t` (Unix s): when the last command was taken and when the
+        watchdog last held, so an observer can tell how long after its commander went quiet."""
         with self.lock:
             self.plant.advance()
-            quiet = self.last_cmd_s is not None and self.clock() - self.last_cmd_s > self.timeout_s
-            if quiet and not self.watchdog_hold:
-                self.watchdog_hold = True
-                self.counts["watchdog"] += 1
-                log.warning("no valve command for %.2f s: holding (valves shut)", self.timeout_s)
-                self.plant.apply(ValveCommand.hold_command())
+            self._watch()
             holder = self.lease.holder
             return {"v": 1, **self.twin.state_dict(), "t": time.time(),
-                    "watchdog_hold": self.watchdog_hold,
+                    "watchdog_hold": self.watchdog_hold, "watchdog_t": self.watchdog_wall_s,
+                    "last_command_t": self.last_cmd_wall_s, "command_timeout_s": self.timeout_s,
                     "commander": None if holder is None else f"{holder:016x}",
                     "counts": dict(self.counts)}
 
@@ -179,10 +210,14 @@ def run(args: argparse.Namespace) -> int:
 def serve(s: TwinSettings) -> int:
     model = load_model(s.model)
     from ..transport.zenoh_io import JsonPublisher, JsonSubscriber, open_session
-    proc = TwinProcess(PlantTwin.from_model(model, s.lift_mm), s.command_timeout_s)
+    proc = TwinProcess(PlantTwin.from_model(model, s.lift_mm), s.command_timeout_s,
+                       check_period_s=2 * WATCH_S)
     session = open_session(s.zenoh.config())
     closers = []
+    stop = threading.Event()
+    watchdog = threading.Thread(target=_watchdog, args=(proc, stop), name="valve-watchdog", daemon=True)
     try:
+        watchdog.start()
         pub = JsonPublisher(session, s.state_key)
         closers.append(pub)
         closers.append(JsonSubscriber(session, s.command_key, proc.on_command))
@@ -198,9 +233,17 @@ def serve(s: TwinSettings) -> int:
             pub.put(proc.tick())
         return 0
     finally:
+        stop.set()
+        watchdog.join(1.0)
         for c in reversed(closers):
             c.close()
         session.close()
+
+
+def _watchdog(proc: TwinProcess, stop: threading.Event) -> None:
+    """The valve board's watchdog: looks every WATCH_S between the state's publications."""
+    while not stop.wait(WATCH_S):
+        proc.watch()
 
 
 def main(argv: Sequence[str] | None = None) -> int:

@@ -1,7 +1,8 @@
 """Valve drivers by spec string: `sim` (the twin), `sim:zenoh[:KEY]`, `udp:HOST:PORT`, `null`.
 
 The `udp:HOST:PORT` datagram, for an embedded valve board such as the paper's myRIO: one per
-controller step, 44 bytes, network byte order, Python `struct` format `!4sIdfffB3xQI`:
+controller step (0.1 s) and the same command again every 40 ms between steps (a keepalive,
+with its own seq and t), 44 bytes, network byte order, Python `struct` format `!4sIdfffB3xQI`:
 
     bytes  field      meaning
     0-3    magic      b"VLV2"
@@ -16,12 +17,13 @@ controller step, 44 bytes, network byte order, Python `struct` format `!4sIdfffB
     40-43  crc        uint32, zlib.crc32 of bytes 0-39
 
 At most one of inflate/deflate is non-zero. A board follows one commander (control/lease.py):
-the first one heard holds a lease that each of its commands renews for 0.5 s; commands of
+the first one heard holds a lease that each of its commands renews for 0.2 s; commands of
 any other commander are refused while it lasts. A command whose `t` is more than 1 s from the
 board's clock, or whose seq is not newer than its commander's last, is a replay and is
 dropped (so controller and board need clocks within a second: same host, or NTP). A board
-should shut both valves (hold) when no valid datagram of its commander has come for longer
-than the lease (the twin process does).
+should shut both valves (hold) when no valid datagram of its commander has come for 0.2 s,
+the lease (the twin process does, looking every 10 ms): a controller that dies has the valves
+on hold within 0.2 s of its last command.
 """
 
 from __future__ import annotations
