@@ -326,7 +326,10 @@ def soak(args, out: Path) -> int:
     c = mon.last_controller or {}
     print(f"controller faults (changes): {[(round(t - t0, 1), f) for t, f in mon.faults]}")
     print(f"controller counts {c.get('counts')}, drops {c.get('drops')}, rate {c.get('rate_hz')}")
-    print(f"twin counts {(mon.last_twin or {}).get('counts')}")
+    tc = (mon.last_twin or {}).get("counts") or {}
+    print(f"twin counts {tc}")
+    print(f"twin watchdog holds (no valve command for {(mon.last_twin or {}).get('command_timeout_s')} s): "
+          f"{tc.get('watchdog')} (target 0: the controller writes every 40 ms)")
     return 0
 
 
@@ -394,12 +397,18 @@ class FaultRun:
             r = {"fault": f"SIGKILL {name}", "t": t_kill}
         p.wait(10)
         if name == "controller":
-            # the twin's watchdog, as a valve board's, holds when its commander goes quiet
-            ok = wait_for(lambda: (self.mon.last_twin or {}).get("watchdog_hold") is True, 5.0)
+            # the twin's watchdog, as a valve board's, holds when its commander goes quiet; its
+            # state says when (watchdog_t) and when it took the last command (last_command_t)
+            ok = wait_for(lambda: (self.mon.last_twin or {}).get("watchdog_hold") is True
+                          and ((self.mon.last_twin or {}).get("watchdog_t") or 0) > t_kill - 1.0, 5.0)
             with self.mon.lock:
                 last_cmd = max((c[0] for c in self.mon.commands), default=None)
+                tw = dict(self.mon.last_twin or {})
             r["twin_watchdog_hold"] = ok
             r["last_command_to_kill_ms"] = None if last_cmd is None else round((t_kill - last_cmd) * 1e3, 1)
+            if ok:
+                r["hold_after_kill_ms"] = round((tw["watchdog_t"] - t_kill) * 1e3, 1)
+                r["hold_after_last_command_ms"] = round((tw["watchdog_t"] - tw["last_command_t"]) * 1e3, 1)
         rig.start(name, lift_mm=lift)
         t0 = time.monotonic()
         r["recovered"] = self.settle()
@@ -569,12 +578,20 @@ def faults(args, out: Path) -> int:
     if holds:
         print(f"hold after the last good reading over {len(holds)} outages: max {max(holds):.1f} ms, "
               f"median {float(np.median(holds)):.1f} ms (target <= 200 ms)")
+    ctl_holds = [(r["hold_after_kill_ms"], r["hold_after_last_command_ms"]) for r in run.results
+                 if r.get("hold_after_kill_ms") is not None]
+    if ctl_holds:
+        a = np.array(ctl_holds)
+        print(f"controller kills: the twin's watchdog held {len(a)} times, after the SIGKILL p50 "
+              f"{np.median(a[:, 0]):.1f} / max {a[:, 0].max():.1f} ms, after its last command p50 "
+              f"{np.median(a[:, 1]):.1f} / max {a[:, 1].max():.1f} ms (target <= 200 ms)")
     print(f"CSVs: {len(rig.csvs)} files {csv_report}; published readings missing from their CSV: {missing_total}")
     print(f"controller 'fault stale' log lines {stale_lines} for {outages} height outages "
           f"(controller kills excluded: a fresh process logs its own no-reading)")
     summary = {"results": run.results, "csvs": csv_report, "missing_from_csv": missing_total,
                "stale_log_lines": stale_lines, "outages": outages,
                "max_hold_ms": max(holds) if holds else None,
+               "controller_kill_holds_ms": ctl_holds,
                "twin_refusal_lines": sum(v.count("refused valve commands from") for k, v in logs.items()
                                          if k.startswith("twin-")),
                "tracebacks": [k for k, v in logs.items() if "Traceback" in v]}

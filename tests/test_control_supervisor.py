@@ -228,3 +228,29 @@ def test_fixed_rate_keeps_its_deadlines_and_skips_what_a_stall_missed():
     assert ticks[4] == (6, pytest.approx(0.66))
     assert [t for _, t in ticks[5:]] == pytest.approx([0.7, 0.8, 0.9])
     assert [k for k, _ in ticks[5:]] == [7, 8, 9]
+
+
+def test_twin_watchdog_holds_at_its_deadline_judged_early_and_commands_move_it_on():
+    from tracker.control.command import ValveCommand
+    from tracker.control.plant import PlantTwin
+    from tracker.control.twin_service import TwinProcess
+    from tracker.control.valves import SentCommand
+    clock = {"mono": 0.0, "wall": 1000.0}
+    proc = TwinProcess(PlantTwin.from_model(MODEL), 0.2, clock=lambda: clock["mono"],
+                       wall=lambda: clock["wall"], check_period_s=0.01)
+    assert proc.next_watch_s() is None and not proc.watch()       # no commander yet
+    up = ValveCommand.from_u(100.0, MODEL.valve.u_min, MODEL.valve.u_max)
+    for i in range(10):                                            # a command every 40 ms
+        clock["mono"], clock["wall"] = 0.04 * i, 1000.0 + 0.04 * i
+        proc.on_sent(SentCommand(1, i, clock["wall"], up))
+        assert not proc.watch()
+    assert proc.next_watch_s() == pytest.approx(0.19)
+    clock["mono"] += 0.185
+    assert not proc.watch() and proc.next_watch_s() == pytest.approx(0.005)
+    clock["mono"] += 0.01
+    clock["wall"] += 0.195
+    assert proc.watch() and proc.watchdog_hold and proc.counts["watchdog"] == 1
+    state = proc.tick()
+    assert state["hold"] and state["watchdog_t"] - state["last_command_t"] == pytest.approx(0.195)
+    assert proc.next_watch_s() is None and not proc.watch()        # held once, not again
+    assert proc.counts["watchdog"] == 1

@@ -26,10 +26,10 @@ DEFAULT_STATE_KEY = TWIN_STATE_KEY
 # The valve board's watchdog and lease (s): a live controller writes at least every 40 ms (its
 # 0.1 s step and keepalives between), so a dead one has the valves on hold within 0.2 s.
 COMMAND_TIMEOUT_S = 0.2
-# The watchdog looks this often (s), on its own thread, not only at the state's 30 Hz, and
-# judges two periods early: the hold comes within (timeout - 2 periods, timeout] of the last
-# command even when a look runs a period late.
-WATCH_S = 0.01
+# The watchdog runs on its own thread, woken at its deadline (not only at the state's 30 Hz),
+# and judges this much early (s), so that the hold comes no later than the timeout after the
+# last command even when the thread wakes a little late on a loaded machine.
+WATCH_EARLY_S = 0.01
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -44,7 +44,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--lift-mm", type=float, default=0.0, help="initial lift above rest, mm (default 0)")
     parser.add_argument("--command-timeout-s", type=float, default=COMMAND_TIMEOUT_S,
                         help="like a valve board's watchdog and lease: hold when the commander sent "
-                             "nothing for this long (looked at every 10 ms); then another commander "
+                             "nothing for this long (on its own thread, to within 10 ms); then another commander "
                              f"may take over (default {COMMAND_TIMEOUT_S:g}; a controller re-sends "
                              "its command at least every 40 ms)")
     parser.add_argument("--seconds", type=float, default=None, help="stop after this long (default: until Ctrl-C)")
@@ -170,10 +170,17 @@ class TwinProcess:
             self.watchdog_hold = False
 
     def watch(self) -> bool:
-        """The watchdog (call every check_period_s): hold the valves when the commander has been
-        quiet for timeout_s (judged check_period_s early); True when it held just now."""
+        """The watchdog: hold the valves when the commander has been quiet for timeout_s (judged
+        check_period_s early); True when it held just now."""
         with self.lock:
             return self._watch()
+
+    def next_watch_s(self) -> float | None:
+        """Seconds until the watchdog would hold if no command comes first; None: nothing to watch."""
+        with self.lock:
+            if self.last_cmd_s is None or self.watchdog_hold:
+                return None
+            return self.last_cmd_s + self.timeout_s - self.check_period_s - self.clock()
 
     def _watch(self) -> bool:
         if self.last_cmd_s is None or self.watchdog_hold:
@@ -211,7 +218,7 @@ def serve(s: TwinSettings) -> int:
     model = load_model(s.model)
     from ..transport.zenoh_io import JsonPublisher, JsonSubscriber, open_session
     proc = TwinProcess(PlantTwin.from_model(model, s.lift_mm), s.command_timeout_s,
-                       check_period_s=2 * WATCH_S)
+                       check_period_s=min(WATCH_EARLY_S, s.command_timeout_s / 2))
     session = open_session(s.zenoh.config())
     closers = []
     stop = threading.Event()
@@ -241,8 +248,13 @@ def serve(s: TwinSettings) -> int:
 
 
 def _watchdog(proc: TwinProcess, stop: threading.Event) -> None:
-    """The valve board's watchdog: looks every WATCH_S between the state's publications."""
-    while not stop.wait(WATCH_S):
+    """The valve board's watchdog: sleeps until its deadline (each command moves it on), then looks."""
+    while True:
+        left_s = proc.next_watch_s()
+        # no commander, or already holding: look again soon (a command may arrive any time, and
+        # then its deadline is a whole timeout away); a command only moves a deadline later
+        if stop.wait(0.05 if left_s is None else max(left_s, 0.0)):
+            return
         proc.watch()
 
 

@@ -22,7 +22,7 @@ any other commander are refused while it lasts. A command whose `t` is more than
 board's clock, or whose seq is not newer than its commander's last, is a replay and is
 dropped (so controller and board need clocks within a second: same host, or NTP). A board
 should shut both valves (hold) when no valid datagram of its commander has come for 0.2 s,
-the lease (the twin process does, looking every 10 ms): a controller that dies has the valves
+the lease (the twin process does, judged 10 ms early): a controller that dies has the valves
 on hold within 0.2 s of its last command.
 """
 
