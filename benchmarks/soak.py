@@ -344,14 +344,15 @@ class FaultRun:
         c = self.mon.last_controller
         return bool(c and c.get("fault") is None and not c.get("hold"))
 
-    def fresh(self) -> bool:
-        """In control, by the state of a live controller (sent within 0.5 s)."""
-        return self.in_control() and self.mon.last_controller.get("t", 0) > time.time() - 0.5
+    def fresh(self, since_s: float = 0.0) -> bool:
+        """In control, by the state of a live controller (sent within 0.5 s, and after since_s)."""
+        return self.in_control() and self.mon.last_controller.get("t", 0) > max(time.time() - 0.5, since_s)
 
-    def settle(self, timeout_s: float = 90.0) -> bool:
-        """Control came back (a live controller in control); then a second before the next fault.
-        (On a loaded machine a momentary stale hold may follow: that is not a failure to recover.)"""
-        ok = wait_for(self.fresh, timeout_s)
+    def settle(self, timeout_s: float = 90.0, since_s: float = 0.0) -> bool:
+        """Control came back (a live controller in control, by a state sent after since_s, Unix
+        s); then a second before the next fault. (On a loaded machine a momentary stale hold
+        may follow: that is not a failure to recover.)"""
+        ok = wait_for(lambda: self.fresh(since_s), timeout_s)
         time.sleep(1.0)
         return ok
 
@@ -409,9 +410,11 @@ class FaultRun:
             if ok:
                 r["hold_after_kill_ms"] = round((tw["watchdog_t"] - t_kill) * 1e3, 1)
                 r["hold_after_last_command_ms"] = round((tw["watchdog_t"] - tw["last_command_t"]) * 1e3, 1)
+        restarted_s = time.time()
         rig.start(name, lift_mm=lift)
         t0 = time.monotonic()
-        r["recovered"] = self.settle()
+        # a killed controller's last state can still look fresh: wait for the new one's
+        r["recovered"] = self.settle(since_s=restarted_s if name == "controller" else 0.0)
         r["recovery_s"] = round(time.monotonic() - t0, 2)
         return r
 
