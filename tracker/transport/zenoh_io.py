@@ -22,7 +22,7 @@ DEFAULT_KEY = "rt/head/height"
 LOOPBACK_ANY = "tcp/127.0.0.1:0"  # an ephemeral loopback port
 
 # A subscriber started before its publisher, or left behind by one that restarted, retries
-# quickly: the controller's watchdog (0.5 s) already fails safe meanwhile, this bounds recovery.
+# quickly: the controller's stale watchdog (0.2 s) already fails safe meanwhile, this bounds recovery.
 _RETRY = {"period_init_ms": 250, "period_max_ms": 1000, "period_increase_factor": 2}
 
 # Zenoh's default transmit queue holds 2 batches of "data" priority and drops a sample after
