@@ -117,8 +117,12 @@ def test_fault_run_kills_stops_garbage_second_controller_and_storm(tmp_path):
     assert storm["setpoint_after"] == pytest.approx(253.2)
     kills = [x for x in s["results"] if x["fault"] == "SIGKILL controller"]
     assert all(x["twin_watchdog_hold"] for x in kills)
+    # the twin's state tells when it held, against the kill and its last command
+    assert all(x.get("hold_after_kill_ms") is not None and x.get("hold_after_last_command_ms") is not None
+               for x in kills), kills
 
 
+@pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_valves_hold_on_the_watchdog_when_the_controller_is_killed(hub):
     """The controller re-sends its command between 0.1 s steps (keepalives); SIGKILLed while it
