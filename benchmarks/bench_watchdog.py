@@ -32,7 +32,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from tracker.transport import zenoh_io  # noqa: E402
-from tracker.transport.messages import Reading, encode_json  # noqa: E402
+from tracker.transport.messages import Reading  # noqa: E402
 
 
 def free_port() -> int:
