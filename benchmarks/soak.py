@@ -571,6 +571,18 @@ def faults(args, out: Path) -> int:
     logs = {p.name: p.read_text() for p in rig.logs}
     ctl_logs = "".join(v for k, v in logs.items() if k.startswith("controller-") and "second" not in k)
     stale_lines = ctl_logs.count("fault stale")
+    # Logged once per fault: a second "fault stale" before "readings are back" is a repeat.
+    # (A starved machine may add real, separate outages: those are not repeats.)
+    repeats = 0
+    for k, v in logs.items():
+        if k.startswith("controller-") and "second" not in k:
+            active = False
+            for line in v.splitlines():
+                if "fault stale" in line:
+                    repeats += active
+                    active = True
+                elif "readings are back" in line or "fault rate" in line:
+                    active = False
     outages = sum(1 for r in run.results if r["fault"] in ("SIGKILL tracker", "SIGSTOP tracker 2 s"))
     holds = [r["hold_after_last_good_ms"] for r in run.results if r.get("hold_after_last_good_ms") is not None]
     print("\nfault                                   hold after last good reading   recovered")
@@ -590,9 +602,10 @@ def faults(args, out: Path) -> int:
               f"{np.median(a[:, 1]):.1f} / max {a[:, 1].max():.1f} ms (target <= 200 ms)")
     print(f"CSVs: {len(rig.csvs)} files {csv_report}; published readings missing from their CSV: {missing_total}")
     print(f"controller 'fault stale' log lines {stale_lines} for {outages} height outages "
-          f"(controller kills excluded: a fresh process logs its own no-reading)")
+          f"(controller kills excluded: a fresh process logs its own no-reading); "
+          f"repeated while the fault stood: {repeats}")
     summary = {"results": run.results, "csvs": csv_report, "missing_from_csv": missing_total,
-               "stale_log_lines": stale_lines, "outages": outages,
+               "stale_log_lines": stale_lines, "outages": outages, "stale_log_repeats": repeats,
                "max_hold_ms": max(holds) if holds else None,
                "controller_kill_holds_ms": ctl_holds,
                "twin_refusal_lines": sum(v.count("refused valve commands from") for k, v in logs.items()

@@ -109,7 +109,8 @@ def test_fault_run_kills_stops_garbage_second_controller_and_storm(tmp_path):
     s = json.loads(out.read_text())
     assert all(x.get("recovered", x.get("in_control_after")) for x in s["results"]), r.stdout
     assert s["missing_from_csv"] == 0 and all(broken == 0 for _, _, broken in s["csvs"])
-    assert s["stale_log_lines"] == s["outages"], r.stdout
+    # Every outage logged, none twice while it stood (a starved machine may add real outages).
+    assert s["stale_log_lines"] >= s["outages"] and s["stale_log_repeats"] == 0, r.stdout
     assert not s["tracebacks"], r.stdout
     second = next(x for x in s["results"] if x["fault"].startswith("a second controller"))
     assert second["exit_status"] == 2
