@@ -28,8 +28,9 @@ DEFAULT_STATE_KEY = TWIN_STATE_KEY
 COMMAND_TIMEOUT_S = 0.2
 # The watchdog runs on its own thread, woken at its deadline (not only at the state's 30 Hz),
 # and judges this much early (s), so that the hold comes no later than the timeout after the
-# last command even when the thread wakes a little late on a loaded machine.
-WATCH_EARLY_S = 0.01
+# last command even when the thread wakes late on a loaded machine (12 ms late was seen in a
+# 20-kill fault run with 10 ms; a live controller's 40 ms keepalives leave 130 ms of slack).
+WATCH_EARLY_S = 0.03
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
