@@ -143,6 +143,28 @@ def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: fl
     return out
 
 
+def _coarse_design(templ: np.ndarray, nose: np.ndarray, xy_mm: np.ndarray) -> tuple:
+    """What `_coarse_fit` needs of the templates alone (the basis, its known mask and the
+    template-only products), made once per template set: the same arrays, the same values."""
+    key = (id(templ), id(nose), id(xy_mm))
+    got = _COARSE.get(key)
+    if got is None or got[0] is not templ or got[1] is not nose or got[2] is not xy_mm:
+        n = len(xy_mm)
+        a_mat = np.column_stack([np.ones(n, np.float32), xy_mm / 50.0]).astype(np.float32)
+        kt = np.isfinite(templ).astype(np.float32)
+        tn = np.nan_to_num(nose).astype(np.float32)
+        tf = np.nan_to_num(templ).astype(np.float32) - tn
+        t_basis = (tf, tn)
+        tt = {(i, j): (t_basis[i] * t_basis[j]).T for i in range(2) for j in range(i, 2)}
+        aa = {(i, j): a_mat[:, i] * a_mat[:, j] for i in range(3) for j in range(i, 3)}
+        got = _COARSE[key] = (templ, nose, xy_mm, a_mat, kt, t_basis, tt, aa)
+    return got[3:]
+
+
+_COARSE: dict[tuple[int, int, int], tuple] = {}
+_RIDGE5_F32 = np.eye(5, dtype=np.float32) * np.float32(1e-3)
+
+
 def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, nose: np.ndarray, xy_mm: np.ndarray):
     """Least squares of obs = k (templ - nose) + k_n nose + a + b x + c y for every (roll,
     template) at once.
@@ -150,31 +172,26 @@ def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, nose: np.ndarray, xy_mm:
     obs_rel (R, N); templ, nose (M, N); NaN unknown. Through the normal equations as matrix
     products (no (R, M, N) arrays): mean squared residual (R, M), samples used (R, M) and
     the face and nose depth scales (R, M)."""
-    n = len(xy_mm)
-    a_mat = np.column_stack([np.ones(n, np.float32), xy_mm / 50.0]).astype(np.float32)
+    a_mat, kt, t_basis, tt, aa = _coarse_design(templ, nose, xy_mm)
     ko = np.isfinite(obs_rel).astype(np.float32)
-    kt = np.isfinite(templ).astype(np.float32)
     o = np.nan_to_num(obs_rel).astype(np.float32)
-    tn = np.nan_to_num(nose).astype(np.float32)
-    tf = np.nan_to_num(templ).astype(np.float32) - tn
-    r_, m_ = len(o), len(tf)
+    r_, m_ = len(o), len(t_basis[0])
     # Unknowns (k, k_n, a, b, c); basis columns tf, tn, 1, x, y.
-    t_basis = (tf, tn)
     g = np.empty((r_, m_, 5, 5), np.float32)
     h = np.empty((r_, m_, 5), np.float32)
     for i in range(2):
         for j in range(i, 2):
-            g[:, :, i, j] = g[:, :, j, i] = ko @ (t_basis[i] * t_basis[j]).T
+            g[:, :, i, j] = g[:, :, j, i] = ko @ tt[i, j]
         h[:, :, i] = o @ t_basis[i].T
         for j in range(3):
             g[:, :, i, j + 2] = g[:, :, j + 2, i] = (ko * a_mat[:, j]) @ t_basis[i].T
     for i in range(3):
         ai = a_mat[:, i]
         for j in range(i, 3):
-            g[:, :, i + 2, j + 2] = g[:, :, j + 2, i + 2] = (ko * (ai * a_mat[:, j])) @ kt.T
+            g[:, :, i + 2, j + 2] = g[:, :, j + 2, i + 2] = (ko * aa[i, j]) @ kt.T
         h[:, :, i + 2] = (o * ai) @ kt.T
     yy = (o * o) @ kt.T
-    g += np.eye(5, dtype=np.float32) * np.float32(1e-3)
+    g += _RIDGE5_F32
     p = np.linalg.solve(g, h[..., None])[..., 0]
     n_used = g[:, :, 2, 2]
     ssr = np.maximum(yy - np.einsum("rmi,rmi->rm", p, h), 0.0)
@@ -183,8 +200,32 @@ def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, nose: np.ndarray, xy_mm:
 
 def _lsq(y: np.ndarray, a_mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least squares y = a_mat p: parameters and residuals (normal equations: tiny systems)."""
-    p = np.linalg.solve(a_mat.T @ a_mat + 1e-6 * np.eye(a_mat.shape[1]), a_mat.T @ y)
+    p = np.linalg.solve(a_mat.T @ a_mat + _ridge(a_mat.shape[1]), a_mat.T @ y)
     return p, y - a_mat @ p
+
+
+@lru_cache(maxsize=8)
+def _ridge(n: int) -> np.ndarray:
+    """1e-6 * np.eye(n), made once (read only)."""
+    r = 1e-6 * np.eye(n)
+    r.flags.writeable = False
+    return r
+
+
+def _median(x: np.ndarray) -> float:
+    """np.median of a 1-D float64 array, the same value bit for bit (its middle order
+    statistics, averaged as np.mean averages two), without np.median's overhead."""
+    n = x.size
+    if n == 0:
+        return float(np.median(x))
+    h = n // 2
+    if n % 2:
+        part = np.partition(x, (h, n - 1))
+        m = 0.0 + float(part[h])   # np.add.reduce starts from 0.0 (-0.0 becomes 0.0)
+    else:
+        part = np.partition(x, (h - 1, h, n - 1))
+        m = (0.0 + float(part[h - 1]) + float(part[h])) / 2.0
+    return float("nan") if np.isnan(part[n - 1]) else m
 
 
 def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
@@ -281,23 +322,30 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
                    float(np.degrees(roll)), full.names[m], 0.0)
     if known.sum() < 10:
         return fail
-    y_all = np.nan_to_num(obs).astype(np.float64)
+    if np.isinf(obs).any():
+        y_all = np.nan_to_num(obs).astype(np.float64)
+    else:   # NaN only: the same values as nan_to_num, without its overhead
+        y_all = obs.astype(np.float64)
+        y_all[~np.isfinite(obs)] = 0.0
     use = known
     p, res = _lsq(y_all[use], a_all[use])
     for _ in range(2):
-        sigma = 1.4826 * float(np.median(np.abs(res - np.median(res))))
+        sigma = 1.4826 * _median(np.abs(res - _median(res)))
         thr = max(cfg.trim_mm, 3.0 * sigma)
         r_all = np.where(known, y_all - a_all @ p, np.inf)
         use = np.abs(r_all) <= thr
-        if use.sum() < 10:
+        n = int(np.count_nonzero(use))
+        if n < 10:
             return fail
-        p, res = _lsq(y_all[use], a_all[use])
-    n = int(use.sum())
+        a_use = a_all[use]
+        y_use = y_all[use]
+        p, res = _lsq(y_use, a_use)
     coverage = n / max(n_templ, 1)
-    rms = float(np.sqrt(np.mean(res ** 2)))
+    ssr = np.add.reduce(res ** 2)   # what np.sum and np.mean add up
+    rms = float(np.sqrt(ssr / res.size))
     # The null model: a tilted plane through the same samples, nothing of a face.
-    _, res0 = _lsq(y_all[use], a_all[use][:, 2:])
-    explained = 1.0 - float(np.sum(res ** 2)) / max(float(np.sum(res0 ** 2)), 1e-6)
+    _, res0 = _lsq(y_use, a_use[:, 2:])
+    explained = 1.0 - float(ssr) / max(float(np.add.reduce(res0 ** 2)), 1e-6)
     scale, nose = float(p[0]), float(p[1])
     # Where the fitted face puts its nose tip, relative to the candidate (template origin).
     offset = float(a_all[i0] @ p)
@@ -315,14 +363,22 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
 def _anterior(name: str, roll: float, slope_x: float, slope_y: float) -> tuple[float, float, float]:
     """The face's anterior unit vector in the camera frame for template `name` (its "pitch P
     yaw Y"), image roll (rad) and fitted depth slopes (mm/mm along the template's x, y)."""
-    words = name.split()
-    pitch = np.radians(float(words[words.index("pitch") + 1]))
-    yaw = np.radians(float(words[words.index("yaw") + 1]))
-    # As make_templates posed it: R = Ry(yaw) Rx(pitch) applied to the head's +z.
-    a = np.array([np.sin(yaw) * np.cos(pitch), -np.sin(pitch), np.cos(yaw) * np.cos(pitch)])
+    a = _template_anterior(name)
     # Depth (behind the tip) growing along +x: the surface recedes there, it faces more to +x.
     a = a + np.array([slope_x, slope_y, 0.0]) * a[2]
     a /= np.linalg.norm(a)
     c, s = np.cos(roll), np.sin(roll)
     cam = np.array([c * a[0] - s * a[1], -(s * a[0] + c * a[1]), -a[2]])
     return tuple(float(x) for x in cam / np.linalg.norm(cam))
+
+
+@lru_cache(maxsize=256)
+def _template_anterior(name: str) -> np.ndarray:
+    """The head's +z as make_templates posed template `name`, R = Ry(yaw) Rx(pitch) (3,)
+    (read only: made once per template)."""
+    words = name.split()
+    pitch = np.radians(float(words[words.index("pitch") + 1]))
+    yaw = np.radians(float(words[words.index("yaw") + 1]))
+    a = np.array([np.sin(yaw) * np.cos(pitch), -np.sin(pitch), np.cos(yaw) * np.cos(pitch)])
+    a.flags.writeable = False
+    return a
