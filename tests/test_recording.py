@@ -216,3 +216,56 @@ def test_damage_in_the_last_frame_stops_before_it_is_published(tmp_path, step_re
     assert len(lines) == 1 and "corrupt" in lines[0] and "Traceback" not in proc.stderr, proc.stderr
     rows = (tmp_path / "h.csv").read_text().splitlines()
     assert len(rows) == 1 + n_frames - 1
+
+
+def _frames_of(path, read_ahead: bool, stop_after: int | None = None):
+    with RecordingReader(path) as r:
+        r.read_ahead = read_ahead
+        out = []
+        for f in r.frames():
+            out.append((f.index, f.t_s, f.depth_mm.copy(), f.truth_height_mm))
+            if stop_after is not None and len(out) >= stop_after:
+                break
+        return out
+
+
+@pytest.mark.parametrize("n", [1, 7, 8, 9, 30])
+def test_read_ahead_plays_the_same_frames(tmp_path, n):
+    """Frames read ahead in a thread (chunks of 8) are the frames read in place, in order,
+    for lengths around a chunk's; stopping early leaves no reading thread behind."""
+    import threading
+    rng = np.random.default_rng(n)
+    p = tmp_path / "r.npz"
+    with RecordingWriter(p, K, camera_height_mm=700.0) as w:
+        for i in range(n):
+            w.append(rng.integers(0, 2000, (48, 64)).astype(np.uint16), i / 30.0, None, 250.0 + i)
+    plain, ahead = _frames_of(p, False), _frames_of(p, True)
+    assert len(plain) == len(ahead) == n
+    for a, b in zip(plain, ahead):
+        assert a[0] == b[0] and a[1] == b[1] and a[3] == b[3] and np.array_equal(a[2], b[2])
+    assert len(_frames_of(p, True, stop_after=2)) == min(2, n)
+    assert not [t for t in threading.enumerate() if t.name == "tracker-read-ahead"]
+
+
+@pytest.mark.parametrize("read_ahead", [False, True])
+def test_a_file_cut_short_while_playing_stops_at_the_frame_it_lost(tmp_path, read_ahead):
+    """The file checked when opened, then cut inside frame 13 while playing: frames 0-12
+    play, then one clear error, with or without reading ahead."""
+    import os
+    rng = np.random.default_rng(1)
+    p = tmp_path / "cut.npz"
+    with RecordingWriter(p, K, camera_height_mm=700.0) as w:
+        for i in range(20):
+            w.append(rng.integers(0, 2000, (48, 64)).astype(np.uint16), i / 30.0)
+    with zipfile.ZipFile(p) as zf:
+        info = zf.getinfo("depth.npy")
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    with RecordingReader(p) as r:
+        r.read_ahead = read_ahead
+        data_start = start + r._members["depth"].data_offset
+        os.truncate(p, data_start + 13 * 48 * 64 * 2 + 100)
+        got = []
+        with pytest.raises(RecordingError, match="truncated archive: depth ends at frame 13"):
+            for f in r.frames():
+                got.append(f.index)
+    assert got == list(range(13))
