@@ -43,3 +43,77 @@ def test_ridge_is_read_only():
     assert np.array_equal(r, 1e-6 * np.eye(5))
     with pytest.raises(ValueError):
         r[0, 0] = 1.0
+
+
+def _nan_box_mean_before(a, size):
+    """face.nan_box_mean as it was (float counts): the reference for the faster one."""
+    import cv2
+    valid = np.isfinite(a)
+    filled = np.where(valid, a, 0).astype(np.float32, copy=False)
+    s = cv2.boxFilter(filled, -1, (size, size), normalize=False, borderType=cv2.BORDER_CONSTANT)
+    n = cv2.boxFilter(valid.astype(np.float32), -1, (size, size), normalize=False,
+                      borderType=cv2.BORDER_CONSTANT)
+    with np.errstate(invalid="ignore", divide="ignore"):
+        out = s / n
+    out[n < 0.5] = np.nan
+    return out
+
+
+def _peak_check_before(z_smooth, iy, ix, radius_px, max_drop_mm=60.0):
+    """face.peak_check as it was (numpy sort of the drops): the reference for the faster one."""
+    from tracker.vision.face import _DIRS_F, _EYE3
+    hh, ww = z_smooth.shape
+    c = float(z_smooth[iy, ix])
+    pts, n_far = [], 0
+    for cx, cy in _DIRS_F:
+        y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
+        if 0 <= y < hh and 0 <= x < ww:
+            d = float(z_smooth[y, x]) - c
+            if d > max_drop_mm:
+                n_far += 1
+            elif d == d:
+                pts.append((d, cx, cy))
+    n = len(pts) + n_far
+    if n < 3:
+        return float("nan"), n
+    d = np.array([p[0] for p in pts])
+    if len(pts) >= 4:
+        a = np.array([[1.0, cx, cy] for _, cx, cy in pts])
+        coef = np.linalg.solve(a.T @ a + _EYE3, a.T @ d)
+        d = d - a[:, 1:] @ coef[1:]
+    rest = np.sort(np.concatenate([d, np.full(n_far, np.inf)]))
+    return float(rest[2]), n
+
+
+def _depth_crops(seed: int, count: int):
+    """Smooth-ish Kinect-like depth crops (float32 mm, NaN holes, far background)."""
+    rng = np.random.default_rng(seed)
+    for _ in range(count):
+        h, w = rng.integers(9, 90, 2)
+        yy, xx = np.mgrid[:h, :w]
+        z = 700.0 - 30.0 * np.exp(-((yy - h / 2) ** 2 + (xx - w / 2) ** 2) / (0.1 * h * w))
+        z = np.rint(z + rng.normal(0, 1.5, z.shape)).astype(np.float32)
+        z[rng.random(z.shape) < rng.uniform(0, 0.5)] = np.nan
+        z[:, : rng.integers(0, w // 3 + 1)] += 200.0          # fallen away past an outline
+        yield z
+
+
+def test_nan_box_mean_is_the_same_bit_for_bit():
+    from tracker.vision.face import nan_box_mean
+    for z in _depth_crops(3, 60):
+        for size in (3, 5, 7):
+            a, b = nan_box_mean(z, size), _nan_box_mean_before(z, size)
+            assert a.dtype == b.dtype and np.array_equal(a.view(np.uint32), b.view(np.uint32))
+
+
+def test_peak_check_is_the_same_bit_for_bit():
+    from tracker.vision.face import nan_box_mean, peak_check
+    rng = np.random.default_rng(4)
+    for z in _depth_crops(5, 60):
+        zs = nan_box_mean(z, 3)
+        h, w = zs.shape
+        for _ in range(20):
+            iy, ix = int(rng.integers(0, h)), int(rng.integers(0, w))
+            r = float(rng.uniform(2.0, 0.7 * max(h, w)))
+            got, want = peak_check(zs, iy, ix, r), _peak_check_before(zs, iy, ix, r)
+            assert got[1] == want[1] and _bits(got[0]) == _bits(want[0]), (got, want)

@@ -88,7 +88,8 @@ def nan_box_mean(a: np.ndarray, size: int) -> np.ndarray:
     valid = np.isfinite(a)
     filled = np.where(valid, a, 0).astype(np.float32, copy=False)
     s = cv2.boxFilter(filled, -1, (size, size), normalize=False, borderType=cv2.BORDER_CONSTANT)
-    n = cv2.boxFilter(valid.astype(np.float32), -1, (size, size), normalize=False,
+    # The counts summed as integers straight from the mask (the same whole numbers).
+    n = cv2.boxFilter(valid.view(np.uint8), cv2.CV_32F, (size, size), normalize=False,
                       borderType=cv2.BORDER_CONSTANT)
     with np.errstate(invalid="ignore", divide="ignore"):
         out = s / n
@@ -262,6 +263,8 @@ def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
 
 _EYE3 = 1e-6 * np.eye(3)
 _DIRS_F = tuple((float(cx), float(cy)) for cx, cy in _DIRS)   # Python floats: same values, faster
+_RING_DESIGN = np.array([[1.0, cx, cy] for cx, cy in _DIRS_F])   # rows of the ring's plane fit
+_INF = float("inf")
 
 
 def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
@@ -270,23 +273,24 @@ def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
     depth crop (positive: it stands out), and how many ring points were known."""
     hh, ww = z_smooth.shape
     c = float(z_smooth[iy, ix])
-    pts, n_far = [], 0
-    for cx, cy in _DIRS_F:
+    drops, dirs, n_far = [], [], 0
+    for k, (cx, cy) in enumerate(_DIRS_F):
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
         if 0 <= y < hh and 0 <= x < ww:
             d = float(z_smooth[y, x]) - c
             if d > max_drop_mm:
                 n_far += 1          # past the face's outline: falls away, tilts nothing
             elif d == d:
-                pts.append((d, cx, cy))
-    n = len(pts) + n_far
+                drops.append(d)
+                dirs.append(k)
+    n = len(drops) + n_far
     if n < 3:
         return float("nan"), n
-    d = np.array([p[0] for p in pts])
-    if len(pts) >= 4:
+    if len(drops) >= 4:
         # The ring's own plane (least squares over the known points), as detrend_ring does.
-        a = np.array([[1.0, cx, cy] for _, cx, cy in pts])
+        d = np.array(drops)
+        a = _RING_DESIGN[dirs]
         coef = np.linalg.solve(a.T @ a + _EYE3, a.T @ d)
-        d = d - a[:, 1:] @ coef[1:]
-    rest = np.sort(np.concatenate([d, np.full(n_far, np.inf)]))
-    return float(rest[2]), n
+        drops = (d - a[:, 1:] @ coef[1:]).tolist()
+    rest = sorted(drops + [_INF] * n_far)
+    return rest[2], n
