@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import math
-import tomllib
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Iterable
@@ -46,6 +45,8 @@ class Calibration:
 def load_calib(path: str | Path) -> Calibration:
     """Read a `calib/*.toml` file: `[table] plane = [a, b, c, d]` or `camera_height_mm`,
     optionally `[camera] fx, fy, cx, cy, width, height`."""
+    import tomllib   # here: only a calibration file needs it (~10 ms at every start-up)
+
     p = Path(path)
     try:
         data = tomllib.loads(p.read_text(encoding="utf-8"))
