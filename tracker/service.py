@@ -237,8 +237,10 @@ class Progress:
 
     def update(self, r: Reading) -> None:
         self.n += 1
+        if self.quiet:
+            return
         now = time.monotonic()
-        if self.quiet or now - self.t_last < self.every_s:
+        if now - self.t_last < self.every_s:
             return
         self.t_last = now
         h = "—" if r.height_mm is None else f"{r.height_mm:.2f} mm"
