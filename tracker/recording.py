@@ -156,20 +156,18 @@ class _RgbAt:
 
 
 class _ReadAhead:
-    """Depth frames of an uncompressed member read ahead, and their CRC-32 computed, in a
-    background thread.
+    """Depth frames of an uncompressed member read ahead in a background thread.
 
-    A chunk of `chunk` frames is one array read with one `preadv` and checked with one CRC
-    call: the thread lets the GIL go for each and must wait for it after (up to the
-    interpreter's switch interval while the tracker holds it), so it asks for it twice a
-    chunk, not twice a frame. At most `depth` chunks wait ahead. `next()` gives each frame
-    (a view of its chunk) with the member's CRC-32 running up to its end, in order, then
-    (None, crc) where the file ends early; errors of the thread are raised there.
+    Chunks of `chunk` frames go into their own arrays in one `preadv` each (the GIL is let
+    go for the whole chunk: a thread that waits for it once per frame would wait up to the
+    interpreter's 5 ms switch interval each time), at most `depth` chunks ahead. `next()`
+    gives the frames in order, then None where the file ends early; errors of the thread
+    are raised there. Memory: (depth + 1) x chunk frames at most.
     """
 
     def __init__(self, fd: int, offset: int, n_frames: int, shape: tuple[int, int],
-                 dtype: np.dtype, crc: int, chunk: int = 8, depth: int = 2):
-        self._fd, self._offset, self._n, self._crc = fd, offset, n_frames, crc
+                 dtype: np.dtype, chunk: int = 8, depth: int = 2):
+        self._fd, self._offset, self._n = fd, offset, n_frames
         self._shape, self._dtype, self._chunk = shape, dtype, chunk
         self._nbytes = shape[0] * shape[1] * dtype.itemsize
         self._items: queue.SimpleQueue = queue.SimpleQueue()
@@ -177,33 +175,29 @@ class _ReadAhead:
         for _ in range(depth):
             self._room.put(None)
         self._stop = False
-        self._pending: list[tuple[np.ndarray | None, int]] = []
+        self._pending: list[np.ndarray | None] = []
         self._thread = threading.Thread(target=self._run, name="tracker-read-ahead", daemon=True)
         self._thread.start()
 
     def _run(self) -> None:
         try:
-            i, crc = 0, self._crc
+            i = 0
             while i < self._n:
                 self._room.get()
                 if self._stop:
                     return
                 k = min(self._chunk, self._n - i)
-                block = np.empty((k,) + self._shape, self._dtype)
-                got = os.preadv(self._fd, [block], self._offset + i * self._nbytes)
+                arrays = [np.empty(self._shape, self._dtype) for _ in range(k)]
+                got = os.preadv(self._fd, arrays, self._offset + i * self._nbytes)
                 full = got // self._nbytes
-                crc = _crc32(block[:full], crc)
-                items: list[tuple[np.ndarray | None, int]] = [(block[j], 0) for j in range(full)]
-                if items:
-                    items[-1] = (items[-1][0], crc)   # the CRC is needed after the last frame only
-                self._items.put(items + [(None, crc)] * (k - full))
+                self._items.put(arrays[:full] + [None] * (k - full))
                 if full < k:
                     return
                 i += k
         except BaseException as exc:   # raised in the reading thread's place
             self._items.put(exc)
 
-    def next(self) -> tuple[np.ndarray | None, int]:
+    def next(self) -> np.ndarray | None:
         if not self._pending:
             got = self._items.get()
             if isinstance(got, BaseException):
@@ -429,37 +423,37 @@ class RecordingReader:
         try:
             d0 = self._stored_data_start(depth_m)
             c0 = self._stored_data_start(rgb_m) if rgb_m is not None else 0
-            with open(self.path, "rb", buffering=0) as fp:
+            with open(self.path, "rb", buffering=0) as fp, \
+                    (_ReadAhead(fp.fileno(), d0, hd.n_frames, shape, d_dtype)
+                     if self.read_ahead else nullcontext()) as ahead:
                 fp.seek(d0 - depth_m.data_offset)
                 crc = _crc32(fp.read(depth_m.data_offset))
-                with (_ReadAhead(fp.fileno(), d0, hd.n_frames, shape, d_dtype, crc)
-                      if self.read_ahead else nullcontext()) as ahead:
+                if ahead is not None:
+                    fp.seek(d0 + hd.n_frames * d_bytes)   # where the rest of the member starts
+                last = hd.n_frames - 1
+                for i in range(hd.n_frames):
                     if ahead is not None:
-                        fp.seek(d0 + hd.n_frames * d_bytes)   # where the rest of the member is
-                    last = hd.n_frames - 1
-                    for i in range(hd.n_frames):
-                        if ahead is not None:
-                            depth, crc = ahead.next()
-                            if depth is None:
-                                raise _fail(self.path, f"truncated archive: depth ends at frame {i}")
-                        else:
-                            depth = np.empty(shape, dtype=d_dtype)
-                            if fp.readinto(depth) != d_bytes:
-                                raise _fail(self.path, f"truncated archive: depth ends at frame {i}")
-                            crc = _crc32(depth, crc)
-                        if i == last:
-                            rest = depth_m.info.file_size - depth_m.data_offset - hd.n_frames * d_bytes
-                            if rest > 0:
-                                crc = _crc32(fp.read(rest), crc)
-                            if crc != depth_m.info.CRC:
-                                raise _fail(self.path, "corrupt archive while playing (Bad CRC-32 "
-                                                       f"for member {depth_m.name!r})")
-                        if swap:
-                            depth = depth.astype(np.uint16)
-                        depth.flags.writeable = False   # as the bytes-backed arrays were
-                        loader = _RgbAt(fp, c0 + i * c_bytes, c_shape, self.path) if rgb_m else None
-                        yield Frame(i, ts[i], depth, None, tr[i] if tr is not None else nan,
-                                    None if poses is None else poses[i], loader)
+                        depth = ahead.next()
+                        if depth is None:
+                            raise _fail(self.path, f"truncated archive: depth ends at frame {i}")
+                    else:
+                        depth = np.empty(shape, dtype=d_dtype)
+                        if fp.readinto(depth) != d_bytes:
+                            raise _fail(self.path, f"truncated archive: depth ends at frame {i}")
+                    crc = _crc32(depth, crc)
+                    if i == last:
+                        rest = depth_m.info.file_size - depth_m.data_offset - hd.n_frames * d_bytes
+                        if rest > 0:
+                            crc = _crc32(fp.read(rest), crc)
+                        if crc != depth_m.info.CRC:
+                            raise _fail(self.path, "corrupt archive while playing (Bad CRC-32 for "
+                                                   f"member {depth_m.name!r})")
+                    if swap:
+                        depth = depth.astype(np.uint16)
+                    depth.flags.writeable = False   # as the bytes-backed arrays were
+                    loader = _RgbAt(fp, c0 + i * c_bytes, c_shape, self.path) if rgb_m else None
+                    yield Frame(i, ts[i], depth, None, tr[i] if tr is not None else nan,
+                                None if poses is None else poses[i], loader)
         except (EOFError, OSError) as exc:
             raise _fail(self.path, f"corrupt archive while playing ({exc})") from None
 
