@@ -7,8 +7,6 @@ import os
 import shutil
 import struct
 import tempfile
-import threading
-import queue
 import zipfile
 from contextlib import nullcontext
 from dataclasses import dataclass, field
@@ -155,79 +153,12 @@ class _RgbAt:
         return np.frombuffer(buf, dtype=np.uint8).reshape(self.shape)
 
 
-class _ReadAhead:
-    """Depth frames of an uncompressed member read ahead in a background thread.
-
-    Chunks of `chunk` frames go into their own arrays in one `preadv` each (the GIL is let
-    go for the whole chunk: a thread that waits for it once per frame would wait up to the
-    interpreter's 5 ms switch interval each time), at most `depth` chunks ahead. `next()`
-    gives the frames in order, then None where the file ends early; errors of the thread
-    are raised there. Memory: (depth + 1) x chunk frames at most.
-    """
-
-    def __init__(self, fd: int, offset: int, n_frames: int, shape: tuple[int, int],
-                 dtype: np.dtype, chunk: int = 8, depth: int = 2):
-        self._fd, self._offset, self._n = fd, offset, n_frames
-        self._shape, self._dtype, self._chunk = shape, dtype, chunk
-        self._nbytes = shape[0] * shape[1] * dtype.itemsize
-        self._items: queue.SimpleQueue = queue.SimpleQueue()
-        self._room: queue.SimpleQueue = queue.SimpleQueue()   # one token per free chunk
-        for _ in range(depth):
-            self._room.put(None)
-        self._stop = False
-        self._pending: list[np.ndarray | None] = []
-        self._thread = threading.Thread(target=self._run, name="tracker-read-ahead", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        try:
-            i = 0
-            while i < self._n:
-                self._room.get()
-                if self._stop:
-                    return
-                k = min(self._chunk, self._n - i)
-                arrays = [np.empty(self._shape, self._dtype) for _ in range(k)]
-                got = os.preadv(self._fd, arrays, self._offset + i * self._nbytes)
-                full = got // self._nbytes
-                self._items.put(arrays[:full] + [None] * (k - full))
-                if full < k:
-                    return
-                i += k
-        except BaseException as exc:   # raised in the reading thread's place
-            self._items.put(exc)
-
-    def next(self) -> np.ndarray | None:
-        if not self._pending:
-            got = self._items.get()
-            if isinstance(got, BaseException):
-                raise got
-            self._pending = got[::-1]
-            self._room.put(None)
-        return self._pending.pop()
-
-    def close(self) -> None:
-        self._stop = True
-        self._room.put(None)
-        self._thread.join()
-
-    def __enter__(self) -> "_ReadAhead":
-        return self
-
-    def __exit__(self, *exc) -> None:
-        self.close()
-
-
 class RecordingReader:
     """Opens and checks a recording; `frames()` streams it one frame at a time.
 
     Memory held does not grow with the recording's length: only the per-frame
-    arrays (timestamps, truth) are loaded whole. With `read_ahead` the depth of an
-    uncompressed recording is read a few frames ahead in a background thread (the same
-    frames, the same checks): for playing as fast as it goes, on another core.
+    arrays (timestamps, truth) are loaded whole.
     """
-
-    read_ahead = False
 
     def __init__(self, path: str | os.PathLike):
         self.path = Path(path)
@@ -423,23 +354,14 @@ class RecordingReader:
         try:
             d0 = self._stored_data_start(depth_m)
             c0 = self._stored_data_start(rgb_m) if rgb_m is not None else 0
-            with open(self.path, "rb", buffering=0) as fp, \
-                    (_ReadAhead(fp.fileno(), d0, hd.n_frames, shape, d_dtype)
-                     if self.read_ahead else nullcontext()) as ahead:
+            with open(self.path, "rb", buffering=0) as fp:
                 fp.seek(d0 - depth_m.data_offset)
                 crc = _crc32(fp.read(depth_m.data_offset))
-                if ahead is not None:
-                    fp.seek(d0 + hd.n_frames * d_bytes)   # where the rest of the member starts
                 last = hd.n_frames - 1
                 for i in range(hd.n_frames):
-                    if ahead is not None:
-                        depth = ahead.next()
-                        if depth is None:
-                            raise _fail(self.path, f"truncated archive: depth ends at frame {i}")
-                    else:
-                        depth = np.empty(shape, dtype=d_dtype)
-                        if fp.readinto(depth) != d_bytes:
-                            raise _fail(self.path, f"truncated archive: depth ends at frame {i}")
+                    depth = np.empty(shape, dtype=d_dtype)
+                    if fp.readinto(depth) != d_bytes:
+                        raise _fail(self.path, f"truncated archive: depth ends at frame {i}")
                     crc = _crc32(depth, crc)
                     if i == last:
                         rest = depth_m.info.file_size - depth_m.data_offset - hd.n_frames * d_bytes

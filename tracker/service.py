@@ -286,8 +286,6 @@ def run(args: argparse.Namespace) -> int:
     with ExitStack() as stack:
         source = stack.enter_context(
             open_source(args.source, **source_options(args)))
-        if args.fast and not source.live:
-            source.read_ahead()   # the next frames are read on the other core meanwhile
         frames = iter(source.frames())
         tracker, frames = open_tracker(args, source, frames, reference and Calibration(
             reference.table_plane, f"the reference's ({reference.calibration_origin})"))

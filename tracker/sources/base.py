@@ -29,10 +29,6 @@ class Source(ABC):
     def frames(self) -> Iterator[Frame]:
         """Yield frames in capture order; ends at the end of a file."""
 
-    def read_ahead(self) -> None:
-        """Read frames ahead in the background, where the source can (a file played as fast
-        as it goes); the frames are the same."""
-
     def close(self) -> None:
         """Release the device or file."""
 

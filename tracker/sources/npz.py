@@ -23,9 +23,6 @@ class NpzSource(Source):
         self.nominal_fps = float(1.0 / np.median(dt)) if dt.size else 30.0
         self.description = f"{path} ({hd.n_frames} frames, {hd.width}x{hd.height})"
 
-    def read_ahead(self) -> None:
-        self.reader.read_ahead = True
-
     def frames(self) -> Iterator[Frame]:
         return self.reader.frames()
 
