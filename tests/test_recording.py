@@ -216,3 +216,25 @@ def test_damage_in_the_last_frame_stops_before_it_is_published(tmp_path, step_re
     assert len(lines) == 1 and "corrupt" in lines[0] and "Traceback" not in proc.stderr, proc.stderr
     rows = (tmp_path / "h.csv").read_text().splitlines()
     assert len(rows) == 1 + n_frames - 1
+
+
+def test_a_file_cut_short_while_playing_stops_at_the_frame_it_lost(tmp_path):
+    """The file checked when opened, then cut inside frame 13 while playing (another
+    program overwrote it): frames 0-12 play, then one clear error."""
+    import os
+    rng = np.random.default_rng(1)
+    p = tmp_path / "cut.npz"
+    with RecordingWriter(p, K, camera_height_mm=700.0) as w:
+        for i in range(20):
+            w.append(rng.integers(0, 2000, (48, 64)).astype(np.uint16), i / 30.0)
+    with zipfile.ZipFile(p) as zf:
+        info = zf.getinfo("depth.npy")
+    start = info.header_offset + 30 + len(info.filename) + len(info.extra)
+    with RecordingReader(p) as r:
+        data_start = start + r._members["depth"].data_offset
+        os.truncate(p, data_start + 13 * 48 * 64 * 2 + 100)
+        got = []
+        with pytest.raises(RecordingError, match="truncated archive: depth ends at frame 13"):
+            for f in r.frames():
+                got.append(f.index)
+    assert got == list(range(13))
