@@ -117,3 +117,26 @@ def test_peak_check_is_the_same_bit_for_bit():
             r = float(rng.uniform(2.0, 0.7 * max(h, w)))
             got, want = peak_check(zs, iy, ix, r), _peak_check_before(zs, iy, ix, r)
             assert got[1] == want[1] and _bits(got[0]) == _bits(want[0]), (got, want)
+
+
+def _anterior_before(name, roll, slope_x, slope_y):
+    """template._anterior as it was (numpy scalars, np.linalg.norm): the reference."""
+    words = name.split()
+    pitch = np.radians(float(words[words.index("pitch") + 1]))
+    yaw = np.radians(float(words[words.index("yaw") + 1]))
+    a = np.array([np.sin(yaw) * np.cos(pitch), -np.sin(pitch), np.cos(yaw) * np.cos(pitch)])
+    a = a + np.array([slope_x, slope_y, 0.0]) * a[2]
+    a /= np.linalg.norm(a)
+    c, s = np.cos(roll), np.sin(roll)
+    cam = np.array([c * a[0] - s * a[1], -(s * a[0] + c * a[1]), -a[2]])
+    return tuple(float(x) for x in cam / np.linalg.norm(cam))
+
+
+def test_face_direction_is_the_same_bit_for_bit():
+    rng = np.random.default_rng(6)
+    names = template.default_templates().names
+    for _ in range(500):
+        name = names[int(rng.integers(len(names)))]
+        args = (float(rng.uniform(-7, 7)), float(rng.normal(0, 0.3)), float(rng.normal(0, 0.3)))
+        got, want = template._anterior(name, *args), _anterior_before(name, *args)
+        assert [_bits(x) for x in got] == [_bits(x) for x in want]

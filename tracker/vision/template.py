@@ -318,10 +318,14 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
                   origin)[0] - np.float32(z_c)
     templ_known, n_templ, a_all, i0 = _design_of(full, m)
     known = templ_known & np.isfinite(obs)
-    fail = FaceFit(0.0, False, known.sum() / max(n_templ, 1), float("nan"), float("nan"),
-                   float(np.degrees(roll)), full.names[m], 0.0)
-    if known.sum() < 10:
-        return fail
+    n_known = known.sum()
+
+    def fail() -> FaceFit:   # made only when it is the answer
+        return FaceFit(0.0, False, n_known / max(n_templ, 1), float("nan"), float("nan"),
+                       float(np.degrees(roll)), full.names[m], 0.0)
+
+    if n_known < 10:
+        return fail()
     if np.isinf(obs).any():
         y_all = np.nan_to_num(obs).astype(np.float64)
     else:   # NaN only: the same values as nan_to_num, without its overhead
@@ -336,7 +340,7 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
         use = np.abs(r_all) <= thr
         n = int(np.count_nonzero(use))
         if n < 10:
-            return fail
+            return fail()
         a_use = a_all[use]
         y_use = y_all[use]
         p, res = _lsq(y_use, a_use)
@@ -366,10 +370,11 @@ def _anterior(name: str, roll: float, slope_x: float, slope_y: float) -> tuple[f
     a = _template_anterior(name)
     # Depth (behind the tip) growing along +x: the surface recedes there, it faces more to +x.
     a = a + np.array([slope_x, slope_y, 0.0]) * a[2]
-    a /= np.linalg.norm(a)
-    c, s = np.cos(roll), np.sin(roll)
-    cam = np.array([c * a[0] - s * a[1], -(s * a[0] + c * a[1]), -a[2]])
-    return tuple(float(x) for x in cam / np.linalg.norm(cam))
+    a /= np.sqrt(a.dot(a))            # np.linalg.norm's own arithmetic, without its checks
+    a0, a1, a2 = a.tolist()           # the same IEEE products as on numpy scalars
+    c, s = float(np.cos(roll)), float(np.sin(roll))
+    cam = np.array([c * a0 - s * a1, -(s * a0 + c * a1), -a2])
+    return tuple((cam / np.sqrt(cam.dot(cam))).tolist())
 
 
 @lru_cache(maxsize=256)
