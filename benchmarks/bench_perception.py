@@ -28,9 +28,8 @@ sys.path.insert(0, str(REPO))
 
 from tracker.evaluate import evaluate  # noqa: E402
 from tracker.vision.face import FaceConfig  # noqa: E402
-from tracker.recording import RecordingReader, RecordingWriter  # noqa: E402
 from tracker.synth.scenes import COVERED_KINDS, FACE_KINDS, NO_FACE_KINDS, scene_kind  # noqa: E402
-from tracker.synth.writer import synthesize  # noqa: E402
+from tracker.synth.writer import repeat_recording, synthesize  # noqa: E402
 
 # Issue 8's targets; the scene kinds are tracker.synth.scenes.SCENES (every one is run).
 TARGETS = {"sigma_mm": 0.10, "max_dev_mm": 0.4, "abs_bias_mm": 1.5, "ok_share": 0.99,
@@ -50,17 +49,6 @@ def peak_rss_mb(cmd: list[str]) -> float:
     out = subprocess.run([sys.executable, "-c", code, *cmd], capture_output=True, text=True,
                          check=True, env=dict(os.environ, PYTHONPATH=str(REPO)))
     return float(out.stdout.strip())
-
-
-def long_copy(src: Path, dst: Path, n_frames: int) -> None:
-    """A long recording made by repeating a short one's frames (rendering 1000s is slow)."""
-    with RecordingReader(src) as r:
-        frames = [(f.depth_mm.copy(), f.truth_height_mm) for f in r.frames()]
-        k, plane = r.header.intrinsics, r.header.table_plane
-    with RecordingWriter(dst, k, table_plane=plane) as w:
-        for i in range(n_frames):
-            d, t = frames[i % len(frames)]
-            w.append(d, i / 30.0, None, t)
 
 
 def main() -> int:
@@ -134,7 +122,7 @@ def main() -> int:
     # Whole-process playback of an uncompressed recording, --fast, start-up included.
     first = first_path
     long = tmp / "long.npz"
-    long_copy(first, long, 3000)
+    repeat_recording(first, long, 3000)
     cmd = [sys.executable, "-m", "tracker", "--source", str(long), "--fast", "--no-zenoh", "--quiet"]
     cpu0 = resource.getrusage(resource.RUSAGE_CHILDREN)
     t0 = time.monotonic()
@@ -149,7 +137,7 @@ def main() -> int:
           f"({1e3 * cpu / 3000:.3f} ms CPU a frame, start-up included)")
 
     short = tmp / "short.npz"
-    long_copy(first, short, 100)
+    repeat_recording(first, short, 100)
     rss_short = peak_rss_mb(cmd[:4] + [str(short)] + cmd[5:])
     rss_long = peak_rss_mb(cmd)
     print(f"peak memory playing 100 frames: {rss_short:.0f} MB; 3000 frames: {rss_long:.0f} MB "

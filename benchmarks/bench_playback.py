@@ -48,21 +48,14 @@ ACQ_KINDS = ("supine", "supine-far-tilted", "scan", "scan-blanket-hand", "seated
 
 def make_recording(path: Path, n_frames: int, kind: str = "supine") -> None:
     """`n_frames` of a 4 s scene, repeated (rendering thousands of frames is slow)."""
-    from tracker.recording import RecordingReader, RecordingWriter
     from tracker.synth.scenes import scene_kind
-    from tracker.synth.writer import synthesize
+    from tracker.synth.writer import repeat_recording, synthesize
 
     opts = scene_kind(kind)
     motion = opts.pop("motion", "step")
     short = path.with_name(f"{kind}-4s.npz")
     synthesize(short, 4.0, motion, seed=zlib.crc32(kind.encode()) % 1000, rgb=False, **opts)
-    with RecordingReader(short) as r:
-        frames = [(f.depth_mm.copy(), f.truth_height_mm) for f in r.frames()]
-        k, plane = r.header.intrinsics, r.header.table_plane
-    with RecordingWriter(path, k, table_plane=plane) as w:
-        for i in range(n_frames):
-            d, t = frames[i % len(frames)]
-            w.append(d, i / 30.0, None, t)
+    repeat_recording(short, path, n_frames)
     short.unlink()
 
 

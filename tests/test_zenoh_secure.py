@@ -53,33 +53,53 @@ def wait_for(pred, timeout_s: float, what: str):
     assert pred(), what
 
 
+def _operator_and_intruder(cfg, sessions: list):
+    """An operator's and an intruder's sessions (appended to `sessions`), and the controller's
+    and the twin's states as the operator hears them: (operator, intruder, lock, ctl, twin)."""
+    lock = threading.Lock()
+    ctl_state: list[dict] = []
+    twin_state: list[dict] = []
+    operator = zenoh.open(zenoh.Config.from_file(str(cfg["operator"])))
+    sessions.append(operator)
+    intruder = zenoh.open(zenoh.Config.from_file(str(cfg["intruder"])))
+    sessions.append(intruder)
+
+    def keep(store):
+        def on(sample):
+            with lock:
+                store.append(json.loads(sample.payload.to_bytes()))
+        return on
+    operator.declare_subscriber("rt/controller/state", keep(ctl_state))
+    operator.declare_subscriber("rt/twin/state", keep(twin_state))
+    return operator, intruder, lock, ctl_state, twin_state
+
+
+def _stop_all(procs, sessions=()):
+    for s in sessions:
+        s.close()
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(15)
+        except subprocess.TimeoutExpired:
+            p.kill()
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(180)
 def test_only_authorised_identities_move_the_setpoint_and_the_valves(secure, tmp_path):
     folder, cfg = secure
     log = open(tmp_path / "procs.log", "w")
-    procs = []
-    sessions = []
-    lock = threading.Lock()
-    ctl_state: list[dict] = []
-    twin_state: list[dict] = []
+    procs, sessions = [], []
     try:
         procs.append(start("--source", str(REPO / "recordings" / "step-320x240.npz"), "--quiet",
                            "--zenoh-config", str(cfg["tracker"]), log=log))
         procs.append(start("twin", "--zenoh-config", str(cfg["twin"]), log=log))
         procs.append(start("controller", "--setpoint-mm", "250", "--valve", "sim:zenoh",
                            "--zenoh-config", str(cfg["controller"]), log=log))
-        operator = zenoh.open(zenoh.Config.from_file(str(cfg["operator"])))
-        intruder = zenoh.open(zenoh.Config.from_file(str(cfg["intruder"])))
-        sessions += [operator, intruder]
-
-        def keep(store):
-            def on(sample):
-                with lock:
-                    store.append(json.loads(sample.payload.to_bytes()))
-            return on
-        operator.declare_subscriber("rt/controller/state", keep(ctl_state))
-        operator.declare_subscriber("rt/twin/state", keep(twin_state))
+        operator, intruder, lock, ctl_state, twin_state = _operator_and_intruder(cfg, sessions)
         # the tracker's heights reach the controller through the access control
         wait_for(lambda: ctl_state and ctl_state[-1]["counts"]["readings"] > 30, 90,
                  f"no heights at the controller: {(tmp_path / 'procs.log').read_text()}")
@@ -113,16 +133,7 @@ def test_only_authorised_identities_move_the_setpoint_and_the_valves(secure, tmp
         assert min(heights) > 244.0                     # no fake 240 mm height was ever used
         assert all(p.poll() is None for p in procs[1:])
     finally:
-        for s in sessions:
-            s.close()
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        _stop_all(procs, sessions)
         log.close()
 
 
@@ -168,19 +179,6 @@ def test_the_generator_refuses_to_overwrite_a_ca(secure):
     assert r.returncode == 2 and "already holds a CA" in r.stderr
 
 
-def _stop_all(procs, sessions=()):
-    for s in sessions:
-        s.close()
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(15)
-        except subprocess.TimeoutExpired:
-            p.kill()
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(240)
 def test_tracker_source_sim_closes_the_loop_with_the_twin_on_the_locked_down_network(secure, tmp_path):
@@ -190,26 +188,13 @@ def test_tracker_source_sim_closes_the_loop_with_the_twin_on_the_locked_down_net
     folder, cfg = secure
     log = open(tmp_path / "procs.log", "w")
     procs, sessions = [], []
-    lock = threading.Lock()
-    ctl_state: list[dict] = []
-    twin_state: list[dict] = []
     try:
         procs.append(start("twin", "--zenoh-config", str(cfg["twin"]), log=log))
         procs.append(start("--source", "sim", "--zenoh-config", str(cfg["tracker"]), "--quiet",
                            "--csv", str(tmp_path / "heights.csv"), log=log))
         procs.append(start("controller", "--setpoint-mm", "250", "--valve", "sim:zenoh",
                            "--zenoh-config", str(cfg["controller"]), log=log))
-        operator = zenoh.open(zenoh.Config.from_file(str(cfg["operator"])))
-        intruder = zenoh.open(zenoh.Config.from_file(str(cfg["intruder"])))
-        sessions += [operator, intruder]
-
-        def keep(store):
-            def on(sample):
-                with lock:
-                    store.append(json.loads(sample.payload.to_bytes()))
-            return on
-        operator.declare_subscriber("rt/controller/state", keep(ctl_state))
-        operator.declare_subscriber("rt/twin/state", keep(twin_state))
+        operator, intruder, lock, ctl_state, twin_state = _operator_and_intruder(cfg, sessions)
 
         def procs_log() -> str:
             return (tmp_path / "procs.log").read_text()

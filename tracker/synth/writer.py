@@ -9,7 +9,7 @@ from typing import Callable
 import numpy as np
 
 from ..errors import InputError
-from ..recording import RecordingWriter
+from ..recording import RecordingReader, RecordingWriter
 from .motion import get_motion
 from .rig import HeadPose, KinectRig
 
@@ -113,3 +113,15 @@ def synthesize(out_path: str | os.PathLike, seconds: float = 10.0, motion: str =
         raise
     writer.close()
     return Path(out_path)
+
+
+def repeat_recording(src: str | os.PathLike, dst: str | os.PathLike, n_frames: int) -> None:
+    """A long recording at `dst`: `src`'s depth frames (and truth heights) repeated to `n_frames`
+    at 30 Hz, uncompressed, no colour (rendering thousands of frames is slow; benchmarks)."""
+    with RecordingReader(src) as r:
+        frames = [(f.depth_mm.copy(), f.truth_height_mm) for f in r.frames()]
+        k, plane = r.header.intrinsics, r.header.table_plane
+    with RecordingWriter(dst, k, table_plane=plane) as w:
+        for i in range(n_frames):
+            d, t = frames[i % len(frames)]
+            w.append(d, i / 30.0, None, t)
