@@ -14,6 +14,8 @@ from ..recording import Intrinsics
 # judge a fit's residual against the noise a correct fit would show at that depth.
 _FB_PX_MM = 580.0 * 75.0
 _DISPARITY_SIGMA_PX = 0.09
+# Depth comes in whole millimetres (uint16 mm).
+_DEPTH_STEP_MM = 1.0
 
 
 @dataclass(frozen=True)
@@ -22,9 +24,10 @@ class PoseConfig:
 
     face_radius_mm: float = 110.0      # the face: surface within this of the nose tip ...
     face_depth_mm: float = 90.0        # ... and at most this far behind it along the view
-    target_points: int = 5000          # live points per frame (the crop is subsampled to this)
+    fine_points: int = 10000           # live face points of the fine iterations at most (every
+                                       # pixel of a far face, every 2nd of a near one)
+    coarse_points: int = 1000          # ... and of the coarse ones (a share of those)
     max_iterations: int = 12           # coarse iterations at most (then the fine ones)
-    coarse_subsample: int = 4          # the coarse iterations use every 4th live point
     fine_iterations: int = 1
     converged_mm: float = 0.005        # an update smaller than this (and the angle below): done
     converged_deg: float = 0.002
@@ -38,7 +41,7 @@ class PoseConfig:
     max_step_deg: float = 12.0
     start_deg: float = 9.0             # acquisition also starts from +-this about each axis
     lost_after_s: float = 1.0          # no good fit for this long: `lost`
-    filter_accel: float = 30.0         # the pose filter's head acceleration, mm/s^2 and deg/s^2
+    filter_jerk: float = 30.0          # the pose filter's head jerk, mm/s^3 and deg/s^3
                                        # (0: no filter, every pose is the frame's own fit)
 
 
@@ -168,10 +171,14 @@ class ReferenceSurface:
         self.tip_camera_mm = np.asarray(tip_camera_mm, dtype=np.float64)
         self.table_plane = np.asarray(table_plane, dtype=np.float64)
         # One frame's depth noise on the face, mm (measured over the capture, else the Kinect
-        # model's); a correct fit's residual sigma is that of a frame against the average.
+        # model's); a correct fit's residual sigma is that of a frame against the average,
+        # plus the rounding to whole millimetres: a still head's frames share most of theirs
+        # (a near face's noise is well under 1 mm), so the capture's frame-to-frame noise
+        # misses it, but a frame at another pose rounds afresh against the average.
         self.n_frames = int(n_frames)
         self.noise_mm = float(noise_mm) if noise_mm else expected_sigma_mm(float(self.tip_camera_mm[2]))
-        self.fit_sigma_mm = self.noise_mm * math.sqrt(1.0 + 1.0 / max(self.n_frames, 1))
+        self.fit_sigma_mm = math.sqrt(self.noise_mm ** 2 * (1.0 + 1.0 / max(self.n_frames, 1))
+                                      + _DEPTH_STEP_MM ** 2 / 12.0)
         self.model_sigma_mm = expected_sigma_mm(float(self.tip_camera_mm[2]))
         self.normals = _normals(z, k)
         # Bilinear gathers read one row of a (H*W, 4) table: the 2x2 block's depths from each
@@ -190,31 +197,38 @@ class ReferenceSurface:
         edge = np.zeros((h, w), bool)
         edge[0, :] = edge[-1, :] = edge[:, 0] = edge[:, -1] = True
         blocks[edge.ravel()] = np.nan
-        self._blocks = np.ascontiguousarray(blocks)
-        self._nflat = np.where(ok[..., None], self.normals, 0.0).astype(np.float32).reshape(-1, 3)
+        # ... and the block's normal (the mean of its corners', renormalised): one gather
+        # per point reads both.
+        npad = np.zeros((h + 1, w + 1, 3), np.float32)
+        npad[:h, :w] = np.where(ok[..., None], self.normals, 0.0)
+        nb = (npad[:h, :w] + npad[:h, 1:] + npad[1:, :w] + npad[1:, 1:]).reshape(-1, 3)
+        with np.errstate(invalid="ignore", divide="ignore"):
+            nb /= np.linalg.norm(nb, axis=1, keepdims=True)
+        nb[~np.isfinite(nb).all(axis=1)] = 0.0
+        table = np.zeros((h * w, 8), np.float32)
+        table[:, :4] = blocks
+        table[:, 4:7] = nb
+        self._table = np.ascontiguousarray(table)
         self.n_face_px = int(ok.sum())
         self._kmat = np.array([[k.fx, 0.0, k.cx], [0.0, k.fy, k.cy]], dtype=np.float32)
 
     def lookup(self, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """For camera points q (N, 3) float32: the reference depth (N,) along each one's ray
-        (NaN where there is none) and the reference normal (N, 3) at the nearest pixel."""
+        (NaN where there is none) and the reference normal (N, 3) there (its 2x2 block's)."""
         k = self.k
         qz = q[:, 2]
         # Points behind the camera (only a wild estimate puts them there) land off the image.
-        uv = (q @ self._kmat.T) / np.maximum(qz, 1e-3)[:, None]
-        # Outside the image: clipped onto the NaN border of the padded table.
+        uv = (q @ self._kmat.T) / np.maximum(qz, np.float32(1e-3))[:, None]
+        # Outside the image: clipped onto the NaN border of the table.
         np.clip(uv[:, 0], 0.0, k.width - 1.001, out=uv[:, 0])
         np.clip(uv[:, 1], 0.0, k.height - 1.001, out=uv[:, 1])
-        i0 = uv.astype(np.intp)
-        f = uv - i0
-        flat = i0[:, 1] * k.width + i0[:, 0]
-        b = self._blocks[flat]
+        i0 = uv.astype(np.int32)
+        f = uv - i0.astype(np.float32)
+        b = self._table[i0[:, 1] * k.width + i0[:, 0]]
         fu, fv = f[:, 0], f[:, 1]
         top = b[:, 0] + fu * (b[:, 1] - b[:, 0])
         bot = b[:, 2] + fu * (b[:, 3] - b[:, 2])
-        zr = top + fv * (bot - top)
-        near = flat + (fv >= 0.5) * k.width + (fu >= 0.5)
-        return zr, self._nflat[np.minimum(near, self._nflat.shape[0] - 1)]
+        return top + fv * (bot - top), b[:, 4:7]
 
 
 def _normals(z: np.ndarray, k: Intrinsics, r: int = 2) -> np.ndarray:
@@ -273,10 +287,18 @@ class LivePoints:
     step: int
 
 
+def live_step(ref: "ReferenceSurface", cfg: PoseConfig) -> int:
+    """The pixel step that leaves at most about `cfg.fine_points` of the face (the reference's
+    count of face pixels tells how many there are at every pixel)."""
+    return max(1, int(math.ceil(math.sqrt(ref.n_face_px / max(cfg.fine_points, 1)) - 1e-9)))
+
+
 def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float], tip_z_mm: float,
-                cfg: PoseConfig, box_mm: float | None = None) -> LivePoints:
-    """Sample the live face around a tip pixel: a box of side 2 `face_radius_mm` (at the tip's
-    depth), every `step`-th pixel so that about `target_points` remain, cut to the face."""
+                cfg: PoseConfig, step: int = 1, box_mm: float | None = None,
+                tip_xyz_mm: np.ndarray | None = None) -> LivePoints:
+    """Sample the live face around a tip pixel: a box of side 2.2 `face_radius_mm` (at the
+    tip's depth), every `step`-th pixel, cut to the depths a face can have (and to the sphere
+    a face fills around the tip `tip_xyz_mm` (3,) camera mm, when given)."""
     half_mm = box_mm if box_mm is not None else cfg.face_radius_mm * 1.1
     half = int(math.ceil(half_mm * k.fx / max(tip_z_mm, 300.0)))
     u0, v0 = int(round(tip_uv[0])), int(round(tip_uv[1]))
@@ -284,17 +306,20 @@ def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float]
     y0, y1 = max(0, v0 - half), min(k.height, v0 + half + 1)
     if x1 - x0 < 4 or y1 - y0 < 4:
         return LivePoints(np.zeros((0, 3)), 1)
-    area = (x1 - x0) * (y1 - y0) * 0.6  # the face fills about 60 % of its box
-    step = max(1, int(round(math.sqrt(area / cfg.target_points))))
-    z = depth_mm[y0:y1:step, x0:x1:step].astype(np.float64)
-    vv, uu = np.nonzero((z > 0) & (z < tip_z_mm + cfg.face_depth_mm + 20.0) & (z > tip_z_mm - 60.0))
-    zz = z[vv, uu]
-    uu = uu * step + x0
-    vv = vv * step + y0
-    pts = np.empty((zz.size, 3))
-    pts[:, 0] = (uu - k.cx) / k.fx * zz
-    pts[:, 1] = (vv - k.cy) / k.fy * zz
+    step = max(1, int(step))
+    z = depth_mm[y0:y1:step, x0:x1:step]
+    lo, hi = tip_z_mm - 60.0, tip_z_mm + cfg.face_depth_mm + 20.0
+    vv, uu = np.nonzero((z > lo) & (z < hi))
+    zz = z[vv, uu].astype(np.float32)
+    pts = np.empty((zz.size, 3), np.float32)
+    pts[:, 0] = (uu * step + (x0 - k.cx)).astype(np.float32) * (zz * np.float32(1.0 / k.fx))
+    pts[:, 1] = (vv * step + (y0 - k.cy)).astype(np.float32) * (zz * np.float32(1.0 / k.fy))
     pts[:, 2] = zz
+    if tip_xyz_mm is not None:
+        # Only what can be the face: within its radius of the tip (and a frame's move more).
+        c = np.asarray(tip_xyz_mm, np.float32)
+        r2 = np.float32((cfg.face_radius_mm + 15.0) ** 2)
+        pts = pts[np.einsum("ij,ij->i", pts - c, pts - c) <= r2]
     return LivePoints(pts, step)
 
 
@@ -353,7 +378,7 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
     image and compared with the surface there, along its ray and normal. O(N) numpy, no
     search tree. Tukey weights drop hands, hair and a moving mouth.
 
-    Coarse to fine: iterations on every `cfg.coarse_subsample`-th point until they settle,
+    Coarse to fine: iterations on about `cfg.coarse_points` of the points until they settle,
     then at most `cfg.fine_iterations` on all of them (`subsample` thins both)."""
     p_all = np.ascontiguousarray(live.points[::subsample], dtype=np.float32)
     r = ref_from_live[:3, :3].copy()
@@ -361,10 +386,10 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
     n_iter = max_iterations or cfg.max_iterations
     conv_rad = math.radians(cfg.converged_deg)
     zsig = ref.model_sigma_mm
-    c_sub = max(1, cfg.coarse_subsample)
+    c_sub = max(1, int(math.ceil(p_all.shape[0] / max(cfg.coarse_points, 30))))
     stages = [(p_all, n_iter, 1.0)]
-    if c_sub > 1 and p_all.shape[0] >= 30 * c_sub:
-        stages = [(p_all[::c_sub], n_iter, 4.0), (p_all, cfg.fine_iterations, 1.0)]
+    if c_sub > 1 and cfg.fine_iterations > 0:
+        stages = [(p_all[::c_sub], n_iter, 20.0), (p_all, cfg.fine_iterations, 1.0)]
     it = 0
     d = w = np.zeros(0, np.float32)
     valid = np.zeros(0, bool)
@@ -397,59 +422,79 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
 # -- the pose filter ---------------------------------------------------------------------------
 
 class PoseFilter:
-    """A constant-velocity (alpha-beta) filter per axis of the six pose values, whose gain
-    follows each axis's own measurement noise: Kalata's tracking index from the head's
-    acceleration `accel` and the noise, estimated online from second differences of the raw
-    poses (smooth motion leaves them to the noise). A quiet axis (the height) is barely
-    smoothed, a noisy one (lateral, at a far camera) more. An innovation beyond 5 noise
-    sigmas is a real move: that axis jumps to the measurement at once."""
+    """A constant-acceleration Kalman filter per axis of the six pose values (position,
+    velocity and acceleration; the head's jerk, `jerk` per axis, is the process noise), whose
+    gain follows each axis's own measurement noise, estimated online from second differences
+    of the raw poses (smooth motion leaves them to the noise). A quiet axis (the height) is
+    barely smoothed, a noisy one (lateral, at a far camera) more. Modelling the acceleration,
+    not only the velocity, lets a smoothly moving head be followed without lag under heavier
+    smoothing. An innovation beyond 5 noise sigmas is a real move: that axis jumps to the
+    measurement at once."""
 
     GATE_SIGMAS = 5.0
     MAX_GAP_S = 0.2
+    # The spread, per axis and second, of a (re)started axis's velocity and acceleration:
+    # wide, so that the first frames after a start follow the measurements.
+    START_SPEED = 30.0
+    START_ACCEL = 300.0
 
-    def __init__(self, accel: float):
-        self.accel = float(accel)
+    def __init__(self, jerk: float):
+        self.jerk = float(jerk)
         self.reset()
 
     def reset(self) -> None:
-        self._x: np.ndarray | None = None
-        self._v = np.zeros(6)
+        self._x: np.ndarray | None = None       # (3, 6): position, velocity, acceleration
+        self._p: np.ndarray | None = None       # (6, 3, 3) their covariance per axis
         self._t: float | None = None
         self._raw: list[np.ndarray] = []
         self._abs_d2: np.ndarray | None = None
         self._n_d2 = 0
 
+    def _restart(self, z: np.ndarray, var: np.ndarray, axes: np.ndarray) -> None:
+        self._x[:, axes] = 0.0
+        self._x[0, axes] = z[axes]
+        self._p[axes] = 0.0
+        self._p[axes, 0, 0] = var[axes]
+        self._p[axes, 1, 1] = self.START_SPEED ** 2
+        self._p[axes, 2, 2] = self.START_ACCEL ** 2
+
     def update(self, z: np.ndarray, t_s: float) -> np.ndarray:
         """The filtered pose (6,) after the raw measurement z (6,) at t_s."""
         z = np.asarray(z, dtype=np.float64)
-        if self._x is None or self._t is None or not 0 < t_s - self._t <= self.MAX_GAP_S:
+        if self._t is None or not 0 < t_s - self._t <= self.MAX_GAP_S:
             self.reset()
-            self._x, self._t = z.copy(), t_s
+            self._t = t_s
             self._raw = [z]
             return z.copy()
         dt = t_s - self._t
+        self._t = t_s
         self._raw = (self._raw + [z])[-3:]
         if len(self._raw) == 3:
             d2 = np.abs(self._raw[2] - 2.0 * self._raw[1] + self._raw[0])
             self._n_d2 = min(self._n_d2 + 1, 60)
             self._abs_d2 = d2 if self._abs_d2 is None else self._abs_d2 + (d2 - self._abs_d2) / self._n_d2
         if self._abs_d2 is None or self._n_d2 < 5:
-            self._x, self._t = z.copy(), t_s   # not yet a noise estimate: pass through
-            return z.copy()
+            return z.copy()   # not yet a noise estimate: pass through
         # Mean |second difference| of white noise sigma s is sqrt(6) s sqrt(2 / pi).
         sv = np.maximum(self._abs_d2 / (math.sqrt(6.0) * math.sqrt(2.0 / math.pi)), 1e-3)
-        lam = self.accel * dt * dt / sv
-        r = (4.0 + lam - np.sqrt(8.0 * lam + lam * lam)) / 4.0
-        alpha = 1.0 - r * r
-        beta = 2.0 * (2.0 - alpha) - 4.0 * np.sqrt(1.0 - alpha)
-        xp = self._x + self._v * dt
-        inn = z - xp
-        x = xp + alpha * inn
-        v = self._v + beta / dt * inn
+        var = sv * sv
+        if self._x is None:
+            self._x = np.zeros((3, 6))
+            self._p = np.zeros((6, 3, 3))
+            self._restart(z, var, np.ones(6, bool))
+            return z.copy()
+        f = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
+        g = np.array([dt ** 3 / 6.0, 0.5 * dt * dt, dt])
+        x = f @ self._x
+        p = f @ self._p @ f.T + (self.jerk ** 2) * np.outer(g, g)
+        inn = z - x[0]
+        gain = p[:, :, 0] / (p[:, 0, 0] + var)[:, None]            # (6, 3)
+        self._x = x + (gain * inn[:, None]).T
+        self._p = p - gain[:, :, None] * p[:, 0, None, :]
         jump = np.abs(inn) > self.GATE_SIGMAS * sv
-        x[jump], v[jump] = z[jump], 0.0
-        self._x, self._v, self._t = x, v, t_s
-        return x.copy()
+        if np.any(jump):
+            self._restart(z, var, jump)
+        return self._x[0].copy()
 
 
 # -- the pose tracker --------------------------------------------------------------------------
@@ -480,7 +525,7 @@ class PoseTracker:
         self.counts = {"ok": 0, "held": 0, "lost": 0, "acquisitions": 0}
         self.last_fit: Fit | None = None
         self.last_live: LivePoints | None = None
-        self.filter = PoseFilter(self.cfg.filter_accel) if self.cfg.filter_accel > 0 else None
+        self.filter = PoseFilter(self.cfg.filter_jerk) if self.cfg.filter_jerk > 0 else None
 
     def reset(self, reference: ReferenceSurface) -> None:
         """A new reference: forget the track."""
@@ -548,7 +593,8 @@ class PoseTracker:
         return None if p is None else (uv, p)
 
     def _live(self, depth_mm: np.ndarray, seed) -> LivePoints | None:
-        live = live_points(depth_mm, self.ref.k, seed[0], float(seed[1][2]), self.cfg)
+        live = live_points(depth_mm, self.ref.k, seed[0], float(seed[1][2]), self.cfg,
+                           live_step(self.ref, self.cfg), tip_xyz_mm=seed[1])
         self.last_live = live
         return live if live.points.shape[0] >= 50 else None
 
