@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from tracker.calibration import Calibration
-from tracker.recording import Frame, RecordingReader
+from tracker.recording import Frame, Intrinsics, RecordingReader
 from tracker.synth import HeadPose, KinectRig
 from tracker.vision import pose as P
 from tracker.vision.pipeline import HeightTracker
@@ -215,3 +215,68 @@ def test_the_pose_filter_quiets_noise_but_passes_a_real_move_at_once():
     # A gap in the frames starts it afresh: the first value after it is the measurement.
     z = np.arange(6.0)
     np.testing.assert_array_equal(f.update(z, 130 / 30), z)
+
+
+def test_the_pose_filter_follows_a_steadily_accelerating_head_without_lag():
+    """A constant-acceleration model: a head speeding up steadily is followed with no lag,
+    however much the noise is smoothed (a constant-velocity filter trails it by a T^2 / beta)."""
+    rng = np.random.default_rng(1)
+    f = P.PoseFilter(30.0)
+    accel = np.array([20.0, 0.0, 10.0, 0.0, 20.0, 0.0])      # mm/s^2 and deg/s^2
+    noise = np.array([0.2, 0.2, 0.05, 0.1, 0.1, 0.1])
+    t = np.arange(120) / 30.0
+    truth = 0.5 * accel[None, :] * t[:, None] ** 2
+    out = np.array([f.update(truth[i] + rng.normal(0.0, noise), t[i]) for i in range(len(t))])
+    err = (out - truth)[60:]                                    # the last 2 s, 40 mm/s by then
+    assert np.all(np.abs(err.mean(axis=0)) < 0.3 * noise), err.mean(axis=0)
+    assert np.all(err.std(axis=0)[[0, 1, 4]] < 0.7 * noise[[0, 1, 4]]), err.std(axis=0)
+
+
+def test_the_reference_lookup_is_exact_on_a_plane():
+    """Depth along each ray (bilinear) and the normal there, on a tilted plane's depth map."""
+    k = Intrinsics(580.0, 580.0, 319.5, 239.5, 640, 480)
+    n = np.array([0.3, -0.2, -1.0])
+    n /= np.linalg.norm(n)
+    d0 = 700.0                                                  # plane n . p = -d0
+    u = (np.arange(640) - k.cx) / k.fx
+    v = (np.arange(480) - k.cy) / k.fy
+    ray_n = n[0] * u[None, :] + n[1] * v[:, None] + n[2]
+    depth = (-d0 / ray_n).astype(np.float32)
+    ref = P.ReferenceSurface(depth, k, np.array([0.0, 0.0, 700.0]), np.array([0.0, 0.0, -1.0, 1000.0]))
+    rng = np.random.default_rng(0)
+    uu, vv = rng.uniform(100, 540, 500), rng.uniform(100, 380, 500)
+    z = -d0 / (n[0] * (uu - k.cx) / k.fx + n[1] * (vv - k.cy) / k.fy + n[2])
+    q = np.stack([(uu - k.cx) / k.fx * z, (vv - k.cy) / k.fy * z, z], axis=1).astype(np.float32)
+    q *= rng.uniform(0.95, 1.05, (500, 1)).astype(np.float32)   # off the surface along the ray
+    zr, nrm = ref.lookup(q)
+    # Bilinear on a plane's depth map is exact up to its curvature in depth (1/Z is linear).
+    np.testing.assert_allclose(zr, z, rtol=2e-5)
+    np.testing.assert_allclose(nrm, np.broadcast_to(n, nrm.shape), atol=2e-3)
+
+
+@pytest.mark.timeout(120)
+def test_at_the_kinect_near_limit_a_moved_head_is_a_good_fit():
+    """Nose at 405 mm: the depth's rounding to whole millimetres, which a still capture's
+    frames share, is part of a correct fit's residual; a moved head's fit is not refused."""
+    rig = KinectRig(seed=6, camera_height_mm=650.0)
+    k = rig.intrinsics
+    calib = Calibration(rig.table_plane, "rig")
+    ht = HeightTracker(k, calib)
+    depths, tips = [], []
+    for i in range(10):
+        d, _, _ = rig.render(HeadPose(), colour=False)
+        depths.append(d)
+        tips.append(ht.process(Frame(i, i / 30, d)).tip_uv)
+    ref = P.average_surface(depths, k, tips, rig.table_plane)
+    rest = rig.camera_from_head(HeadPose())
+    for pose in (HeadPose(lift_mm=-12.0, pitch_deg=5.0, roll_deg=-5.0),
+                 HeadPose(tx_mm=10.0, slide_mm=-10.0, lift_mm=-10.0, yaw_deg=5.0, pitch_deg=-5.0)):
+        tracker = P.PoseTracker(ref)
+        d, _, _ = rig.render(pose, colour=False)
+        res = tracker.process(d, 0.0, HeightTracker(k, calib).process(Frame(0, 0.0, d)).tip_uv)
+        assert res.status == "ok", res.reason
+        assert res.fit.sigma_mm < 0.85 * tracker._sigma_limit(), (res.fit.sigma_mm, tracker._sigma_limit())
+        truth = P.motion_to_table(rig.camera_from_head(pose) @ P.inverse(rest), ref.tip_camera_mm,
+                                  ref.table_plane).as_array()
+        err = res.values.as_array() - truth
+        assert np.all(np.abs(err[:3]) < 0.4) and np.all(np.abs(err[3:]) < 0.3), err
