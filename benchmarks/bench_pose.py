@@ -164,6 +164,10 @@ def main() -> int:
             for line in fig.lines():
                 if line.startswith(("pose error", "  ")):
                     print("   " + line)
+            if fig.ok_frames > 2:
+                # A sigma from n frames of white error is itself uncertain by 1 / sqrt(2 (n - 1)).
+                print(f"   (each sigma from {fig.ok_frames} poses: +-{100 / np.sqrt(2 * (fig.ok_frames - 1)):.0f} % "
+                      "one standard error)")
             print("   targets: " + ("met" if not fails else "NOT met: " + ", ".join(fails)))
             wall_ok &= fig.register_p50_ms <= TARGETS["p50_ms"] and fig.register_p99_ms <= TARGETS["p99_ms"]
             cpu_ok &= (fig.register_cpu_p50_ms <= TARGETS["p50_ms"]

@@ -309,17 +309,23 @@ def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float]
     step = max(1, int(step))
     z = depth_mm[y0:y1:step, x0:x1:step]
     lo, hi = tip_z_mm - 60.0, tip_z_mm + cfg.face_depth_mm + 20.0
-    vv, uu = np.nonzero((z > lo) & (z < hi))
-    zz = z[vv, uu].astype(np.float32)
-    pts = np.empty((zz.size, 3), np.float32)
-    pts[:, 0] = (uu * step + (x0 - k.cx)).astype(np.float32) * (zz * np.float32(1.0 / k.fx))
-    pts[:, 1] = (vv * step + (y0 - k.cy)).astype(np.float32) * (zz * np.float32(1.0 / k.fy))
-    pts[:, 2] = zz
+    keep = (z > lo) & (z < hi)
+    zf = z.astype(np.float32)
+    ux = ((np.arange(x0, x1, step) - k.cx) / k.fx).astype(np.float32)
+    vy = ((np.arange(y0, y1, step) - k.cy) / k.fy).astype(np.float32)
+    xs = zf * ux[None, :]
+    ys = zf * vy[:, None]
     if tip_xyz_mm is not None:
         # Only what can be the face: within its radius of the tip (and a frame's move more).
-        c = np.asarray(tip_xyz_mm, np.float32)
-        r2 = np.float32((cfg.face_radius_mm + 15.0) ** 2)
-        pts = pts[np.einsum("ij,ij->i", pts - c, pts - c) <= r2]
+        cx, cy, cz = (np.float32(c) for c in tip_xyz_mm)
+        d2 = np.square(xs - cx)
+        d2 += np.square(ys - cy)
+        d2 += np.square(zf - cz)
+        keep &= d2 <= np.float32((cfg.face_radius_mm + 15.0) ** 2)
+    pts = np.empty((int(np.count_nonzero(keep)), 3), np.float32)
+    pts[:, 0] = xs[keep]
+    pts[:, 1] = ys[keep]
+    pts[:, 2] = zf[keep]
     return LivePoints(pts, step)
 
 
