@@ -24,8 +24,8 @@ class PoseConfig:
 
     face_radius_mm: float = 110.0      # the face: surface within this of the nose tip ...
     face_depth_mm: float = 90.0        # ... and at most this far behind it along the view
-    fine_points: int = 10000           # live face points of the fine iterations at most (every
-                                       # pixel of a far face, every 2nd of a near one)
+    fine_points: int = 7000            # live face points of the fine iterations (of every pixel
+                                       # of a far face, every 2nd of a near one)
     coarse_points: int = 1000          # ... and of the coarse ones (a share of those)
     max_iterations: int = 12           # coarse iterations at most (then the fine ones)
     fine_iterations: int = 1
@@ -281,24 +281,27 @@ class Fit:
 
 @dataclass
 class LivePoints:
-    """Live face points (N, 3) camera mm, and the pixel step they were sampled at."""
+    """Live face points (N, 3) camera mm, the pixel step they were sampled at, and the share of
+    that sampling's points they are (1: all of them)."""
 
     points: np.ndarray
     step: int
+    share: float = 1.0
 
 
 def live_step(ref: "ReferenceSurface", cfg: PoseConfig) -> int:
-    """The pixel step that leaves at most about `cfg.fine_points` of the face (the reference's
-    count of face pixels tells how many there are at every pixel)."""
-    return max(1, int(math.ceil(math.sqrt(ref.n_face_px / max(cfg.fine_points, 1)) - 1e-9)))
+    """The pixel step that leaves about `cfg.fine_points` of the face (the reference's count of
+    face pixels tells how many there are at every pixel); `live_points` thins the rest."""
+    return max(1, int(round(math.sqrt(ref.n_face_px / max(cfg.fine_points, 1)))))
 
 
 def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float], tip_z_mm: float,
                 cfg: PoseConfig, step: int = 1, box_mm: float | None = None,
-                tip_xyz_mm: np.ndarray | None = None) -> LivePoints:
+                tip_xyz_mm: np.ndarray | None = None, max_points: int | None = None) -> LivePoints:
     """Sample the live face around a tip pixel: a box of side 2.2 `face_radius_mm` (at the
     tip's depth), every `step`-th pixel, cut to the depths a face can have (and to the sphere
-    a face fills around the tip `tip_xyz_mm` (3,) camera mm, when given)."""
+    a face fills around the tip `tip_xyz_mm` (3,) camera mm, when given); evenly thinned to
+    `max_points` when there are more."""
     half_mm = box_mm if box_mm is not None else cfg.face_radius_mm * 1.1
     half = int(math.ceil(half_mm * k.fx / max(tip_z_mm, 300.0)))
     u0, v0 = int(round(tip_uv[0])), int(round(tip_uv[1]))
@@ -326,6 +329,11 @@ def live_points(depth_mm: np.ndarray, k: Intrinsics, tip_uv: tuple[float, float]
     pts[:, 0] = xs[keep]
     pts[:, 1] = ys[keep]
     pts[:, 2] = zf[keep]
+    n = pts.shape[0]
+    if max_points is not None and n > 1.1 * max_points:
+        # Spatially correlated noise: every pixel of a far face gives little more than a good
+        # share of them (evenly spread), at a cost that grows with the count.
+        return LivePoints(pts[np.linspace(0, n - 1, max_points).astype(np.intp)], step, max_points / n)
     return LivePoints(pts, step)
 
 
@@ -395,6 +403,8 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
     c_sub = max(1, int(math.ceil(p_all.shape[0] / max(cfg.coarse_points, 30))))
     stages = [(p_all, n_iter, 1.0)]
     if c_sub > 1 and cfg.fine_iterations > 0:
+        # The coarse points settle to 20 times the fine tolerance (0.1 mm, 0.04 deg): closer
+        # is their own noise, which the fine iteration on all the points then removes.
         stages = [(p_all[::c_sub], n_iter, 20.0), (p_all, cfg.fine_iterations, 1.0)]
     it = 0
     d = w = np.zeros(0, np.float32)
@@ -419,7 +429,7 @@ def register(ref: ReferenceSurface, live: LivePoints, ref_from_live: np.ndarray,
     n_in = int(np.count_nonzero(inl))
     sw = float(w.sum())
     rms = float(np.sqrt(float(np.dot(w, d * d)) / max(sw, 1e-9))) if n_in else float("inf")
-    per_px = float(live.step ** 2 * subsample)
+    per_px = float(live.step ** 2 * subsample) / live.share
     overlap = min(1.0, n_in * per_px / max(ref.n_face_px, 1))
     return Fit(rigid(r, t), rms, sigma, float(overlap), n_in, it, sw * per_px,
                p, np.where(valid, d, np.nan))
@@ -600,7 +610,8 @@ class PoseTracker:
 
     def _live(self, depth_mm: np.ndarray, seed) -> LivePoints | None:
         live = live_points(depth_mm, self.ref.k, seed[0], float(seed[1][2]), self.cfg,
-                           live_step(self.ref, self.cfg), tip_xyz_mm=seed[1])
+                           live_step(self.ref, self.cfg), tip_xyz_mm=seed[1],
+                           max_points=self.cfg.fine_points)
         self.last_live = live
         return live if live.points.shape[0] >= 50 else None
 
