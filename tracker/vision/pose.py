@@ -24,7 +24,7 @@ class PoseConfig:
 
     face_radius_mm: float = 110.0      # the face: surface within this of the nose tip ...
     face_depth_mm: float = 90.0        # ... and at most this far behind it along the view
-    fine_points: int = 7000            # live face points of the fine iterations (of every pixel
+    fine_points: int = 5000            # live face points of the fine iterations (of every pixel
                                        # of a far face, every 2nd of a near one)
     coarse_points: int = 1000          # ... and of the coarse ones (a share of those)
     max_iterations: int = 12           # coarse iterations at most (then the fine ones)
