@@ -246,7 +246,7 @@ class TipHeight:
         self._last_d: float | None = None
 
     def _rigid_fit(self, res_h: np.ndarray, known: np.ndarray, use: np.ndarray,
-                   px_per_mm: float) -> float | None:
+                   px_per_mm: float, z_mm: float = 1e9) -> float | None:
         """Height change mm at the tip from a least-squares small rigid motion of the
         reference shape f onto this frame (point to plane, linearised): res = t_z
         + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip, on a
@@ -272,7 +272,8 @@ class TipHeight:
         fc = f[at] - f[r, r]
         step_mm = np.float32(st / px_per_mm)
         yy, xx = (g * step_mm for g in _grid(n))
-        cols = np.stack((np.ones_like(fc), yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
+        mag = 1.0 + (xx * fx + yy * fy) / np.float32(self._g_mean * z_mm)
+        cols = np.stack((mag, yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
         cols = cols.astype(np.float64)
         res = res_h[at].ravel().astype(np.float64)
         coef = None
@@ -341,13 +342,22 @@ class TipHeight:
                     break
             else:
                 return None
-            d_h = self._rigid_fit(res_h, known, use, px_per_mm) if c.rigid else None
+            d_h = self._rigid_fit(res_h, known, use, px_per_mm, self.tip_z or tip_z_mm) if c.rigid else None
             if d_h is None:
                 d_h = float(res_h[use].mean())
             # The reference follows the face's shape (a slow turn) but not its displacement.
             upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
             n = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
-            self.ref_h += np.where(upd, (h - d_h - self.ref_h) / n, np.float32(0))
+            f, okf = self.ref_h, self.ref_n > 0
+            xg = np.zeros_like(f)
+            both = okf[:, 2:] & okf[:, :-2]
+            rr = np.arange(-r, r + 1, dtype=np.float32)
+            xg[:, 1:-1] += np.where(both, (f[:, 2:] - f[:, :-2]) * 0.5, 0) * rr[None, 1:-1]
+            both = okf[2:] & okf[:-2]
+            xg[1:-1] += np.where(both, (f[2:] - f[:-2]) * 0.5, 0) * rr[1:-1, None]
+            zref = self.tip_z or tip_z_mm
+            magf = 1.0 + xg / np.float32(self._g_mean * zref)
+            self.ref_h += np.where(upd, (h - d_h * magf - self.ref_h) / n, np.float32(0))
             self.ref_n = np.where(upd, n, self.ref_n)
         # h = g Z + d per pixel: a displacement d_h in height is d_h / g in depth.
         d_z = d_h / self._g_mean
