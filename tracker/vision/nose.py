@@ -27,55 +27,94 @@ class NoseConfig:
 class TipFix:
     u: float            # subpixel column of the tip
     v: float
-    z_mm: float         # the tip's depth: the minimum of the fitted quadratic
+    z_mm: float         # the tip's depth: the extremum of the fitted cap
     peak_mm: float      # how far it stands out of the 25 mm ring (`ring_peak`), NaN when unknown
+    cap: "_Cap | None" = None   # the fitted cap, to read the tip's depth at a nearby point
+
+    def depth_at(self, u: float, v: float) -> float:
+        """The fitted cap's depth mm at pixel (u, v) (within its disc; else the tip's)."""
+        if self.cap is None:
+            return self.z_mm
+        return self.cap.depth_at(u, v)
+
+
+@dataclass(frozen=True)
+class _Cap:
+    """A quadratic z = c . (1, x, y, x^2, xy, y^2) fitted around a subpixel centre, with
+    x = (u - cu) / a, y = (v - cv) / a; z is depth along the face's backward direction, so
+    depth is z / w (`w_at`)."""
+
+    cu: float
+    cv: float
+    a: float
+    c: tuple[float, ...]
+    w_coef: tuple[float, float, float] | None   # w = A u + B v + C = -n . ray (None: w = 1)
+
+    def z_at(self, u: float, v: float) -> float:
+        x, y = (u - self.cu) / self.a, (v - self.cv) / self.a
+        c = self.c
+        return c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * x * y + c[5] * y * y
+
+    def w_at(self, u: float, v: float) -> float:
+        if self.w_coef is None:
+            return 1.0
+        a, b, c = self.w_coef
+        return a * u + b * v + c
+
+    def depth_at(self, u: float, v: float) -> float:
+        x, y = (u - self.cu) / self.a, (v - self.cv) / self.a
+        if x * x + y * y > 1.0:
+            u, v = self.cu, self.cv
+        return self.z_at(u, v) / self.w_at(u, v)
 
 
 _EYE6 = 1e-9 * np.eye(6)
 
 
 @lru_cache(maxsize=32)
-def _quad_design(ri: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Integer offsets (P,) dy, dx of a (2 ri + 1)^2 window and its quadratic design (P, 6)."""
+def _offsets(ri: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integer row and column offsets (P,) float64 of a (2 ri + 1)^2 window."""
     dy, dx = np.mgrid[-ri:ri + 1, -ri:ri + 1]
-    dy, dx = dy.ravel().astype(np.float64), dx.ravel().astype(np.float64)
-    x, y = dx / ri, dy / ri
-    return dy, dx, np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    return dy.ravel().astype(np.float64), dx.ravel().astype(np.float64)
 
 
-def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
-                   r: float, w: np.ndarray | None = None) -> tuple[float, float, float] | None:
-    """Fit z = quadratic(u, v) to the valid pixels within r of (u0, v0); its minimum (u, v, z).
+def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
+             ) -> tuple[tuple[float, ...], float, float] | None:
+    """Weighted least-squares quadratic of `zd` (a crop whose pixel [0, 0] is image pixel
+    (x0, y0); NaN: no reading) around the subpixel centre (cu, cv), radius a px.
 
-    `raw` is a depth crop (0: no reading) whose pixel [0, 0] is image pixel (x0, y0); `w`
-    (broadcastable to it) turns depth into depth along the face's backward direction. None
-    when the surface there is not a cap facing the camera (no minimum inside the disc)."""
-    ri = max(2, int(round(r)))
-    iu, iv = int(round(u0)) - x0, int(round(v0)) - y0
-    hh, ww = raw.shape
+    The weights (1 - r^2 / a^2)^2 fall smoothly to 0 at the disc's edge, so the fit moves
+    smoothly with its centre: a hard-edged disc at the nearest pixel changes the tip's depth
+    by up to 0.5 mm when the centre crosses from one pixel to the next. Returns the
+    coefficients and the stationary point (sx, sy) in units of a from the centre, or None
+    when too few pixels are known or the surface is not a cap toward the camera."""
+    ri = int(a) + 1
+    iu, iv = int(round(cu)) - x0, int(round(cv)) - y0
+    hh, ww = zd.shape
     if iv - ri < 0 or iu - ri < 0 or iv + ri >= hh or iu + ri >= ww:
-        return None   # too near the crop's edge to fit (the crop reaches well beyond the tip)
-    rows, cols = slice(iv - ri, iv + ri + 1), slice(iu - ri, iu + ri + 1)
-    win = raw[rows, cols].ravel()
-    ok = win > 0
-    if w is not None:
-        win = win * np.broadcast_to(w, raw.shape)[rows, cols].ravel()
-    dy, dx, a = _quad_design(ri)
-    m = ok & (dx * dx + dy * dy <= ri * ri)
+        return None   # too near the crop's edge (the crop reaches well beyond the tip)
+    win = zd[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
+    dy, dx = _offsets(ri)
+    inv_a = 1.0 / a
+    x = (dx - (cu - x0 - iu)) * inv_a
+    y = (dy - (cv - y0 - iv)) * inv_a
+    r2 = x * x + y * y
+    m = (r2 < 1.0) & (win == win)
     if m.sum() < 12:
         return None
-    am = a[m]
-    c = np.linalg.solve(am.T @ am + _EYE6, am.T @ win[m].astype(np.float64)).tolist()
+    x, y, r2 = x[m], y[m], r2[m]
+    wt = 1.0 - r2
+    wt *= wt
+    am = np.stack((np.ones_like(x), x, y, x * x, x * y, y * y))
+    aw = am * wt
+    c = np.linalg.solve(aw @ am.T + _EYE6, aw @ win[m].astype(np.float64)).tolist()
     h00, h01, h11 = 2 * c[3], c[4], 2 * c[5]
     det = h00 * h11 - h01 * h01
     if not (h00 > 0 and det > 0):
         return None
     sx = (-c[1] * h11 + c[2] * h01) / det
     sy = (c[1] * h01 - c[2] * h00) / det
-    if sx * sx + sy * sy > 1.0:
-        return None
-    zmin = c[0] + 0.5 * (c[1] * sx + c[2] * sy)   # at a quadratic's stationary point
-    return x0 + iu + sx * ri, y0 + iv + sy * ri, zmin
+    return tuple(c), sx, sy
 
 
 def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg: NoseConfig,
@@ -120,40 +159,50 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     jy, jx = divmod(j, cand.shape[1])
     u, v = float(x0 + jx), float(y0 + jy)
     rf_mm = cfg.tip_fit_radius_mm
+    w_coef = None
+    if w is not None:
+        w_coef = (-n[0] / k.fx, -n[1] / k.fy, n[0] * k.cx / k.fx + n[1] * k.cy / k.fy - n[2])
     if k is not None:
         # A face turned from the line of sight shows its nose's steep side within the fit's
-        # disc: a smaller disc there (8 mm facing the camera, 5 mm from 20 deg of turn on).
+        # disc: a smaller disc there (from 10 deg of turn on, down to a share at 20 deg).
         ray = np.array([(u0 - k.cx) / k.fx, (v0 - k.cy) / k.fy, 1.0])
         cos_turn = -float(np.dot(n, ray)) / float(np.linalg.norm(ray))
         turn = np.degrees(np.arccos(min(1.0, max(-1.0, cos_turn))))
         rf_mm *= 1.0 - (1.0 - cfg.turned_fit_share) * min(1.0, max(0.0, (turn - 10.0) / 10.0))
-    u_s, v_s = u, v
-    q = None
+    # The fit's disc is centred on the last (smoothed) tip when the surface's most forward
+    # pixel is near it, and moved only when this frame's extremum lies more than a pixel
+    # away: a disc that follows each frame's noisy extremum would move the reading with it
+    # (an asymmetric nose fits differently from a disc a pixel away).
+    start = (u0, v0) if abs(u - u0) + abs(v - v0) <= 2.0 else (u, v)
+    zr = z if w is None else z * w
+    fit = None
     for radius_mm in dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm)):   # the full disc if need be
-        rf = max(2.5, radius_mm * px_per_mm)
-        u, v = u_s, v_s
-        for _ in range(2):   # re-centred once: the fit is best balanced around its own minimum
-            q2 = _quadratic_min(raw, x0, y0, u, v, rf, w)
-            if q2 is None:
+        a = max(3.0, radius_mm * px_per_mm)
+        cu, cv = start
+        for _ in range(4):
+            got = _cap_fit(zr, x0, y0, cu, cv, a)
+            if got is None:
+                fit = None
                 break
-            moved = abs(q2[0] - u) + abs(q2[1] - v)
-            q = q2
-            u, v = q[0], q[1]
-            if moved < 0.5:
+            c, sx, sy = got
+            s = math.hypot(sx, sy)
+            fit = (c, cu, cv, sx, sy) if s <= 0.5 else None
+            if s * a <= 1.0:
                 break
-        if q is not None:
+            if s > 0.5:   # the extremum lies outside: step toward it
+                sx, sy = 0.5 * sx / s, 0.5 * sy / s
+            cu, cv = cu + sx * a, cv + sy * a
+        if fit is not None:
             break
-    if q is None:
+    if fit is None:
         return None
-    if w is None:
-        z_tip = q[2]
-    else:
-        wy = min(max(int(round(v)) - y0, 0), zs.shape[0] - 1)
-        wx = min(max(int(round(u)) - x0, 0), zs.shape[1] - 1)
-        z_tip = q[2] / float(np.broadcast_to(w, zs.shape)[wy, wx])
-    peak, n = peak_check(zs, int(round(v)) - y0, int(round(u)) - x0, peak_radius_mm * px_per_mm)
+    c, cu, cv, sx, sy = fit
+    cap = _Cap(cu, cv, a, c, w_coef)
+    u, v = cu + sx * a, cv + sy * a
+    z_tip = (c[0] + 0.5 * (c[1] * sx + c[2] * sy)) / cap.w_at(u, v)
+    peak, n_ring = peak_check(zs, int(round(v)) - y0, int(round(u)) - x0, peak_radius_mm * px_per_mm)
     # A verified face is followed with one ring sample fewer than a new candidate needs.
-    return TipFix(u, v, z_tip, peak if n >= 5 else float("nan"))
+    return TipFix(u, v, z_tip, peak if n_ring >= 5 else float("nan"), cap)
 
 
 @dataclass

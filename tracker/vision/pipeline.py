@@ -216,11 +216,15 @@ class HeightTracker:
         if region is None:
             return None
         k = self.k
-        tip_h = float(self.field.d + fix.z_mm * (
-            self.calibration.table_plane[0] * (fix.u - k.cx) / k.fx
-            + self.calibration.table_plane[1] * (fix.v - k.cy) / k.fy
+        # The tip's depth read from this frame's fitted cap at the followed (smoothed) tip,
+        # not at this frame's own extremum: the extremum of a noisy fit lies nearer the
+        # camera than the surface's, by more the noisier the frame (0.3 mm at 0.85 m).
+        z_tip = fix.depth_at(u, v)
+        tip_h = float(self.field.d + z_tip * (
+            self.calibration.table_plane[0] * (u - k.cx) / k.fx
+            + self.calibration.table_plane[1] * (v - k.cy) / k.fy
             + self.calibration.table_plane[2]))
-        got = self._tip_height.update(depth, self.field, u, v, ppm, tip_h, fix.z_mm)
+        got = self._tip_height.update(depth, self.field, u, v, ppm, tip_h, z_tip)
         if got is None:
             return None
         return region, fix, got[0], got[1]
