@@ -262,6 +262,10 @@ class TipHeightConfig:
     min_valid_fraction: float = 0.4   # of the disc, after symmetry and outliers
     reference_frames: int = 30        # the reference shape follows the face over about this many
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
+    # The tip's place in the region is a property of the face: averaged over this many frames
+    # of a track, then kept. Averaging on would mix in the Kinect's depth rounding at the
+    # tip, which changes with the tip's depth (+-0.3 mm as the head rises 8 mm).
+    tip_frames: int = 30
     # The displacement at the tip from a small rigid motion of the reference shape, not the
     # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
@@ -290,39 +294,66 @@ class TipHeight:
         self.r_px: int | None = None
         self.ref_h = self.ref_n = None
         self._g_mean = -1.0
+        self._ref_z = 0.0   # the tip's depth when the reference was made, mm
         self.n_tip = 0
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
 
+    def _magnification(self, cu: float, cv: float
+                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Per pixel of the reference grid: its height gradient (per pixel, 0 where a
+        neighbour is unknown) along columns and rows, where both are known, and the factor m by which a height
+        displacement t of the face changes the height read at that fixed pixel, t m.
+
+        A face moved by dZ toward the camera is magnified in the image, by dZ / Z at depth Z,
+        about the principal point (cu, cv: the tip's offset from it, px): the grid, centred on
+        the tip, then sees points that lay nearer the tip, higher on a convex face. Without
+        it a lift of 8.1 mm reads 0.2 mm long at 0.47 m."""
+        r = self.r_px
+        f, ok = self.ref_h, self.ref_n > 0
+        f_u = np.zeros_like(f)
+        f_v = np.zeros_like(f)
+        grad_ok = np.zeros_like(ok)
+        both_u = ok[:, 2:] & ok[:, :-2]
+        f_u[:, 1:-1] = np.where(both_u, (f[:, 2:] - f[:, :-2]) * np.float32(0.5), np.float32(0))
+        both_v = ok[2:] & ok[:-2]
+        f_v[1:-1] = np.where(both_v, (f[2:] - f[:-2]) * np.float32(0.5), np.float32(0))
+        grad_ok[1:-1, 1:-1] = both_u[1:-1] & both_v[:, 1:-1] & ok[1:-1, 1:-1]
+        g, zt = np.float32(self._g_mean), np.float32(self._ref_z)
+        z_p = np.where(ok, zt + (f - f[r, r] if ok[r, r] else f - self.tip_h) / g, zt)
+        du, dv = _offsets_f32(r)
+        inv_z = np.float32(1.0) / np.maximum(z_p, np.float32(100.0))
+        # The image position of each reference point relative to the principal point, over
+        # its depth, minus the tip's: how far it moves in the image per mm of depth change.
+        su = (du + np.float32(cu)) * inv_z - np.float32(cu) / zt
+        sv = (dv + np.float32(cv)) * inv_z - np.float32(cv) / zt
+        mag = np.float32(1.0) + (f_u * su + f_v * sv) / g
+        return f_u, f_v, grad_ok, mag
+
     def _rigid_fit(self, res_h: np.ndarray, known: np.ndarray, use: np.ndarray,
-                   px_per_mm: float, z_mm: float = 1e9) -> float | None:
+                   px_per_mm: float, f_u: np.ndarray, f_v: np.ndarray, grad_ok: np.ndarray,
+                   mag: np.ndarray) -> float | None:
         """Height change mm at the tip from a least-squares small rigid motion of the
-        reference shape f onto this frame (point to plane, linearised): res = t_z
-        + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip, on a
-        grid of every `fit_stride`-th pixel through the tip (the noise is correlated over
-        ~1.5 px, so the others add little). Fitted on `use`, then again on the pixels of
-        `known` within `outlier_mm` of the moved shape (a turn moves the face's steep sides
-        by more than the margin around the plain shift). None when too few pixels."""
+        reference shape f onto this frame (point to plane, linearised): res = t_z m
+        + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip, m the
+        magnification factor (`_magnification`), on a grid of every `fit_stride`-th pixel
+        through the tip (the noise is correlated over ~1.5 px, so the others add little).
+        Fitted on `use`, then again on the pixels of `known` within `outlier_mm` of the
+        moved shape (a turn moves the face's steep sides by more than the margin around the
+        plain shift). None when too few pixels."""
         r, st = self.r_px, self.cfg.fit_stride
         k = (r - 1) // st
         n = 2 * k + 1
         a0 = r - st * k
-
-        def grid(dr: int, dc: int) -> tuple[slice, slice]:   # the grid moved by (dr, dc) px
-            return (slice(a0 + dr, a0 + dr + st * (n - 1) + 1, st),
-                    slice(a0 + dc, a0 + dc + st * (n - 1) + 1, st))
-
-        at, left, right, up, down = grid(0, 0), grid(0, -1), grid(0, 1), grid(-1, 0), grid(1, 0)
+        at = (slice(a0, a0 + st * (n - 1) + 1, st), slice(a0, a0 + st * (n - 1) + 1, st))
         f, ok = self.ref_h, self.ref_n > 0
-        # A gradient is only known where its neighbours are too.
-        inner = ok[at] & ok[left] & ok[right] & ok[up] & ok[down]
-        fx = (f[right] - f[left]) * np.float32(0.5 * px_per_mm)   # per mm
-        fy = (f[down] - f[up]) * np.float32(0.5 * px_per_mm)
+        ppm = np.float32(px_per_mm)
+        fx, fy = f_u[at] * ppm, f_v[at] * ppm   # per mm
+        inner = grad_ok[at]   # a gradient is only known where its neighbours are too
         fc = f[at] - f[r, r]
         step_mm = np.float32(st / px_per_mm)
         yy, xx = (g * step_mm for g in _grid(n))
-        mag = 1.0 + (xx * fx + yy * fy) / np.float32(self._g_mean * z_mm)
-        cols = np.stack((mag, yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
+        cols = np.stack((mag[at], yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
         cols = cols.astype(np.float64)
         res = res_h[at].ravel().astype(np.float64)
         coef = None
@@ -373,6 +404,7 @@ class TipHeight:
             self.ref_h = np.where(valid, h, np.float32(0))
             self.ref_n = valid.astype(np.float32)
             self._g_mean = float(g[valid].mean())
+            self._ref_z = float(tip_z_mm)
             d_h = 0.0
         else:
             known = valid & (self.ref_n > 0)
@@ -391,33 +423,36 @@ class TipHeight:
                     break
             else:
                 return None
-            d_h = self._rigid_fit(res_h, known, use, px_per_mm, self.tip_z or tip_z_mm) if c.rigid else None
+            k = field.k
+            f_u, f_v, grad_ok, mag = self._magnification(iu - k.cx, iv - k.cy)
+            d_h = (self._rigid_fit(res_h, known, use, px_per_mm, f_u, f_v, grad_ok, mag)
+                   if c.rigid else None)
             if d_h is None:
+                mag = np.ones_like(mag)
                 d_h = float(res_h[use].mean())
-            # The reference follows the face's shape (a slow turn) but not its displacement.
+            # The reference follows the face's shape (a slow turn) but not its displacement
+            # (nor the magnification that comes with it).
             upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
             n = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
-            f, okf = self.ref_h, self.ref_n > 0
-            xg = np.zeros_like(f)
-            both = okf[:, 2:] & okf[:, :-2]
-            rr = np.arange(-r, r + 1, dtype=np.float32)
-            xg[:, 1:-1] += np.where(both, (f[:, 2:] - f[:, :-2]) * 0.5, 0) * rr[None, 1:-1]
-            both = okf[2:] & okf[:-2]
-            xg[1:-1] += np.where(both, (f[2:] - f[:-2]) * 0.5, 0) * rr[1:-1, None]
-            zref = self.tip_z or tip_z_mm
-            magf = 1.0 + xg / np.float32(self._g_mean * zref)
-            self.ref_h += np.where(upd, (h - d_h * magf - self.ref_h) / n, np.float32(0))
+            self.ref_h += np.where(upd, (h - np.float32(d_h) * mag - self.ref_h) / n, np.float32(0))
             self.ref_n = np.where(upd, n, self.ref_n)
         # h = g Z + d per pixel: a displacement d_h in height is d_h / g in depth.
         d_z = d_h / self._g_mean
         a_h, a_z = tip_height_mm - d_h, tip_z_mm - d_z
-        if math.isfinite(a_h) and math.isfinite(a_z) and (
+        if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip < c.tip_frames and (
                 self.n_tip < 5 or abs(a_h - self.tip_h) <= c.max_tip_dev_mm):
             self.n_tip += 1
             self.tip_h += (a_h - self.tip_h) / self.n_tip
             self.tip_z += (a_z - self.tip_z) / self.n_tip
         self._last_d = d_h
         return d_h + self.tip_h, d_z + self.tip_z
+
+
+@lru_cache(maxsize=16)
+def _offsets_f32(r: int) -> tuple[np.ndarray, np.ndarray]:
+    """(1, 2r+1) column and (2r+1, 1) row offsets float32 of a grid from its centre."""
+    o = np.arange(-r, r + 1, dtype=np.float32)
+    return o[None, :], o[:, None]
 
 
 @lru_cache(maxsize=16)
