@@ -73,6 +73,7 @@ class HeightField:
         v = (np.arange(k.height, dtype=np.float64) - k.cy) / k.fy
         self.g = (a * u[None, :] + b * v[:, None] + c).astype(np.float32)
         self.d = np.float32(d)
+        self.normal = (a, b, c)   # the table's unit normal toward the camera, camera frame
         self.k = k
 
     def heights(self, depth_mm: np.ndarray, rows: slice, cols: slice, step: int = 1) -> np.ndarray:

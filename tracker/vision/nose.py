@@ -14,7 +14,10 @@ from .face import HeightField, nan_box_mean, peak_check
 @dataclass(frozen=True)
 class NoseConfig:
     search_radius_mm: float = 20.0     # how far the tip may move between two frames
-    tip_fit_radius_mm: float = 8.0     # the quadratic of the tip is fitted over this disc,
+    # The tip's quadratic is fitted with weights falling from 1 at its centre to 0 at this
+    # radius: wider flattens a pointed tip (the mannequin reads 0.2 mm low at 8 mm, 0.05 at
+    # 6), narrower is noisier. A fit that fails is tried again 1.5 times as wide.
+    tip_fit_radius_mm: float = 6.0
     turned_fit_share: float = 0.625    # ... and this share of it on a face turned 20 deg or more
     region_radius_mm: float = 14.0     # the nose region: a disc around the tip ...
     min_region_px: int = 700           # ... widened on a far camera to hold this many pixels,
@@ -176,7 +179,7 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     start = (u0, v0) if abs(u - u0) + abs(v - v0) <= 2.0 else (u, v)
     zr = z if w is None else z * w
     fit = None
-    for radius_mm in dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm)):   # the full disc if need be
+    for radius_mm in dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm, 1.5 * cfg.tip_fit_radius_mm)):
         a = max(3.0, radius_mm * px_per_mm)
         cu, cv = start
         for _ in range(4):
@@ -270,20 +273,21 @@ class TipHeightConfig:
     # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
     rigid: bool = True
-    fit_stride: int = 2               # the fit uses every n-th pixel (the noise is correlated)
+    fit_stride: int = 2               # the region is sampled every n-th pixel (the noise is correlated)
 
 
 class TipHeight:
     """The nose tip's height over one track: a wide face region's displacement, plus the tip.
 
-    Each frame, the region around the tip (pixel offsets from it) is compared with the
-    track's own reference shape of that region: over pixels valid at both an offset and its
-    mirror through the tip and within `outlier_mm` of the moved shape (a hand or a blanket
-    edge moving in is left out), a small rigid motion of the reference shape is fitted to
-    the differences (`_rigid_fit`); its height shift at the tip is the region's displacement
-    `D` since the reference. The tip's height is `D` plus the tip's height in the reference,
-    which is the track's average of (quadratic tip fit - D): averaging many pixels makes it
-    quiet, the tip fit makes it the tip's.
+    Each frame, the region around the tip (a grid of pixel offsets from it, every
+    `fit_stride`-th pixel) is compared with the track's own reference shape of that region:
+    over pixels valid at both an offset and its mirror through the tip and within
+    `outlier_mm` of the moved shape (a hand or a blanket edge moving in is left out), a small
+    rigid motion of the reference shape is fitted to the height differences (`_rigid_fit`,
+    in the camera's perspective); the height change of the tip under it is the region's
+    displacement `D` since the reference. The tip's height is `D` plus the tip's height in
+    the reference, the average over the track's first `tip_frames` frames of (tip fit - D):
+    averaging many pixels makes it quiet, the tip fit makes it the tip's.
     """
 
     def __init__(self, cfg: TipHeightConfig | None = None):
@@ -293,118 +297,113 @@ class TipHeight:
     def reset(self) -> None:
         self.r_px: int | None = None
         self.ref_h = self.ref_n = None
-        self._g_mean = -1.0
-        self._ref_z = 0.0   # the tip's depth when the reference was made, mm
         self.n_tip = 0
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
-
-    def _magnification(self, cu: float, cv: float
-                       ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """Per pixel of the reference grid: its height gradient (per pixel, 0 where a
-        neighbour is unknown) along columns and rows, where both are known, and the factor m by which a height
-        displacement t of the face changes the height read at that fixed pixel, t m.
-
-        A face moved by dZ toward the camera is magnified in the image, by dZ / Z at depth Z,
-        about the principal point (cu, cv: the tip's offset from it, px): the grid, centred on
-        the tip, then sees points that lay nearer the tip, higher on a convex face. Without
-        it a lift of 8.1 mm reads 0.2 mm long at 0.47 m."""
-        r = self.r_px
-        f, ok = self.ref_h, self.ref_n > 0
-        f_u = np.zeros_like(f)
-        f_v = np.zeros_like(f)
-        grad_ok = np.zeros_like(ok)
-        both_u = ok[:, 2:] & ok[:, :-2]
-        f_u[:, 1:-1] = np.where(both_u, (f[:, 2:] - f[:, :-2]) * np.float32(0.5), np.float32(0))
-        both_v = ok[2:] & ok[:-2]
-        f_v[1:-1] = np.where(both_v, (f[2:] - f[:-2]) * np.float32(0.5), np.float32(0))
-        grad_ok[1:-1, 1:-1] = both_u[1:-1] & both_v[:, 1:-1] & ok[1:-1, 1:-1]
-        g, zt = np.float32(self._g_mean), np.float32(self._ref_z)
-        z_p = np.where(ok, zt + (f - f[r, r] if ok[r, r] else f - self.tip_h) / g, zt)
-        du, dv = _offsets_f32(r)
-        inv_z = np.float32(1.0) / np.maximum(z_p, np.float32(100.0))
-        # The image position of each reference point relative to the principal point, over
-        # its depth, minus the tip's: how far it moves in the image per mm of depth change.
-        su = (du + np.float32(cu)) * inv_z - np.float32(cu) / zt
-        sv = (dv + np.float32(cv)) * inv_z - np.float32(cv) / zt
-        mag = np.float32(1.0) + (f_u * su + f_v * sv) / g
-        return f_u, f_v, grad_ok, mag
-
-    def _rigid_fit(self, res_h: np.ndarray, known: np.ndarray, use: np.ndarray,
-                   px_per_mm: float, f_u: np.ndarray, f_v: np.ndarray, grad_ok: np.ndarray,
-                   mag: np.ndarray) -> float | None:
-        """Height change mm at the tip from a least-squares small rigid motion of the
-        reference shape f onto this frame (point to plane, linearised): res = t_z m
-        + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip, m the
-        magnification factor (`_magnification`), on a grid of every `fit_stride`-th pixel
-        through the tip (the noise is correlated over ~1.5 px, so the others add little).
-        Fitted on `use`, then again on the pixels of `known` within `outlier_mm` of the
-        moved shape (a turn moves the face's steep sides by more than the margin around the
-        plain shift). None when too few pixels."""
-        r, st = self.r_px, self.cfg.fit_stride
-        k = (r - 1) // st
-        n = 2 * k + 1
-        a0 = r - st * k
-        at = (slice(a0, a0 + st * (n - 1) + 1, st), slice(a0, a0 + st * (n - 1) + 1, st))
-        f, ok = self.ref_h, self.ref_n > 0
-        ppm = np.float32(px_per_mm)
-        fx, fy = f_u[at] * ppm, f_v[at] * ppm   # per mm
-        inner = grad_ok[at]   # a gradient is only known where its neighbours are too
-        fc = f[at] - f[r, r]
-        step_mm = np.float32(st / px_per_mm)
-        yy, xx = (g * step_mm for g in _grid(n))
-        cols = np.stack((mag[at], yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
-        cols = cols.astype(np.float64)
-        res = res_h[at].ravel().astype(np.float64)
-        coef = None
-        m = (use[at] & inner).ravel()
-        for second in (False, True):
-            if second:   # outliers judged again from the moved shape
-                near = np.abs(res - coef @ cols) <= self.cfg.outlier_mm
-                m2 = (known[at] & inner).ravel() & near
-                m = m2 & m2[::-1]   # the grid is symmetric through the tip: its mirror
-            if m.sum() < 50:
-                break
-            aw = cols * m
-            ata = aw @ cols.T
-            ata[np.diag_indices(5)] += 1e-6
-            coef = np.linalg.solve(ata, aw @ res)
-        return None if coef is None else float(coef[0])
 
     def radius_mm(self, z_mm: float) -> float:
         c = self.cfg
         r = c.radius_at_ref_mm * (z_mm / c.ref_depth_mm) ** 3
         return float(min(max(r, c.min_radius_mm), c.max_radius_mm))
 
+    def _rigid_fit(self, res_h: np.ndarray, known: np.ndarray, use: np.ndarray, z_r: np.ndarray,
+                   xn: np.ndarray, yn: np.ndarray, field: HeightField
+                   ) -> tuple[float, np.ndarray] | None:
+        """The tip's height change mm under the least-squares small rigid motion of the
+        reference shape onto this frame, and the factor m (per grid point) by which a height
+        displacement D of the tip changes the height read at that fixed pixel (D m).
+
+        Linearised in the camera's perspective: a reference point P (depth `z_r`, normalised
+        image coordinates `xn`, `yn`) moves by dP = w x (P - P_tip) + t; its height changes
+        by n . dP (n the table's normal) and it moves in the image by du = fx (dX - xn dZ) / Z,
+        dv = fy (dY - yn dZ) / Z, so the height read at a fixed pixel changes by
+        res = (n - H_u fx / Z e_x - H_v fy / Z e_y + (H_u fx xn + H_v fy yn) / Z e_z) . dP with
+        H_u, H_v the reference's height gradients per pixel. A lift toward the camera thus
+        also magnifies the face about the principal point (an 8.1 mm lift read 0.2 mm long at
+        0.47 m without it), and a nod about the tip, seen off the optical axis, changes the
+        heights it reads by more than a parallel projection says (0.3 mm at 5 deg). The tip's
+        height change is n . t. Fitted on `use`, then again on the points of `known` within
+        `outlier_mm` of the moved shape. None when too few points."""
+        f, ok = self.ref_h, self.ref_n > 0
+        st = np.float32(self.cfg.fit_stride)
+        k = field.k
+        h_u = np.zeros_like(f)
+        h_v = np.zeros_like(f)
+        h_u[:, 1:-1] = (f[:, 2:] - f[:, :-2]) / (2 * st)
+        h_v[1:-1] = (f[2:] - f[:-2]) / (2 * st)
+        inner = np.zeros_like(ok)
+        # A gradient is only known where its neighbours are too.
+        inner[1:-1, 1:-1] = (ok[1:-1, 1:-1] & ok[1:-1, 2:] & ok[1:-1, :-2] & ok[2:, 1:-1]
+                             & ok[:-2, 1:-1])
+        nx, ny, nz = (np.float32(c) for c in field.normal)
+        inv_z = np.float32(1.0) / np.maximum(z_r, np.float32(100.0))
+        gu = h_u * (np.float32(k.fx) * inv_z)
+        gv = h_v * (np.float32(k.fy) * inv_z)
+        kx = nx - gu
+        ky = ny - gv
+        kz = nz + gu * xn + gv * yn
+        # The reference point relative to the tip's, mm.
+        c = self.r_px // self.cfg.fit_stride
+        zt = z_r[c, c]
+        qz = z_r - zt
+        qx = z_r * xn - zt * xn[c, c]
+        qy = z_r * yn - zt * yn[c, c]
+        cols = np.stack((kx, ky, kz, qy * kz - qz * ky, qz * kx - qx * kz, qx * ky - qy * kx))
+        cols = cols.reshape(6, -1).astype(np.float64)
+        res = res_h.ravel().astype(np.float64)
+        coef = None
+        m = (use & inner).ravel()
+        for second in (False, True):
+            if second:   # outliers judged again from the moved shape
+                near = np.abs(res - coef @ cols) <= self.cfg.outlier_mm
+                m2 = (known & inner).ravel() & near
+                m = m2 & m2[::-1]   # the grid is symmetric through the tip: its mirror
+            if m.sum() < 50:
+                break
+            aw = cols * m
+            ata = aw @ cols.T
+            ata[np.diag_indices(6)] += 1e-6 * np.trace(ata) / 6.0
+            coef = np.linalg.solve(ata, aw @ res)
+        if coef is None:
+            return None
+        # A displacement D n of the tip, seen at a fixed pixel: (K . n) D.
+        mag = kx * nx + ky * ny + kz * nz
+        return float(nx * coef[0] + ny * coef[1] + nz * coef[2]), mag
+
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
                px_per_mm: float, tip_height_mm: float, tip_z_mm: float
                ) -> tuple[float, float] | None:
         """(tip height, tip depth) mm for this frame, or None when the region is too empty."""
         c = self.cfg
+        st = c.fit_stride
         if self.r_px is None:
-            self.r_px = max(3, int(round(self.radius_mm(tip_z_mm) * px_per_mm)))
+            self.r_px = max(3 * st, st * int(round(self.radius_mm(tip_z_mm) * px_per_mm / st)))
         r = self.r_px
+        nk = r // st
         H, W = depth_mm.shape
         iu, iv = int(round(u)), int(round(v))
-        z = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
-        y0, y1 = max(0, iv - r), min(H, iv + r + 1)
-        x0, x1 = max(0, iu - r), min(W, iu + r + 1)
-        if y1 <= y0 or x1 <= x0:
+        # The grid's rows and columns inside the image.
+        j0, j1 = max(0, -((iu - r) // st)), min(2 * nk + 1, (W - 1 - (iu - r)) // st + 1)
+        i0, i1 = max(0, -((iv - r) // st)), min(2 * nk + 1, (H - 1 - (iv - r)) // st + 1)
+        if j1 <= j0 or i1 <= i0:
             return None
-        z[y0 - (iv - r):y1 - (iv - r), x0 - (iu - r):x1 - (iu - r)] = depth_mm[y0:y1, x0:x1]
+        n = 2 * nk + 1
+        z = np.zeros((n, n), np.float32)
         g = np.zeros_like(z)
-        g[y0 - (iv - r):y1 - (iv - r), x0 - (iu - r):x1 - (iu - r)] = field.g[y0:y1, x0:x1]
-        disc = _disc(r)
+        rows = slice(iv - r + st * i0, iv - r + st * (i1 - 1) + 1, st)
+        cols = slice(iu - r + st * j0, iu - r + st * (j1 - 1) + 1, st)
+        z[i0:i1, j0:j1] = depth_mm[rows, cols]
+        g[i0:i1, j0:j1] = field.g[rows, cols]
+        disc = _disc_grid(nk)
         valid = disc & (z > 0)
         h = z * g + field.d
-        n_min = c.min_valid_fraction * _disc_count(r)
+        n_min = c.min_valid_fraction * _disc_grid_count(nk)
         if self.ref_h is None:
             if valid.sum() < n_min:
                 return None
             self.ref_h = np.where(valid, h, np.float32(0))
             self.ref_n = valid.astype(np.float32)
             self._g_mean = float(g[valid].mean())
-            self._ref_z = float(tip_z_mm)
             d_h = 0.0
         else:
             known = valid & (self.ref_n > 0)
@@ -423,19 +422,27 @@ class TipHeight:
                     break
             else:
                 return None
-            k = field.k
-            f_u, f_v, grad_ok, mag = self._magnification(iu - k.cx, iv - k.cy)
-            d_h = (self._rigid_fit(res_h, known, use, px_per_mm, f_u, f_v, grad_ok, mag)
-                   if c.rigid else None)
-            if d_h is None:
-                mag = np.ones_like(mag)
-                d_h = float(res_h[use].mean())
+            got = None
+            if c.rigid:
+                k = field.k
+                o = _offsets_f32(nk)
+                xn = (o[0] * np.float32(st) + np.float32(iu - k.cx)) / np.float32(k.fx)
+                yn = (o[1] * np.float32(st) + np.float32(iv - k.cy)) / np.float32(k.fy)
+                # The reference's depth, seen from here (h = g Z + d).
+                gg = np.where(g != 0, g, np.float32(self._g_mean))
+                z_r = np.where(self.ref_n > 0, (self.ref_h - field.d) / gg, np.float32(tip_z_mm))
+                got = self._rigid_fit(res_h, known, use, z_r, np.broadcast_to(xn, z_r.shape),
+                                      np.broadcast_to(yn, z_r.shape), field)
+            if got is None:
+                d_h, mag = float(res_h[use].mean()), np.float32(1.0)
+            else:
+                d_h, mag = got
             # The reference follows the face's shape (a slow turn) but not its displacement
             # (nor the magnification that comes with it).
             upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
-            n = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
-            self.ref_h += np.where(upd, (h - np.float32(d_h) * mag - self.ref_h) / n, np.float32(0))
-            self.ref_n = np.where(upd, n, self.ref_n)
+            nn = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
+            self.ref_h += np.where(upd, (h - np.float32(d_h) * mag - self.ref_h) / nn, np.float32(0))
+            self.ref_n = np.where(upd, nn, self.ref_n)
         # h = g Z + d per pixel: a displacement d_h in height is d_h / g in depth.
         d_z = d_h / self._g_mean
         a_h, a_z = tip_height_mm - d_h, tip_z_mm - d_z
@@ -456,18 +463,12 @@ def _offsets_f32(r: int) -> tuple[np.ndarray, np.ndarray]:
 
 
 @lru_cache(maxsize=16)
-def _disc_count(r: int) -> int:
-    return int(_disc(r).sum())
+def _disc_grid(nk: int) -> np.ndarray:
+    """(2 nk + 1)^2 bool: the grid points within nk steps of the centre."""
+    yy, xx = np.mgrid[-nk:nk + 1, -nk:nk + 1]
+    return xx * xx + yy * yy <= nk * nk
 
 
 @lru_cache(maxsize=16)
-def _disc(r: int) -> np.ndarray:
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-    return xx * xx + yy * yy <= r * r
-
-
-@lru_cache(maxsize=16)
-def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n, n) float32 row and column offsets of an odd grid from its centre."""
-    yy, xx = np.mgrid[:n, :n].astype(np.float32) - np.float32((n - 1) // 2)
-    return yy, xx
+def _disc_grid_count(nk: int) -> int:
+    return int(_disc_grid(nk).sum())
