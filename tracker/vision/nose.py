@@ -274,20 +274,26 @@ class TipHeightConfig:
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
     rigid: bool = True
     fit_stride: int = 2               # the region is sampled every n-th pixel (the noise is correlated)
+    fit_iterations: int = 1           # Gauss-Newton steps per frame, from the last frame's motion
+    columns_every: int = 8            # frames between re-derivations of the fit from the reference
 
 
 class TipHeight:
-    """The nose tip's height over one track: a wide face region's displacement, plus the tip.
+    """The nose tip's height over one track: a wide face region's motion, plus the tip.
 
-    Each frame, the region around the tip (a grid of pixel offsets from it, every
-    `fit_stride`-th pixel) is compared with the track's own reference shape of that region:
-    over pixels valid at both an offset and its mirror through the tip and within
-    `outlier_mm` of the moved shape (a hand or a blanket edge moving in is left out), a small
-    rigid motion of the reference shape is fitted to the height differences (`_rigid_fit`,
-    in the camera's perspective); the height change of the tip under it is the region's
-    displacement `D` since the reference. The tip's height is `D` plus the tip's height in
-    the reference, the average over the track's first `tip_frames` frames of (tip fit - D):
-    averaging many pixels makes it quiet, the tip fit makes it the tip's.
+    The first frame of a track anchors a reference: the heights of the face region around
+    the tip on a grid of every `fit_stride`-th pixel. Each later frame, the reference's
+    points are moved by a small rigid motion of the face (three translations and three
+    rotations about the tip, in the camera's perspective) and looked up in the frame, and
+    the motion is fitted by least squares to the height differences (`_fit`, two
+    Gauss-Newton steps from the last frame's motion); points more than `outlier_mm` off the
+    moved shape (a hand or a blanket edge) are left out. The tip's height change under that
+    motion is the region's displacement `D` since the reference. The reference is the
+    running average of the frames moved back into its pose (their residuals: they carry no
+    motion, so the reference gets quieter without drifting). The tip's height is `D` plus
+    the tip's height in the reference, the average over the track's first `tip_frames`
+    frames of (tip fit - D): averaging many pixels makes it quiet, the tip fit makes it the
+    tip's.
     """
 
     def __init__(self, cfg: TipHeightConfig | None = None):
@@ -297,6 +303,10 @@ class TipHeight:
     def reset(self) -> None:
         self.r_px: int | None = None
         self.ref_h = self.ref_n = None
+        self._motion = np.zeros(6)   # t (mm), w (rad): the face since the reference, camera frame
+        self._rate = np.zeros(6)     # its change over the last frame
+        self._cols = None            # the fit's columns, from the reference's shape
+        self._since_cols = 0
         self.n_tip = 0
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
@@ -306,26 +316,55 @@ class TipHeight:
         r = c.radius_at_ref_mm * (z_mm / c.ref_depth_mm) ** 3
         return float(min(max(r, c.min_radius_mm), c.max_radius_mm))
 
-    def _rigid_fit(self, res_h: np.ndarray, known: np.ndarray, use: np.ndarray, z_r: np.ndarray,
-                   xn: np.ndarray, yn: np.ndarray, field: HeightField
-                   ) -> tuple[float, np.ndarray] | None:
-        """The tip's height change mm under the least-squares small rigid motion of the
-        reference shape onto this frame, and the factor m (per grid point) by which a height
-        displacement D of the tip changes the height read at that fixed pixel (D m).
+    def _start(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
+               px_per_mm: float, tip_z_mm: float) -> bool:
+        """Anchor the reference grid at the tip; False when too little of it is seen."""
+        c = self.cfg
+        st = c.fit_stride
+        self.r_px = max(3 * st, st * int(round(self.radius_mm(tip_z_mm) * px_per_mm / st)))
+        nk = self.r_px // st
+        k = field.k
+        o = np.arange(-nk, nk + 1, dtype=np.float64) * st
+        iu, iv = int(round(u)), int(round(v))
+        us, vs = np.meshgrid(iu + o, iv + o)
+        H, W = depth_mm.shape
+        inside = (us >= 0) & (us < W) & (vs >= 0) & (vs < H)
+        z = np.zeros(us.shape, np.float64)
+        z[inside] = depth_mm[vs[inside].astype(np.intp), us[inside].astype(np.intp)]
+        valid = _disc_grid(nk) & (z > 0)
+        if valid.sum() < c.min_valid_fraction * _disc_grid_count(nk):
+            self.r_px = None
+            return False
+        nx, ny, nz = field.normal
+        self._xn, self._yn = (us - k.cx) / k.fx, (vs - k.cy) / k.fy
+        self._g = nx * self._xn + ny * self._yn + nz
+        self.ref_h = np.where(valid, z * self._g + float(field.d), 0.0)
+        self.ref_n = valid.astype(np.float64)
+        # The rotations are about the tip's point in the reference pose.
+        self._tip_ref = np.array([tip_z_mm * (u - k.cx) / k.fx, tip_z_mm * (v - k.cy) / k.fy,
+                                  tip_z_mm])
+        self._centre = self._tip_ref.copy()
+        self._motion = np.zeros(6)
+        self._rate = np.zeros(6)
+        self._cols = None
+        return True
 
-        Linearised in the camera's perspective: a reference point P (depth `z_r`, normalised
-        image coordinates `xn`, `yn`) moves by dP = w x (P - P_tip) + t; its height changes
-        by n . dP (n the table's normal) and it moves in the image by du = fx (dX - xn dZ) / Z,
-        dv = fy (dY - yn dZ) / Z, so the height read at a fixed pixel changes by
-        res = (n - H_u fx / Z e_x - H_v fy / Z e_y + (H_u fx xn + H_v fy yn) / Z e_z) . dP with
-        H_u, H_v the reference's height gradients per pixel. A lift toward the camera thus
-        also magnifies the face about the principal point (an 8.1 mm lift read 0.2 mm long at
-        0.47 m without it), and a nod about the tip, seen off the optical axis, changes the
-        heights it reads by more than a parallel projection says (0.3 mm at 5 deg). The tip's
-        height change is n . t. Fitted on `use`, then again on the points of `known` within
-        `outlier_mm` of the moved shape. None when too few points."""
+    def _columns(self, field: HeightField) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The reference's points Q (3, P) relative to the rotation centre, mm; the fit's
+        columns (6, P): how the height read at a point's image position changes with each
+        motion parameter; and which points have them (P,) bool.
+
+        Linearised in the camera's perspective: a reference point P (depth Z, normalised image
+        coordinates xn, yn) moved by dP = w x (P - P_tip) + t changes its height by n . dP
+        (n the table's normal) and moves in the image by du = fx (dX - xn dZ) / Z,
+        dv = fy (dY - yn dZ) / Z, so the height read there changes by K . dP with
+        K = n - H_u fx / Z e_x - H_v fy / Z e_y + (H_u fx xn + H_v fy yn) / Z e_z, H_u, H_v the
+        reference's height gradients per pixel. So a lift toward the camera also magnifies
+        the face about the principal point (an 8.1 mm lift read 0.2 mm long at 0.47 m without
+        it), and a nod about the tip, seen off the optical axis, changes the heights it reads
+        by more than a parallel projection says (0.3 mm at 5 deg)."""
         f, ok = self.ref_h, self.ref_n > 0
-        st = np.float32(self.cfg.fit_stride)
+        st = float(self.cfg.fit_stride)
         k = field.k
         h_u = np.zeros_like(f)
         h_v = np.zeros_like(f)
@@ -335,116 +374,123 @@ class TipHeight:
         # A gradient is only known where its neighbours are too.
         inner[1:-1, 1:-1] = (ok[1:-1, 1:-1] & ok[1:-1, 2:] & ok[1:-1, :-2] & ok[2:, 1:-1]
                              & ok[:-2, 1:-1])
-        nx, ny, nz = (np.float32(c) for c in field.normal)
-        inv_z = np.float32(1.0) / np.maximum(z_r, np.float32(100.0))
-        gu = h_u * (np.float32(k.fx) * inv_z)
-        gv = h_v * (np.float32(k.fy) * inv_z)
-        kx = nx - gu
-        ky = ny - gv
-        kz = nz + gu * xn + gv * yn
-        # The reference point relative to the tip's, mm.
-        c = self.r_px // self.cfg.fit_stride
-        zt = z_r[c, c]
-        qz = z_r - zt
-        qx = z_r * xn - zt * xn[c, c]
-        qy = z_r * yn - zt * yn[c, c]
+        nx, ny, nz = field.normal
+        z_r = np.where(ok, (f - float(field.d)) / self._g, self._tip_ref[2])
+        gu = h_u * k.fx / z_r
+        gv = h_v * k.fy / z_r
+        kx, ky, kz = nx - gu, ny - gv, nz + gu * self._xn + gv * self._yn
+        c = self._centre
+        qx, qy, qz = z_r * self._xn - c[0], z_r * self._yn - c[1], z_r - c[2]
         cols = np.stack((kx, ky, kz, qy * kz - qz * ky, qz * kx - qx * kz, qx * ky - qy * kx))
-        cols = cols.reshape(6, -1).astype(np.float64)
-        res = res_h.ravel().astype(np.float64)
-        coef = None
-        m = (use & inner).ravel()
-        for second in (False, True):
-            if second:   # outliers judged again from the moved shape
-                near = np.abs(res - coef @ cols) <= self.cfg.outlier_mm
-                m2 = (known & inner).ravel() & near
-                m = m2 & m2[::-1]   # the grid is symmetric through the tip: its mirror
-            if m.sum() < 50:
-                break
-            aw = cols * m
+        return np.stack((qx, qy, qz)).reshape(3, -1), cols.reshape(6, -1), inner.ravel()
+
+    def _residual(self, depth_mm: np.ndarray, field: HeightField, q: np.ndarray,
+                  motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Height read in this frame where each reference point lands under `motion`, minus
+        its moved height, mm (P,), and whether the frame has a reading there (P,) bool."""
+        k = field.k
+        t, w = motion[:3], motion[3:]
+        p = _rotation(w) @ q + (self._centre + t)[:, None]
+        zc = np.maximum(p[2], 100.0)
+        uu = k.fx * p[0] / zc + k.cx
+        vv = k.fy * p[1] / zc + k.cy
+        H, W = depth_mm.shape
+        x0 = np.floor(uu)
+        y0 = np.floor(vv)
+        ok = (x0 >= 0) & (x0 < W - 1) & (y0 >= 0) & (y0 < H - 1)
+        xi = np.where(ok, x0, 0).astype(np.intp)
+        yi = np.where(ok, y0, 0).astype(np.intp)
+        ax, ay = uu - x0, vv - y0
+        z00 = depth_mm[yi, xi]
+        z01 = depth_mm[yi, xi + 1]
+        z10 = depth_mm[yi + 1, xi]
+        z11 = depth_mm[yi + 1, xi + 1]
+        ok &= (z00 > 0) & (z01 > 0) & (z10 > 0) & (z11 > 0)
+        z = ((z00 * (1 - ax) + z01 * ax) * (1 - ay) + (z10 * (1 - ax) + z11 * ax) * ay)
+        nx, ny, nz = field.normal
+        g = nx * (uu - k.cx) / k.fx + ny * (vv - k.cy) / k.fy + nz
+        h = z * g + float(field.d)
+        return h - (nx * p[0] + ny * p[1] + nz * p[2] + float(field.d)), ok
+
+    def _fit(self, depth_mm: np.ndarray, field: HeightField) -> np.ndarray | None:
+        """The face's motion since the reference (t mm, w rad), or None when too little of
+        the region is seen. Sets `_last_res`: the residuals after the fit (P,) and the
+        points (P,) bool that update the reference."""
+        c = self.cfg
+        self._since_cols += 1
+        if self._cols is None or self._since_cols >= c.columns_every:
+            # The reference settles over its first frames: its gradients are taken again.
+            self._cols = self._columns(field)
+            self._since_cols = 0
+        q, cols, inner = self._cols
+        known = (self.ref_n > 0).ravel()
+        n_min = c.min_valid_fraction * _disc_grid_count(self.r_px // c.fit_stride)
+        # From the last motion moved on at its last rate (a head moves smoothly).
+        motion = self._motion + self._rate
+        for it in range(c.fit_iterations):
+            res, seen = self._residual(depth_mm, field, q, motion)
+            m = known & seen
+            inl = m & (np.abs(res) <= c.outlier_mm)
+            if it == 0 and inl.sum() < n_min and m.any():
+                # A jump since the last frame (a held gap): judged around the median.
+                med = float(np.median(res[m]))
+                motion[:3] += med * np.asarray(field.normal)
+                res, seen = self._residual(depth_mm, field, q, motion)
+                m = known & seen
+                inl = m & (np.abs(res) <= c.outlier_mm)
+            grid = inl.reshape(self.ref_h.shape)
+            use = (grid & grid[::-1, ::-1]).ravel()   # symmetric through the tip
+            if use.sum() < n_min:
+                return None
+            use &= inner   # where the reference's gradient is known
+            if use.sum() < 50:
+                return None
+            aw = cols * use
             ata = aw @ cols.T
-            ata[np.diag_indices(6)] += 1e-6 * np.trace(ata) / 6.0
-            coef = np.linalg.solve(ata, aw @ res)
-        if coef is None:
-            return None
-        # A displacement D n of the tip, seen at a fixed pixel: (K . n) D.
-        mag = kx * nx + ky * ny + kz * nz
-        return float(nx * coef[0] + ny * coef[1] + nz * coef[2]), mag
+            ata[np.diag_indices(6)] += 1e-9 * np.trace(ata)
+            step = np.linalg.solve(ata, aw @ res)
+            motion += step
+        # The residuals after the last step, to first order.
+        res = res - step @ cols
+        self._last_res = (res, m & (np.abs(res) <= c.outlier_mm))
+        return motion
 
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
                px_per_mm: float, tip_height_mm: float, tip_z_mm: float
                ) -> tuple[float, float] | None:
         """(tip height, tip depth) mm for this frame, or None when the region is too empty."""
         c = self.cfg
-        st = c.fit_stride
-        if self.r_px is None:
-            self.r_px = max(3 * st, st * int(round(self.radius_mm(tip_z_mm) * px_per_mm / st)))
-        r = self.r_px
-        nk = r // st
-        H, W = depth_mm.shape
-        iu, iv = int(round(u)), int(round(v))
-        # The grid's rows and columns inside the image.
-        j0, j1 = max(0, -((iu - r) // st)), min(2 * nk + 1, (W - 1 - (iu - r)) // st + 1)
-        i0, i1 = max(0, -((iv - r) // st)), min(2 * nk + 1, (H - 1 - (iv - r)) // st + 1)
-        if j1 <= j0 or i1 <= i0:
-            return None
-        n = 2 * nk + 1
-        z = np.zeros((n, n), np.float32)
-        g = np.zeros_like(z)
-        rows = slice(iv - r + st * i0, iv - r + st * (i1 - 1) + 1, st)
-        cols = slice(iu - r + st * j0, iu - r + st * (j1 - 1) + 1, st)
-        z[i0:i1, j0:j1] = depth_mm[rows, cols]
-        g[i0:i1, j0:j1] = field.g[rows, cols]
-        disc = _disc_grid(nk)
-        valid = disc & (z > 0)
-        h = z * g + field.d
-        n_min = c.min_valid_fraction * _disc_grid_count(nk)
         if self.ref_h is None:
-            if valid.sum() < n_min:
+            if not self._start(depth_mm, field, u, v, px_per_mm, tip_z_mm):
                 return None
-            self.ref_h = np.where(valid, h, np.float32(0))
-            self.ref_n = valid.astype(np.float32)
-            self._g_mean = float(g[valid].mean())
-            d_h = 0.0
+            d_h = d_z = 0.0
         else:
-            known = valid & (self.ref_n > 0)
-            res_h = h - self.ref_h
-            # Outliers are judged from the last displacement (the head moves little between
-            # frames), or from the median right after the reference was made.
-            centres = ([] if self._last_d is None else [self._last_d]) + [None]
-            for med in centres:   # a step of the head: judged again around the median
-                if med is None:
-                    if not known.any():
-                        return None
-                    med = float(np.median(res_h[known]))
-                inl = known & (np.abs(res_h - med) <= c.outlier_mm)
-                use = inl & inl[::-1, ::-1]
-                if use.sum() >= n_min:
-                    break
-            else:
-                return None
-            got = None
             if c.rigid:
-                k = field.k
-                o = _offsets_f32(nk)
-                xn = (o[0] * np.float32(st) + np.float32(iu - k.cx)) / np.float32(k.fx)
-                yn = (o[1] * np.float32(st) + np.float32(iv - k.cy)) / np.float32(k.fy)
-                # The reference's depth, seen from here (h = g Z + d).
-                gg = np.where(g != 0, g, np.float32(self._g_mean))
-                z_r = np.where(self.ref_n > 0, (self.ref_h - field.d) / gg, np.float32(tip_z_mm))
-                got = self._rigid_fit(res_h, known, use, z_r, np.broadcast_to(xn, z_r.shape),
-                                      np.broadcast_to(yn, z_r.shape), field)
-            if got is None:
-                d_h, mag = float(res_h[use].mean()), np.float32(1.0)
+                motion = self._fit(depth_mm, field)
+                if motion is None:
+                    return None
+                self._rate = motion - self._motion
+                self._motion = motion
+                res, upd = self._last_res
             else:
-                d_h, mag = got
-            # The reference follows the face's shape (a slow turn) but not its displacement
-            # (nor the magnification that comes with it).
-            upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
-            nn = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
-            self.ref_h += np.where(upd, (h - np.float32(d_h) * mag - self.ref_h) / nn, np.float32(0))
-            self.ref_n = np.where(upd, nn, self.ref_n)
-        # h = g Z + d per pixel: a displacement d_h in height is d_h / g in depth.
-        d_z = d_h / self._g_mean
+                # The plain mean of the height change at fixed pixels (no motion model).
+                res, upd = self._plain(depth_mm, field)
+                if res is None:
+                    return None
+            # The reference: the running average of the frames moved back into its pose.
+            n = np.minimum(self.ref_n.ravel() + 1, c.reference_frames)
+            ref = self.ref_h.ravel()
+            ref += np.where(upd, res / n, 0.0)
+            self.ref_n = np.where(upd, n, self.ref_n.ravel()).reshape(self.ref_h.shape)
+            if c.rigid:
+                t, w = self._motion[:3], self._motion[3:]
+                d_tip = t + np.cross(w, self._tip_ref - self._centre)
+                nx, ny, nz = field.normal
+                d_h = float(nx * d_tip[0] + ny * d_tip[1] + nz * d_tip[2])
+                d_z = float(d_tip[2])
+            else:
+                d_h = self._plain_d
+                d_z = d_h / float(np.mean(self._g))
         a_h, a_z = tip_height_mm - d_h, tip_z_mm - d_z
         if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip < c.tip_frames and (
                 self.n_tip < 5 or abs(a_h - self.tip_h) <= c.max_tip_dev_mm):
@@ -454,12 +500,38 @@ class TipHeight:
         self._last_d = d_h
         return d_h + self.tip_h, d_z + self.tip_z
 
+    def _plain(self, depth_mm: np.ndarray, field: HeightField):
+        """Without the motion model: the mean height change at the reference's own pixels."""
+        c = self.cfg
+        st = c.fit_stride
+        nk = self.r_px // st
+        k = field.k
+        us = np.rint(self._xn * k.fx + k.cx).astype(np.intp)
+        vs = np.rint(self._yn * k.fy + k.cy).astype(np.intp)
+        H, W = depth_mm.shape
+        inside = (us >= 0) & (us < W) & (vs >= 0) & (vs < H)
+        z = np.zeros(us.shape)
+        z[inside] = depth_mm[vs[inside], us[inside]]
+        h = z * self._g + float(field.d)
+        known = (z > 0) & (self.ref_n > 0)
+        diff = h - self.ref_h
+        last = self._last_d or 0.0
+        inl = known & (np.abs(diff - last) <= c.outlier_mm)
+        use = inl & inl[::-1, ::-1]
+        if use.sum() < c.min_valid_fraction * _disc_grid_count(nk):
+            return None, None
+        self._plain_d = float(diff[use].mean())
+        return (diff - self._plain_d).ravel(), use.ravel()
 
-@lru_cache(maxsize=16)
-def _offsets_f32(r: int) -> tuple[np.ndarray, np.ndarray]:
-    """(1, 2r+1) column and (2r+1, 1) row offsets float32 of a grid from its centre."""
-    o = np.arange(-r, r + 1, dtype=np.float32)
-    return o[None, :], o[:, None]
+
+def _rotation(w: np.ndarray) -> np.ndarray:
+    """The rotation matrix (3, 3) of the rotation vector w, rad (Rodrigues)."""
+    a = float(np.sqrt(w @ w))
+    if a < 1e-12:
+        return np.eye(3)
+    x, y, z = w / a
+    kx = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
+    return np.eye(3) + math.sin(a) * kx + (1.0 - math.cos(a)) * (kx @ kx)
 
 
 @lru_cache(maxsize=16)
