@@ -6,6 +6,7 @@ the table = Z * g(u, v) + d, so a tilted camera and a straight-down one share on
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass, field
 
 import cv2
@@ -270,24 +271,57 @@ def peak_check(z_smooth: np.ndarray, iy: int, ix: int, radius_px: float,
     """`ring_peak` of the detrended drops from (iy, ix) to a ring of radius_px in a smoothed
     depth crop (positive: it stands out), and how many ring points were known."""
     hh, ww = z_smooth.shape
-    c = float(z_smooth[iy, ix])
-    pts, n_far = [], 0
+    ring = []
     for cx, cy in _DIRS_F:
         y, x = int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))
-        if 0 <= y < hh and 0 <= x < ww:
-            d = float(z_smooth[y, x]) - c
-            if d > max_drop_mm:
-                n_far += 1          # past the face's outline: falls away, tilts nothing
-            elif d == d:
-                pts.append((d, cx, cy))
+        ring.append(float(z_smooth[y, x]) if 0 <= y < hh and 0 <= x < ww else float("nan"))
+    return ring_peak_of(float(z_smooth[iy, ix]), ring, max_drop_mm)
+
+
+def ring_points(iy: int, ix: int, radius_px: float) -> list[tuple[int, int]]:
+    """The 8 (row, column) pixels of `peak_check`'s ring around (iy, ix)."""
+    return [(int(round(iy + cy * radius_px)), int(round(ix + cx * radius_px))) for cx, cy in _DIRS_F]
+
+
+def ring_peak_of(centre_mm: float, ring_mm: list[float], max_drop_mm: float = 60.0
+                 ) -> tuple[float, int]:
+    """`peak_check` from the smoothed depth at the centre and at the 8 ring points (NaN:
+    unknown, which is no evidence either way)."""
+    pts, n_far = [], 0
+    for (cx, cy), z in zip(_DIRS_F, ring_mm):
+        d = z - centre_mm
+        if d > max_drop_mm:
+            n_far += 1          # past the face's outline: falls away, tilts nothing
+        elif d == d:
+            pts.append((d, cx, cy))
     n = len(pts) + n_far
     if n < 3:
         return float("nan"), n
-    d = np.array([p[0] for p in pts])
+    d = [p[0] for p in pts]
     if len(pts) >= 4:
-        # The ring's own plane (least squares over the known points), as detrend_ring does.
-        a = np.array([[1.0, cx, cy] for _, cx, cy in pts])
-        coef = np.linalg.solve(a.T @ a + _EYE3, a.T @ d)
-        d = d - a[:, 1:] @ coef[1:]
-    rest = np.sort(np.concatenate([d, np.full(n_far, np.inf)]))
+        # The ring's own plane (least squares over the known points), as detrend_ring does:
+        # its normal equations (3 x 3, ridge 1e-6) solved in closed form.
+        s1 = s2 = s11 = s12 = s22 = t0 = t1 = t2 = 0.0
+        for dz, cx, cy in pts:
+            s1 += cx
+            s2 += cy
+            s11 += cx * cx
+            s12 += cx * cy
+            s22 += cy * cy
+            t0 += dz
+            t1 += dz * cx
+            t2 += dz * cy
+        m = ((len(pts) + 1e-6, s1, s2), (s1, s11 + 1e-6, s12), (s2, s12, s22 + 1e-6))
+        det = _det3(m)
+        b1 = _det3(((m[0][0], t0, m[0][2]), (m[1][0], t1, m[1][2]), (m[2][0], t2, m[2][2])))
+        b2 = _det3(((m[0][0], m[0][1], t0), (m[1][0], m[1][1], t1), (m[2][0], m[2][1], t2)))
+        b1, b2 = b1 / det, b2 / det
+        d = [dz - b1 * cx - b2 * cy for dz, cx, cy in pts]
+    rest = sorted(d + [math.inf] * n_far)
     return float(rest[2]), n
+
+
+def _det3(m) -> float:
+    return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+            - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+            + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))

@@ -7,8 +7,9 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
+from scipy.linalg.lapack import dposv as _dposv
 
-from .face import HeightField, nan_box_mean, peak_check
+from .face import HeightField, nan_box_mean, peak_check, ring_peak_of, ring_points
 
 
 @dataclass(frozen=True)
@@ -74,6 +75,13 @@ class _Cap:
 _EYE6 = 1e-9 * np.eye(6)
 
 
+def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with a x = b for a small symmetric positive definite a (Cholesky: a quarter of
+    np.linalg.solve's overhead, which dominates at this size)."""
+    _, x, info = _dposv(a, b)
+    return x if info == 0 else np.linalg.solve(a, b)
+
+
 @lru_cache(maxsize=32)
 def _offsets(ri: int) -> tuple[np.ndarray, np.ndarray]:
     """Integer row and column offsets (P,) float64 of a (2 ri + 1)^2 window."""
@@ -110,7 +118,7 @@ def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
     wt *= wt
     am = np.stack((np.ones_like(x), x, y, x * x, x * y, y * y))
     aw = am * wt
-    c = np.linalg.solve(aw @ am.T + _EYE6, aw @ win[m].astype(np.float64)).tolist()
+    c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m].astype(np.float64)).tolist()
     h00, h01, h11 = 2 * c[3], c[4], 2 * c[5]
     det = h00 * h11 - h01 * h01
     if not (h00 > 0 and det > 0):
@@ -120,15 +128,86 @@ def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
     return tuple(c), sx, sy
 
 
+def _w_coef(k, n) -> tuple[float, float, float] | None:
+    """w = A u + B v + C = -n . ray(u, v): depth times w is depth along the face's backward
+    direction (None: the face looks along the optical axis, w = 1)."""
+    if k is None or (n[0] == 0.0 and n[1] == 0.0):
+        return None
+    return (-n[0] / k.fx, -n[1] / k.fy, n[0] * k.cx / k.fx + n[1] * k.cy / k.fy - n[2])
+
+
+def _fit_radii(cfg: NoseConfig, u0: float, v0: float, k, n) -> tuple[float, ...]:
+    """The cap's radii mm to try, in order."""
+    rf_mm = cfg.tip_fit_radius_mm
+    if k is not None:
+        # A face turned from the line of sight shows its nose's steep side within the fit's
+        # disc: a smaller disc there (from 10 deg of turn on, down to a share at 20 deg).
+        rx, ry = (u0 - k.cx) / k.fx, (v0 - k.cy) / k.fy
+        cos_turn = -(n[0] * rx + n[1] * ry + n[2]) / math.sqrt(rx * rx + ry * ry + 1.0)
+        turn = math.degrees(math.acos(min(1.0, max(-1.0, cos_turn))))
+        rf_mm *= 1.0 - (1.0 - cfg.turned_fit_share) * min(1.0, max(0.0, (turn - 10.0) / 10.0))
+    return tuple(dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm, 1.5 * cfg.tip_fit_radius_mm)))
+
+
+def _refine(zr: np.ndarray, x0: int, y0: int, start: tuple[float, float], radii_mm, px_per_mm,
+            max_move_px: float = math.inf):
+    """The cap fitted around `start` (re-centred while its extremum lies more than a pixel
+    away), for the first of `radii_mm` that fits: (coefficients, centre u, v, stationary
+    point sx, sy, radius px), or None; also None when the centre would move further than
+    `max_move_px` from the start."""
+    for radius_mm in radii_mm:
+        a = max(3.0, radius_mm * px_per_mm)
+        cu, cv = start
+        fit = None
+        for _ in range(4):
+            got = _cap_fit(zr, x0, y0, cu, cv, a)
+            if got is None:
+                fit = None
+                break
+            c, sx, sy = got
+            s = math.hypot(sx, sy)
+            fit = (c, cu, cv, sx, sy, a) if s <= 0.5 else None
+            if s * a <= 1.0:
+                break
+            if s > 0.5:   # the extremum lies outside: step toward it
+                sx, sy = 0.5 * sx / s, 0.5 * sy / s
+            cu, cv = cu + sx * a, cv + sy * a
+            if abs(cu - start[0]) + abs(cv - start[1]) > max_move_px:
+                return None
+        if fit is not None:
+            return fit
+    return None
+
+
+def _tip_fix(fit, w_coef, peak_ring: tuple[float, int]) -> TipFix:
+    c, cu, cv, sx, sy, a = fit
+    cap = _Cap(cu, cv, a, c, w_coef)
+    u, v = cu + sx * a, cv + sy * a
+    z_tip = (c[0] + 0.5 * (c[1] * sx + c[2] * sy)) / cap.w_at(u, v)
+    peak, n_ring = peak_ring
+    # A verified face is followed with one ring sample fewer than a new candidate needs.
+    return TipFix(u, v, z_tip, peak if n_ring >= 5 else float("nan"), cap)
+
+
 def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg: NoseConfig,
                peak_radius_mm: float, k=None,
-               anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)) -> TipFix | None:
+               anterior: tuple[float, float, float] = (0.0, 0.0, -1.0), follow: bool = False
+               ) -> TipFix | None:
     """Find the tip near (u0, v0): the face's most anterior point within the search radius
     (on the smoothed surface), refined to the extremum of a quadratic fitted to the raw depth.
 
     `anterior` is the face's forward direction in the camera frame (from the face fit): a
     turned face's nose tip (the pronasale) is not the point nearest the camera but the one
-    farthest forward along it. `k` (Intrinsics) is needed unless it is (0, 0, -1)."""
+    farthest forward along it. `k` (Intrinsics) is needed unless it is (0, 0, -1).
+    `follow`: (u0, v0) is the tip of the last frame; the quadratic is fitted there first,
+    and the search runs only when its extremum lies more than 2 px away."""
+    n = anterior
+    w_coef = _w_coef(k, n)
+    radii = _fit_radii(cfg, float(u0), float(v0), k, n)
+    if follow:
+        fix = _follow_tip(depth_mm, float(u0), float(v0), px_per_mm, radii, peak_radius_mm, w_coef)
+        if fix is not None:
+            return fix
     H, W = depth_mm.shape
     r = max(3, int(np.ceil(cfg.search_radius_mm * px_per_mm)))
     ring = int(np.ceil(peak_radius_mm * px_per_mm)) + 2
@@ -142,18 +221,17 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     raw = depth_mm[y0:y1, x0:x1]
     z = raw.astype(np.float32)
     z[raw == 0] = np.nan
-    zs = nan_box_mean(z, max(3, int(round(3.0 * px_per_mm)) | 1))  # ~3 mm against noise
+    zs = nan_box_mean(z, _box_px(px_per_mm))  # ~3 mm against noise
     ys = np.arange(y0, y1, dtype=np.float64)[:, None]
     xs = np.arange(x0, x1, dtype=np.float64)[None, :]
     dy, dx = ys - v0, xs - u0
     fin = np.isfinite(zs)
     # Depth along the face's backward direction: Z w(u, v) with w = -anterior . ray(u, v).
-    n = anterior
-    if k is None or (n[0] == 0.0 and n[1] == 0.0):
+    if w_coef is None:
         w = None
         zd = zs
     else:
-        w = -(n[0] * (xs - k.cx) / k.fx + n[1] * (ys - k.cy) / k.fy + n[2])
+        w = (w_coef[0] * xs + w_coef[1] * ys + w_coef[2]).astype(np.float32)
         zd = zs * w
     cand = np.where((dy * dy + dx * dx <= r * r) & fin, zd, np.inf)
     j = int(np.argmin(cand))
@@ -161,51 +239,73 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
         return None
     jy, jx = divmod(j, cand.shape[1])
     u, v = float(x0 + jx), float(y0 + jy)
-    rf_mm = cfg.tip_fit_radius_mm
-    w_coef = None
-    if w is not None:
-        w_coef = (-n[0] / k.fx, -n[1] / k.fy, n[0] * k.cx / k.fx + n[1] * k.cy / k.fy - n[2])
-    if k is not None:
-        # A face turned from the line of sight shows its nose's steep side within the fit's
-        # disc: a smaller disc there (from 10 deg of turn on, down to a share at 20 deg).
-        ray = np.array([(u0 - k.cx) / k.fx, (v0 - k.cy) / k.fy, 1.0])
-        cos_turn = -float(np.dot(n, ray)) / float(np.linalg.norm(ray))
-        turn = np.degrees(np.arccos(min(1.0, max(-1.0, cos_turn))))
-        rf_mm *= 1.0 - (1.0 - cfg.turned_fit_share) * min(1.0, max(0.0, (turn - 10.0) / 10.0))
     # The fit's disc is centred on the last (smoothed) tip when the surface's most forward
     # pixel is near it, and moved only when this frame's extremum lies more than a pixel
     # away: a disc that follows each frame's noisy extremum would move the reading with it
     # (an asymmetric nose fits differently from a disc a pixel away).
     start = (u0, v0) if abs(u - u0) + abs(v - v0) <= 2.0 else (u, v)
-    zr = z if w is None else z * w
-    fit = None
-    for radius_mm in dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm, 1.5 * cfg.tip_fit_radius_mm)):
-        a = max(3.0, radius_mm * px_per_mm)
-        cu, cv = start
-        for _ in range(4):
-            got = _cap_fit(zr, x0, y0, cu, cv, a)
-            if got is None:
-                fit = None
-                break
-            c, sx, sy = got
-            s = math.hypot(sx, sy)
-            fit = (c, cu, cv, sx, sy) if s <= 0.5 else None
-            if s * a <= 1.0:
-                break
-            if s > 0.5:   # the extremum lies outside: step toward it
-                sx, sy = 0.5 * sx / s, 0.5 * sy / s
-            cu, cv = cu + sx * a, cv + sy * a
-        if fit is not None:
-            break
+    fit = _refine(z if w is None else z * w, x0, y0, start, radii, px_per_mm)
     if fit is None:
         return None
-    c, cu, cv, sx, sy = fit
-    cap = _Cap(cu, cv, a, c, w_coef)
-    u, v = cu + sx * a, cv + sy * a
-    z_tip = (c[0] + 0.5 * (c[1] * sx + c[2] * sy)) / cap.w_at(u, v)
-    peak, n_ring = peak_check(zs, int(round(v)) - y0, int(round(u)) - x0, peak_radius_mm * px_per_mm)
-    # A verified face is followed with one ring sample fewer than a new candidate needs.
-    return TipFix(u, v, z_tip, peak if n_ring >= 5 else float("nan"), cap)
+    tu, tv = fit[1] + fit[3] * fit[5], fit[2] + fit[4] * fit[5]
+    peak = peak_check(zs, int(round(tv)) - y0, int(round(tu)) - x0, peak_radius_mm * px_per_mm)
+    return _tip_fix(fit, w_coef, peak)
+
+
+def _box_px(px_per_mm: float) -> int:
+    return max(3, int(round(3.0 * px_per_mm)) | 1)
+
+
+def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, radii,
+                peak_radius_mm: float, w_coef) -> TipFix | None:
+    """`locate_tip` from the last tip, on a small window: None when the cap's extremum is
+    not within 2 px of it (then the search runs)."""
+    H, W = depth_mm.shape
+    half = int(max(radii) * px_per_mm) + 5
+    iu, iv = int(round(u0)), int(round(v0))
+    y0, x0 = iv - half, iu - half
+    if y0 < 0 or x0 < 0 or iv + half >= H or iu + half >= W:
+        return None
+    raw = depth_mm[y0:iv + half + 1, x0:iu + half + 1]
+    z = raw.astype(np.float32)
+    z[raw == 0] = np.nan
+    if w_coef is not None:
+        ys = np.arange(y0, iv + half + 1, dtype=np.float32)[:, None]
+        xs = np.arange(x0, iu + half + 1, dtype=np.float32)[None, :]
+        z *= np.float32(w_coef[0]) * xs + np.float32(w_coef[1]) * ys + np.float32(w_coef[2])
+    fit = _refine(z, x0, y0, (u0, v0), radii, px_per_mm, max_move_px=2.0)
+    if fit is None:
+        return None
+    tu, tv = fit[1] + fit[3] * fit[5], fit[2] + fit[4] * fit[5]
+    if abs(tu - u0) + abs(tv - v0) > 2.0:
+        return None
+    # The ring test on box means (the search's smoothed surface) at its nine points only.
+    iy, ix = int(round(tv)), int(round(tu))
+    pts = [(iy, ix)] + ring_points(iy, ix, peak_radius_mm * px_per_mm)
+    b = _box_px(px_per_mm)
+    means = _box_means(depth_mm, pts, b)
+    return _tip_fix(fit, w_coef, ring_peak_of(means[0], means[1:]))
+
+
+@lru_cache(maxsize=8)
+def _box_offsets(b: int) -> tuple[np.ndarray, np.ndarray]:
+    o = np.arange(b) - b // 2
+    return o[:, None].repeat(b, 1).ravel(), o[None, :].repeat(b, 0).ravel()
+
+
+def _box_means(depth_mm: np.ndarray, pts: list[tuple[int, int]], b: int) -> list[float]:
+    """Mean of the readings in a b x b box around each (row, column), NaN where none."""
+    H, W = depth_mm.shape
+    oy, ox = _box_offsets(b)
+    p = np.array(pts)
+    yy = p[:, :1] + oy[None, :]
+    xx = p[:, 1:] + ox[None, :]
+    inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+    vals = np.where(inside, depth_mm[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)], 0)
+    vals = vals.astype(np.float64)
+    cnt = (vals > 0).sum(1)
+    tot = vals.sum(1)
+    return [float(t / c) if c else float("nan") for t, c in zip(tot.tolist(), cnt.tolist())]
 
 
 @dataclass
@@ -398,15 +498,13 @@ class TipHeight:
         x0 = np.floor(uu)
         y0 = np.floor(vv)
         ok = (x0 >= 0) & (x0 < W - 1) & (y0 >= 0) & (y0 < H - 1)
-        xi = np.where(ok, x0, 0).astype(np.intp)
-        yi = np.where(ok, y0, 0).astype(np.intp)
+        i = np.where(ok, y0 * W + x0, 0).astype(np.intp)
         ax, ay = uu - x0, vv - y0
-        z00 = depth_mm[yi, xi]
-        z01 = depth_mm[yi, xi + 1]
-        z10 = depth_mm[yi + 1, xi]
-        z11 = depth_mm[yi + 1, xi + 1]
+        flat = depth_mm.reshape(-1)
+        z00, z01, z10, z11 = flat[i], flat[i + 1], flat[i + W], flat[i + W + 1]
         ok &= (z00 > 0) & (z01 > 0) & (z10 > 0) & (z11 > 0)
-        z = ((z00 * (1 - ax) + z01 * ax) * (1 - ay) + (z10 * (1 - ax) + z11 * ax) * ay)
+        z0 = z00 + ax * (z01.astype(np.float64) - z00)
+        z = z0 + ay * (z10 + ax * (z11.astype(np.float64) - z10) - z0)
         nx, ny, nz = field.normal
         g = nx * (uu - k.cx) / k.fx + ny * (vv - k.cy) / k.fy + nz
         h = z * g + float(field.d)
@@ -448,7 +546,7 @@ class TipHeight:
             aw = cols * use
             ata = aw @ cols.T
             ata[np.diag_indices(6)] += 1e-9 * np.trace(ata)
-            step = np.linalg.solve(ata, aw @ res)
+            step = _solve_spd(ata, aw @ res)
             motion += step
         # The residuals after the last step, to first order.
         res = res - step @ cols
@@ -483,11 +581,13 @@ class TipHeight:
             ref += np.where(upd, res / n, 0.0)
             self.ref_n = np.where(upd, n, self.ref_n.ravel()).reshape(self.ref_h.shape)
             if c.rigid:
-                t, w = self._motion[:3], self._motion[3:]
-                d_tip = t + np.cross(w, self._tip_ref - self._centre)
+                tx, ty, tz, wx, wy, wz = self._motion.tolist()
+                qx, qy, qz = (self._tip_ref - self._centre).tolist()
+                # The tip point's displacement: t + w x (tip - centre).
+                dx, dy, dz = tx + wy * qz - wz * qy, ty + wz * qx - wx * qz, tz + wx * qy - wy * qx
                 nx, ny, nz = field.normal
-                d_h = float(nx * d_tip[0] + ny * d_tip[1] + nz * d_tip[2])
-                d_z = float(d_tip[2])
+                d_h = nx * dx + ny * dy + nz * dz
+                d_z = dz
             else:
                 d_h = self._plain_d
                 d_z = d_h / float(np.mean(self._g))

@@ -183,7 +183,7 @@ class HeightTracker:
         u0, v0 = self._tip
         ppm = self._px_per_mm(self._tip_z or 700.0)
         fix = locate_tip(depth, u0, v0, ppm, cfg.nose, cfg.face.peak_radius_mm, self.k,
-                         self._anterior)
+                         self._anterior, follow=self._smooth)
         if fix is None or not (fix.peak_mm >= cfg.face.min_peak_mm) or (
                 self.roi is not None and not _inside(self.roi, fix.u, fix.v)):
             self._misses += 1
