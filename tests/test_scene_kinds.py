@@ -19,11 +19,10 @@ from tracker.synth.scenes import COVERED_KINDS, NO_FACE_KINDS, SCENES
 from .util import run_cli
 
 QUICK = {"supine", "seated"}
-# Kinds the tracker does not yet follow on every frame (see the README): the nose 345-355 mm
-# from a camera 600 mm above the table is inside the Kinect v1's minimum range, and a head
-# turned 30 deg about all three axes at once is found only on some frames. They must still
-# never give a wrong height.
-PARTIAL = {"supine-near": 0.3, "param-turned": 0.3}
+# Kinds the tracker does not yet follow on every frame (see the README): a head turned
+# 30 deg about all three axes at once is found only on some frames. It must still never give
+# a wrong height.
+PARTIAL = {"param-turned": 0.3}
 
 
 def _kinds():

@@ -246,7 +246,7 @@ def test_the_registry_covers_the_scene_kinds_asked_for():
     # Kinect's 400 mm dead zone), and above the table.
     assert min(k.get("camera_distance_mm", 1e9) for k in supine) <= 600.0
     assert max(k.get("camera_height_mm", 710.0) for k in supine) >= 1000.0
-    assert min(k.get("camera_height_mm", 710.0) for k in supine) <= 650.0
+    assert min(k.get("camera_height_mm", 710.0) for k in supine) <= 660.0
     assert max(k.get("tilt_deg", 0.0) for k in kinds) == 5.0
     for motion in ("flexion", "slide", "six"):
         assert any(k.get("motion") == motion for k in kinds), motion

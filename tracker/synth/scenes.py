@@ -9,9 +9,11 @@ from ..errors import InputError
 SCENES: dict[str, dict] = {
     # Today's scenes, with the procedural mannequin.
     "supine": {},
-    # The camera as near as a Kinect v1 reads the nose (~405 mm from it), and 600 mm from the
-    # nose (a camera 600 mm above the table would put the nose in the 400 mm dead zone).
-    "supine-near": {"camera_height_mm": 650.0},
+    # The camera as near as a Kinect v1 reads the nose through the whole step (the tip 415 mm
+    # from it at rest, 407 mm after the 8.1 mm step; at 650 mm the raised tip, 397 mm away,
+    # is inside the Kinect's 400 mm dead zone), and 600 mm from the nose (a camera 600 mm
+    # above the table would put the nose in the dead zone).
+    "supine-near": {"camera_height_mm": 660.0},
     "supine-600-from-nose": {"camera_distance_mm": 600.0},
     "supine-far-tilted": {"camera_height_mm": 1000.0, "tilt_deg": 5.0, "tilt_axis_deg": 30.0},
     "flexion": {"motion": "flexion", "camera_height_mm": 800.0},

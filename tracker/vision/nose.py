@@ -529,8 +529,8 @@ class TipHeight:
             res, seen = self._residual(depth_mm, field, q, motion)
             m = known & seen
             inl = m & (np.abs(res) <= c.outlier_mm)
-            if it == 0 and inl.sum() < n_min and m.any():
-                # A jump since the last frame (a held gap): judged around the median.
+            if it == 0 and inl.sum() < 0.75 * m.sum():
+                # A jump since the last frame (a step, a held gap): judged around the median.
                 med = float(np.median(res[m]))
                 motion[:3] += med * np.asarray(field.normal)
                 res, seen = self._residual(depth_mm, field, q, motion)
@@ -567,7 +567,10 @@ class TipHeight:
                 motion = self._fit(depth_mm, field)
                 if motion is None:
                     return None
-                self._rate = motion - self._motion
+                rate = motion - self._motion
+                # A head moves smoothly; a jump (after a gap, or a step) is not a rate.
+                smooth = float(np.abs(rate[:3]).max()) <= 2.0 and float(np.abs(rate[3:]).max()) <= 0.02
+                self._rate = rate if smooth else np.zeros(6)
                 self._motion = motion
                 res, upd = self._last_res
             else:
