@@ -374,7 +374,9 @@ class TipHeightConfig:
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
     rigid: bool = True
     fit_stride: int = 2               # the region is sampled every n-th pixel (the noise is correlated)
-    fit_iterations: int = 1           # Gauss-Newton steps per frame, from the last frame's motion
+    # Gauss-Newton steps per frame, from the motion predicted from the last frames: one, and
+    # more (up to this many) while a step is large (a jump, a dropped frame).
+    fit_iterations: int = 3
     columns_every: int = 8            # frames between re-derivations of the fit from the reference
 
 
@@ -548,6 +550,8 @@ class TipHeight:
             ata[np.diag_indices(6)] += 1e-9 * np.trace(ata)
             step = _solve_spd(ata, aw @ res)
             motion += step
+            if float(np.abs(step[:3]).max()) < 0.3 and float(np.abs(step[3:]).max()) < 0.003:
+                break
         # The residuals after the last step, to first order.
         res = res - step @ cols
         self._last_res = (res, m & (np.abs(res) <= c.outlier_mm))

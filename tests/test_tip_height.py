@@ -1,0 +1,171 @@
+"""The nose tip's height: the tip's cap fit, the face region's rigid motion, and their sum."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from tracker.vision.face import HeightField
+from tracker.vision.nose import NoseConfig, TipHeight, TipHeightConfig, _cap_fit, locate_tip
+
+from .util import run_cli
+
+
+def _cone_tip(a_px: float = 7.0):
+    """Depth (H, W) of a rounded cone (a pointed nose tip: it drops as sqrt(r^2 + 9) per
+    pixel, faster below the apex than above it) with its apex at (40.3, 40.6), 500 mm."""
+    yy, xx = np.mgrid[0:81, 0:81].astype(np.float64)
+    dx, dy = xx - 40.3, yy - 40.6
+    drop = np.sqrt(dx * dx + dy * dy + 9.0) - 3.0
+    return 500.0 + drop * np.where(dy > 0, 1.4, 0.8)
+
+
+def test_the_cap_fit_moves_smoothly_with_its_centre():
+    """The tip's quadratic is weighted down to 0 at its disc's edge, so moving its centre by a
+    tenth of a pixel changes the depth it reads at the apex by little: a hard-edged disc at the
+    nearest pixel jumped by up to 0.5 mm between neighbouring pixels on real noses."""
+    z = _cone_tip()
+    readings = []
+    for du in np.arange(0.0, 1.01, 0.1):
+        got = _cap_fit(z, 0, 0, 39.8 + du, 40.6, 7.0)
+        assert got is not None
+        c = got[0]
+        x = (40.3 - (39.8 + du)) / 7.0
+        readings.append(c[0] + c[1] * x + c[3] * x * x)
+    steps = np.abs(np.diff(readings))
+    assert steps.max() < 0.03, np.round(readings, 3)
+
+
+def test_the_cap_fit_refuses_what_is_not_a_cap():
+    yy, xx = np.mgrid[0:41, 0:41].astype(np.float64)
+    saddle = 500.0 + 0.05 * ((xx - 20) ** 2 - (yy - 20) ** 2)
+    assert _cap_fit(saddle, 0, 0, 20.0, 20.0, 7.0) is None
+    bowl = 500.0 - 0.05 * ((xx - 20) ** 2 + (yy - 20) ** 2)   # a dimple, not a nose
+    assert _cap_fit(bowl, 0, 0, 20.0, 20.0, 7.0) is None
+    holes = _cone_tip()[:41, :41].copy()
+    holes[::2, :] = np.nan
+    holes[:, ::2] = np.nan
+    assert _cap_fit(holes, 0, 0, 20.0, 20.0, 2.5) is None   # too few readings
+
+
+@pytest.fixture(scope="module")
+def scan_rig():
+    from tracker.synth import KinectRig
+    return KinectRig(face="scan", camera_height_mm=800.0, disparity_noise_px=0.0,
+                     dropout_rate=0.0, seed=3)
+
+
+def _ideal(rig, pose):
+    z, _ = rig.render_ideal(pose)
+    return np.where(np.isfinite(z), z, 0.0)
+
+
+def _region_d(rig, poses) -> list[float]:
+    """The region's displacement D of a track over noise-free frames of `poses`."""
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    th = TipHeight()
+    out = []
+    for pose in poses:
+        u, v, z = rig.nose_tip_pixel(pose)
+        assert th.update(_ideal(rig, pose), field, u, v, rig.intrinsics.fx / z, 0.0, z) is not None
+        out.append(th._last_d)
+    return out
+
+
+@pytest.mark.parametrize("pose_kw", [{"lift_mm": 8.1}, {"roll_deg": 3.0}, {"pitch_deg": 3.0},
+                                     {"slide_mm": 3.0}, {"tx_mm": 3.0}],
+                         ids=["lift", "nod", "turn", "slide", "sideways"])
+def test_the_region_fit_measures_the_tips_height_change(scan_rig, pose_kw):
+    """From a still frame to a moved one, noise-free: a lift toward the camera also magnifies
+    the face (read 2 % long without that), and a nod or a turn about the tip, seen 40 mm off
+    the optical axis, changes the heights of the region but not the tip's."""
+    from tracker.synth import HeadPose
+    rest, moved = HeadPose(), HeadPose(**pose_kw)
+    d = _region_d(scan_rig, [rest, moved])[-1]
+    truth = scan_rig.truth_height_mm(moved) - scan_rig.truth_height_mm(rest)
+    assert abs(d - truth) < 0.04, (pose_kw, d, truth)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(120)
+def test_the_region_does_not_drift_while_the_head_nods(scan_rig):
+    """Two nods of +-5 deg about the tip, noise-free: the reference is kept in its own pose, so
+    the errors of the frames do not add up (a reference that followed the face drifted by
+    0.33 mm here)."""
+    from tracker.synth import HeadPose
+    poses = [HeadPose(roll_deg=5.0 * np.sin(2 * np.pi * i / 30)) for i in range(60)]
+    d = np.array(_region_d(scan_rig, poses))
+    assert np.max(np.abs(d)) < 0.15, np.round(d, 3)
+
+
+def test_the_tips_place_in_the_region_is_kept_after_its_first_frames():
+    """(tip fit - D) is averaged over the first `tip_frames` frames of a track, then kept: a
+    later frame's tip fit no longer moves the height."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(seed=4)
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    th = TipHeight(TipHeightConfig(tip_frames=4))
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    ppm = rig.intrinsics.fx / z
+    heights = [th.update(depth, field, u, v, ppm, 245.0 + 0.4 * (i % 2), z)[0] for i in range(8)]
+    assert th.n_tip == 4
+    assert abs(heights[3] - 245.2) < 0.1
+    # The same frame again with another tip fit: the height stays (D is 0 on the same frame).
+    assert np.ptp(heights[4:]) < 1e-6 and abs(heights[-1] - heights[3]) < 1e-6
+
+
+def test_following_the_tip_finds_what_the_search_finds():
+    """The fast path (the cap fitted at the last tip, the ring test on nine box means) gives
+    the search's tip, depth and ring test."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(seed=8)
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    ppm = rig.intrinsics.fx / z
+    args = (depth, u + 0.4, v - 0.3, ppm, NoseConfig(), 25.0, rig.intrinsics)
+    searched = locate_tip(*args)
+    followed = locate_tip(*args, follow=True)
+    assert searched is not None and followed is not None
+    assert abs(followed.u - searched.u) + abs(followed.v - searched.v) < 0.3
+    assert abs(followed.z_mm - searched.z_mm) < 0.05
+    assert abs(followed.peak_mm - searched.peak_mm) < 0.05
+    assert abs(followed.u - u) < 1.0 and abs(followed.v - v) < 1.0
+    # Far from the tip, following gives up and the search finds it again.
+    far = locate_tip(depth, u + 9.0, v + 4.0, ppm, NoseConfig(), 25.0, rig.intrinsics, follow=True)
+    assert far is not None and abs(far.u - u) < 1.0 and abs(far.v - v) < 1.0
+
+
+def test_the_supine_near_scene_keeps_the_raised_nose_readable():
+    """A Kinect v1 reads nothing nearer than 400 mm: the near scene's camera keeps the tip
+    beyond that through the whole 8.1 mm step (at 650 mm it came to 397 mm)."""
+    from tracker.synth import HeadPose, KinectRig
+    from tracker.synth.motion import STEP_LIFT_MM
+    from tracker.synth.rig import MIN_RANGE_MM
+    from tracker.synth.scenes import scene_kind
+    rig = KinectRig(**scene_kind("supine-near"))
+    _, _, z_raised = rig.nose_tip_pixel(HeadPose(lift_mm=STEP_LIFT_MM))
+    assert MIN_RANGE_MM + 5.0 <= z_raised <= MIN_RANGE_MM + 10.0
+    lower = KinectRig(camera_height_mm=650.0)
+    assert lower.nose_tip_pixel(HeadPose(lift_mm=STEP_LIFT_MM))[2] < MIN_RANGE_MM
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("size", ["640x480", "320x240"])
+def test_the_mannequins_tip_height_from_the_cli(tmp_path, size):
+    """`tracker synth` + `tracker evaluate` on the default scene (the mannequin, camera 710 mm,
+    the paper's step) at both of the Kinect's sizes: the height is the tip's within 0.25 mm,
+    and quiet (the closed loop's set-point means this height: issue 11)."""
+    proc = run_cli("synth", "--kind", "supine", "--seconds", "3", "--no-rgb", "--quiet",
+                   "--size", size, "--seed", "5", "--out", "s.npz",
+                   cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("evaluate", "s.npz", "--no-plot", "--json", "e.json", cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    ev = json.loads((tmp_path / "e.json").read_text())
+    assert ev["ok_share"] == 1.0 and ev["first_status"] == "ok"
+    assert abs(ev["bias_mm"]) < 0.25, ev
+    assert ev["sigma_mm"] < 0.1 and ev["max_dev_mm"] < 0.45, ev
