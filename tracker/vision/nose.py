@@ -362,6 +362,12 @@ class TipHeightConfig:
     radius_at_ref_mm: float = 25.0
     ref_depth_mm: float = 600.0
     outlier_mm: float = 8.0           # a pixel this far from the face's own shape is not the face
+    # ... nor one more than this many robust sigmas of the last frame's residuals (at least
+    # `min_outlier_mm`): where the face hides itself as it moves (a nose's side over a cheek)
+    # the readings change in ways no rigid motion does.
+    outlier_sigmas: float = 4.0
+    min_outlier_mm: float = 1.5
+    max_slope: float = 2.5            # points steeper than this (mm per mm) are left out of the fit
     min_valid_fraction: float = 0.4   # of the disc, after symmetry and outliers
     reference_frames: int = 30        # the reference shape follows the face over about this many
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
@@ -407,6 +413,7 @@ class TipHeight:
         self.ref_h = self.ref_n = None
         self._motion = np.zeros(6)   # t (mm), w (rad): the face since the reference, camera frame
         self._rate = np.zeros(6)     # its change over the last frame
+        self._res_sigma: float | None = None   # robust sigma of the last fit's residuals, mm
         self._cols = None            # the fit's columns, from the reference's shape
         self._since_cols = 0
         self.n_tip = 0
@@ -448,6 +455,7 @@ class TipHeight:
         self._centre = self._tip_ref.copy()
         self._motion = np.zeros(6)
         self._rate = np.zeros(6)
+        self._res_sigma = None
         self._cols = None
         return True
 
@@ -480,6 +488,10 @@ class TipHeight:
         z_r = np.where(ok, (f - float(field.d)) / self._g, self._tip_ref[2])
         gu = h_u * k.fx / z_r
         gv = h_v * k.fy / z_r
+        # Where the face is seen nearly edge-on (its nose's sides on a turned head, the rim of
+        # an occluded cheek) a reading moves a lot with a small shift and the gradient is
+        # poorly known: left out.
+        inner &= gu * gu + gv * gv <= self.cfg.max_slope ** 2
         kx, ky, kz = nx - gu, ny - gv, nz + gu * self._xn + gv * self._yn
         c = self._centre
         qx, qy, qz = z_r * self._xn - c[0], z_r * self._yn - c[1], z_r - c[2]
@@ -527,22 +539,25 @@ class TipHeight:
         n_min = c.min_valid_fraction * _disc_grid_count(self.r_px // c.fit_stride)
         # From the last motion moved on at its last rate (a head moves smoothly).
         motion = self._motion + self._rate
+        gate = c.outlier_mm if self._res_sigma is None else min(
+            c.outlier_mm, max(c.min_outlier_mm, c.outlier_sigmas * self._res_sigma))
         for it in range(c.fit_iterations):
             res, seen = self._residual(depth_mm, field, q, motion)
             m = known & seen
-            inl = m & (np.abs(res) <= c.outlier_mm)
+            inl = m & (np.abs(res) <= gate)
             if it == 0 and inl.sum() < 0.75 * m.sum():
                 # A jump since the last frame (a step, a held gap): judged around the median.
                 med = float(np.median(res[m]))
                 motion[:3] += med * np.asarray(field.normal)
                 res, seen = self._residual(depth_mm, field, q, motion)
                 m = known & seen
-                inl = m & (np.abs(res) <= c.outlier_mm)
-            grid = inl.reshape(self.ref_h.shape)
-            use = (grid & grid[::-1, ::-1]).ravel()   # symmetric through the tip
-            if use.sum() < n_min:
-                return None
-            use &= inner   # where the reference's gradient is known
+                gate = c.outlier_mm
+                inl = m & (np.abs(res) <= gate)
+            grid = m.reshape(self.ref_h.shape)
+            if (grid & grid[::-1, ::-1]).sum() < n_min:
+                return None   # too little of the region seen (symmetric through the tip)
+            grid = (inl & inner).reshape(self.ref_h.shape)
+            use = (grid & grid[::-1, ::-1]).ravel()
             if use.sum() < 50:
                 return None
             aw = cols * use
@@ -554,7 +569,8 @@ class TipHeight:
                 break
         # The residuals after the last step, to first order.
         res = res - step @ cols
-        self._last_res = (res, m & (np.abs(res) <= c.outlier_mm))
+        self._res_sigma = 1.4826 * float(np.median(np.abs(res[use])))
+        self._last_res = (res, m & (np.abs(res) <= gate))
         return motion
 
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,

@@ -168,12 +168,39 @@ class HeightTracker:
         x0, y0 = max(0, int(u) - half), max(0, int(v) - half)
         x1, y1 = min(W, int(u) + half + 1), min(H, int(v) + half + 1)
         zmap = depth_map(depth, slice(y0, y1), slice(x0, x1), s)
-        fit = verify_face(zmap, s, u, v, z, self.k.fx, self.k.fy, self.cfg.face.verify,
+        # The templates are anchored where a search finds a face's tip, the surface's most
+        # forward point toward the camera: on a turned face that lies a few mm from the
+        # pronasale followed here, so the fit is tried there first.
+        au, av, az = self._nearest_peak(zmap, s, x0, y0, u, v, z)
+        fit = verify_face(zmap, s, au, av, az, self.k.fx, self.k.fy, self.cfg.face.verify,
                           origin=(x0, y0))
+        if not fit.accepted and (au, av) != (u, v):
+            fit = verify_face(zmap, s, u, v, z, self.k.fx, self.k.fy, self.cfg.face.verify,
+                              origin=(x0, y0))
         self._face_score = fit.score
         if fit.accepted:
             self._anterior = fit.anterior
         return fit.accepted
+
+    def _nearest_peak(self, zmap: np.ndarray, s: int, x0: int, y0: int, u: float, v: float,
+                      z: float) -> tuple[float, float, float]:
+        """The most forward point (u, v px, depth mm) of the smoothed map `zmap` (every s-th
+        pixel from (x0, y0)) within 10 mm of the tip (u, v); the tip itself if none."""
+        r = 10.0 * self._px_per_mm(z) / s
+        cu, cv = (u - x0) / s, (v - y0) / s
+        i0, i1 = max(0, int(cv - r)), min(zmap.shape[0], int(cv + r) + 2)
+        j0, j1 = max(0, int(cu - r)), min(zmap.shape[1], int(cu + r) + 2)
+        win = zmap[i0:i1, j0:j1]
+        if win.size == 0 or not np.isfinite(win).any():
+            return u, v, z
+        ii, jj = np.mgrid[i0:i1, j0:j1]
+        near = (ii - cv) ** 2 + (jj - cu) ** 2 <= r * r
+        cand = np.where(near & np.isfinite(win), win, np.inf)
+        j = int(np.argmin(cand))
+        if not np.isfinite(cand.flat[j]):
+            return u, v, z
+        bi, bj = divmod(j, win.shape[1])
+        return float(x0 + s * (j0 + bj)), float(y0 + s * (i0 + bi)), float(cand.flat[j])
 
     def _measure(self, depth: np.ndarray, dbg: FrameDebug
                  ) -> tuple[NoseRegion, TipFix, float, float] | None:
