@@ -167,7 +167,7 @@ def _refine(zr: np.ndarray, x0: int, y0: int, start: tuple[float, float], radii_
             c, sx, sy = got
             s = math.hypot(sx, sy)
             fit = (c, cu, cv, sx, sy, a) if s <= 0.5 else None
-            if s * a <= 1.0:
+            if s * a <= max(1.0, 0.3 * a):
                 break
             if s > 0.5:   # the extremum lies outside: step toward it
                 sx, sy = 0.5 * sx / s, 0.5 * sy / s
@@ -273,7 +273,17 @@ def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, ra
         ys = np.arange(y0, iv + half + 1, dtype=np.float32)[:, None]
         xs = np.arange(x0, iu + half + 1, dtype=np.float32)[None, :]
         z *= np.float32(w_coef[0]) * xs + np.float32(w_coef[1]) * ys + np.float32(w_coef[2])
-    fit = _refine(z, x0, y0, (u0, v0), radii, px_per_mm, max_move_px=2.0)
+    # One fit at the last tip, for the first radius that fits (no re-centring: the height is
+    # read at the followed tip, which this frame's extremum only nudges).
+    fit = None
+    for radius_mm in radii:
+        a = max(3.0, radius_mm * px_per_mm)
+        got = _cap_fit(z, x0, y0, u0, v0, a)
+        if got is not None:
+            c, sx, sy = got
+            if sx * sx + sy * sy <= 0.25:
+                fit = (c, u0, v0, sx, sy, a)
+            break
     if fit is None:
         return None
     tu, tv = fit[1] + fit[3] * fit[5], fit[2] + fit[4] * fit[5]
@@ -300,11 +310,15 @@ def _box_means(depth_mm: np.ndarray, pts: list[tuple[int, int]], b: int) -> list
     p = np.array(pts)
     yy = p[:, :1] + oy[None, :]
     xx = p[:, 1:] + ox[None, :]
-    inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
-    vals = np.where(inside, depth_mm[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)], 0)
-    vals = vals.astype(np.float64)
+    h = b // 2
+    if p[:, 0].min() - h >= 0 and p[:, 1].min() - h >= 0 and p[:, 0].max() + h < H and \
+            p[:, 1].max() + h < W:
+        vals = depth_mm[yy, xx]
+    else:   # outside the image is no reading
+        inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+        vals = np.where(inside, depth_mm[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)], 0)
     cnt = (vals > 0).sum(1)
-    tot = vals.sum(1)
+    tot = vals.sum(1, dtype=np.float64)
     return [float(t / c) if c else float("nan") for t, c in zip(tot.tolist(), cnt.tolist())]
 
 
@@ -411,6 +425,7 @@ class TipHeight:
     def reset(self) -> None:
         self.r_px: int | None = None
         self.ref_h = self.ref_n = None
+        self.tip_uv: tuple[float, float] | None = None
         self._motion = np.zeros(6)   # t (mm), w (rad): the face since the reference, camera frame
         self._rate = np.zeros(6)     # its change over the last frame
         self._res_sigma: float | None = None   # robust sigma of the last fit's residuals, mm
@@ -453,6 +468,13 @@ class TipHeight:
         self._tip_ref = np.array([tip_z_mm * (u - k.cx) / k.fx, tip_z_mm * (v - k.cy) / k.fy,
                                   tip_z_mm])
         self._centre = self._tip_ref.copy()
+        self._tip_count = 1
+        # The reference's known points (only these are fitted), and each one's mirror through
+        # the tip among them (-1: not known).
+        self._idx = np.flatnonzero(valid)
+        where = np.full(valid.size, -1)
+        where[self._idx] = np.arange(self._idx.size)
+        self._mirror = where[valid.size - 1 - self._idx]
         self._motion = np.zeros(6)
         self._rate = np.zeros(6)
         self._res_sigma = None
@@ -460,9 +482,9 @@ class TipHeight:
         return True
 
     def _columns(self, field: HeightField) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The reference's points Q (3, P) relative to the rotation centre, mm; the fit's
-        columns (6, P): how the height read at a point's image position changes with each
-        motion parameter; and which points have them (P,) bool.
+        """The reference's known points Q (3, P) relative to the rotation centre, mm; the
+        fit's columns (6, P): how the height read at a point's image position changes with
+        each motion parameter; and which points have them (P,) bool.
 
         Linearised in the camera's perspective: a reference point P (depth Z, normalised image
         coordinates xn, yn) moved by dP = w x (P - P_tip) + t changes its height by n . dP
@@ -496,7 +518,9 @@ class TipHeight:
         c = self._centre
         qx, qy, qz = z_r * self._xn - c[0], z_r * self._yn - c[1], z_r - c[2]
         cols = np.stack((kx, ky, kz, qy * kz - qz * ky, qz * kx - qx * kz, qx * ky - qy * kx))
-        return np.stack((qx, qy, qz)).reshape(3, -1), cols.reshape(6, -1), inner.ravel()
+        i = self._idx
+        return (np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i],
+                inner.ravel()[i])
 
     def _residual(self, depth_mm: np.ndarray, field: HeightField, q: np.ndarray,
                   motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -535,29 +559,27 @@ class TipHeight:
             self._cols = self._columns(field)
             self._since_cols = 0
         q, cols, inner = self._cols
-        known = (self.ref_n > 0).ravel()
+        mirror = self._mirror
+        has_mirror = mirror >= 0
         n_min = c.min_valid_fraction * _disc_grid_count(self.r_px // c.fit_stride)
         # From the last motion moved on at its last rate (a head moves smoothly).
         motion = self._motion + self._rate
         gate = c.outlier_mm if self._res_sigma is None else min(
             c.outlier_mm, max(c.min_outlier_mm, c.outlier_sigmas * self._res_sigma))
         for it in range(c.fit_iterations):
-            res, seen = self._residual(depth_mm, field, q, motion)
-            m = known & seen
+            res, m = self._residual(depth_mm, field, q, motion)
             inl = m & (np.abs(res) <= gate)
-            if it == 0 and inl.sum() < 0.75 * m.sum():
+            if it == 0 and inl.sum() < 0.5 * m.sum() and m.any():
                 # A jump since the last frame (a step, a held gap): judged around the median.
                 med = float(np.median(res[m]))
                 motion[:3] += med * np.asarray(field.normal)
-                res, seen = self._residual(depth_mm, field, q, motion)
-                m = known & seen
+                res, m = self._residual(depth_mm, field, q, motion)
                 gate = c.outlier_mm
                 inl = m & (np.abs(res) <= gate)
-            grid = m.reshape(self.ref_h.shape)
-            if (grid & grid[::-1, ::-1]).sum() < n_min:
+            if (m & has_mirror & m[mirror]).sum() < n_min:
                 return None   # too little of the region seen (symmetric through the tip)
-            grid = (inl & inner).reshape(self.ref_h.shape)
-            use = (grid & grid[::-1, ::-1]).ravel()
+            grid = inl & inner
+            use = grid & has_mirror & grid[mirror]
             if use.sum() < 50:
                 return None
             aw = cols * use
@@ -565,19 +587,27 @@ class TipHeight:
             ata[np.diag_indices(6)] += 1e-9 * np.trace(ata)
             step = _solve_spd(ata, aw @ res)
             motion += step
-            if float(np.abs(step[:3]).max()) < 0.3 and float(np.abs(step[3:]).max()) < 0.003:
+            if float(np.abs(step[:3]).max()) < 0.3 and float(np.abs(step[3:]).max()) < 0.01:
                 break
         # The residuals after the last step, to first order.
         res = res - step @ cols
-        self._res_sigma = 1.4826 * float(np.median(np.abs(res[use])))
+        a = np.abs(res[m])
+        k = a.size // 2
+        self._res_sigma = 1.4826 * float(np.partition(a, k)[k])
         self._last_res = (res, m & (np.abs(res) <= gate))
         return motion
 
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
-               px_per_mm: float, tip_height_mm: float, tip_z_mm: float
-               ) -> tuple[float, float] | None:
-        """(tip height, tip depth) mm for this frame, or None when the region is too empty."""
+               px_per_mm: float, tip_height_mm: float, tip_z_mm: float,
+               fix: TipFix | None = None) -> tuple[float, float] | None:
+        """(tip height, tip depth) mm for this frame, or None when the region is too empty.
+
+        (u, v) is the followed tip and `tip_height_mm`, `tip_z_mm` this frame's tip fit
+        there. With `fix` (this frame's tip fit) the tip is instead placed where the face's
+        fitted motion carries the track's tip (`tip_uv`, px): far less noisy than a frame's
+        own tip (a pixel at 0.85 m), and the fit's depth is read there."""
         c = self.cfg
+        self.tip_uv = (u, v)
         if self.ref_h is None:
             if not self._start(depth_mm, field, u, v, px_per_mm, tip_z_mm):
                 return None
@@ -599,18 +629,37 @@ class TipHeight:
                 if res is None:
                     return None
             # The reference: the running average of the frames moved back into its pose.
-            n = np.minimum(self.ref_n.ravel() + 1, c.reference_frames)
-            ref = self.ref_h.ravel()
-            ref += np.where(upd, res / n, 0.0)
-            self.ref_n = np.where(upd, n, self.ref_n.ravel()).reshape(self.ref_h.shape)
+            i = self._idx[upd]
+            ref_n = self.ref_n.reshape(-1)
+            n = np.minimum(ref_n[i] + 1, c.reference_frames)
+            self.ref_h.reshape(-1)[i] += res[upd] / n
+            ref_n[i] = n
+            nx, ny, nz = field.normal
             if c.rigid:
-                tx, ty, tz, wx, wy, wz = self._motion.tolist()
-                qx, qy, qz = (self._tip_ref - self._centre).tolist()
-                # The tip point's displacement: t + w x (tip - centre).
-                dx, dy, dz = tx + wy * qz - wz * qy, ty + wz * qx - wx * qz, tz + wx * qy - wy * qx
-                nx, ny, nz = field.normal
-                d_h = nx * dx + ny * dy + nz * dz
-                d_z = dz
+                r_m = _rotation(self._motion[3:])
+                t_m = self._motion[:3]
+                cen = self._centre
+                if fix is not None:
+                    # The track's tip in the reference's pose: the average of the frames' tip
+                    # fits moved back by the face's motion (over the last `reference_frames`
+                    # of them, so that a drift of the motion cannot carry the tip away).
+                    k = field.k
+                    p = fix.z_mm * np.array([(fix.u - k.cx) / k.fx, (fix.v - k.cy) / k.fy, 1.0])
+                    back = r_m.T @ (p - cen - t_m) + cen
+                    self._tip_count = min(self._tip_count + 1, c.reference_frames)
+                    self._tip_ref = self._tip_ref + (back - self._tip_ref) / self._tip_count
+                tip_now = r_m @ (self._tip_ref - cen) + cen + t_m
+                d_tip = tip_now - (self._tip_ref)
+                d_h = nx * d_tip[0] + ny * d_tip[1] + nz * d_tip[2]
+                d_z = float(d_tip[2])
+                if fix is not None:
+                    k = field.k
+                    tu = k.fx * tip_now[0] / tip_now[2] + k.cx
+                    tv = k.fy * tip_now[1] / tip_now[2] + k.cy
+                    tip_z_mm = fix.depth_at(tu, tv)
+                    tip_height_mm = float(field.d) + tip_z_mm * (
+                        nx * (tu - k.cx) / k.fx + ny * (tv - k.cy) / k.fy + nz)
+                    self.tip_uv = (tu, tv)
             else:
                 d_h = self._plain_d
                 d_z = d_h / float(np.mean(self._g))
@@ -644,7 +693,7 @@ class TipHeight:
         if use.sum() < c.min_valid_fraction * _disc_grid_count(nk):
             return None, None
         self._plain_d = float(diff[use].mean())
-        return (diff - self._plain_d).ravel(), use.ravel()
+        return (diff - self._plain_d).ravel()[self._idx], use.ravel()[self._idx]
 
 
 def _rotation(w: np.ndarray) -> np.ndarray:

@@ -251,9 +251,11 @@ class HeightTracker:
             self.calibration.table_plane[0] * (u - k.cx) / k.fx
             + self.calibration.table_plane[1] * (v - k.cy) / k.fy
             + self.calibration.table_plane[2]))
-        got = self._tip_height.update(depth, self.field, u, v, ppm, tip_h, z_tip)
+        got = self._tip_height.update(depth, self.field, u, v, ppm, tip_h, z_tip, fix)
         if got is None:
             return None
+        # The next frame looks for the tip where the face's motion carried it.
+        self._tip = dbg.tip_uv = self._tip_height.tip_uv
         return region, fix, got[0], got[1]
 
 
