@@ -199,8 +199,8 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     `anterior` is the face's forward direction in the camera frame (from the face fit): a
     turned face's nose tip (the pronasale) is not the point nearest the camera but the one
     farthest forward along it. `k` (Intrinsics) is needed unless it is (0, 0, -1).
-    `follow`: (u0, v0) is the tip of the last frame; the quadratic is fitted there first,
-    and the search runs only when its extremum lies more than 2 px away."""
+    `follow`: (u0, v0) is where the tip is expected; the quadratic is fitted there first,
+    and the search runs only when its extremum lies more than 2 px (3/4 of its radius) away."""
     n = anterior
     w_coef = _w_coef(k, n)
     radii = _fit_radii(cfg, float(u0), float(v0), k, n)
@@ -259,7 +259,7 @@ def _box_px(px_per_mm: float) -> int:
 def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, radii,
                 peak_radius_mm: float, w_coef) -> TipFix | None:
     """`locate_tip` from the last tip, on a small window: None when the cap's extremum is
-    not within 2 px of it (then the search runs)."""
+    not within 2 px (or 3/4 of its radius) of it (then the search runs)."""
     H, W = depth_mm.shape
     half = int(max(radii) * px_per_mm) + 5
     iu, iv = int(round(u0)), int(round(v0))
@@ -281,13 +281,13 @@ def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, ra
         got = _cap_fit(z, x0, y0, u0, v0, a)
         if got is not None:
             c, sx, sy = got
-            if sx * sx + sy * sy <= 0.25:
+            if sx * sx + sy * sy <= 0.75 ** 2:
                 fit = (c, u0, v0, sx, sy, a)
             break
     if fit is None:
         return None
     tu, tv = fit[1] + fit[3] * fit[5], fit[2] + fit[4] * fit[5]
-    if abs(tu - u0) + abs(tv - v0) > 2.0:
+    if math.hypot(tu - u0, tv - v0) > max(2.0, 0.75 * fit[5]):
         return None
     # The ring test on box means (the search's smoothed surface) at its nine points only.
     iy, ix = int(round(tv)), int(round(tu))
@@ -382,7 +382,8 @@ class TipHeightConfig:
     outlier_sigmas: float = 4.0
     min_outlier_mm: float = 1.5
     max_slope: float = 2.5            # points steeper than this (mm per mm) are left out of the fit
-    min_valid_fraction: float = 0.4   # of the disc, after symmetry and outliers
+    min_valid_fraction: float = 0.4   # of the disc with readings, for a reference
+    min_seen_fraction: float = 0.6    # of the reference's points (symmetric), seen in a frame
     reference_frames: int = 30        # the reference shape follows the face over about this many
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
     # The tip's place in the region is a property of the face: averaged over this many frames
@@ -561,7 +562,8 @@ class TipHeight:
         q, cols, inner = self._cols
         mirror = self._mirror
         has_mirror = mirror >= 0
-        n_min = c.min_valid_fraction * _disc_grid_count(self.r_px // c.fit_stride)
+        # Enough of the reference must be seen again, and symmetric through the tip.
+        n_min = c.min_seen_fraction * int(has_mirror.sum())
         # From the last motion moved on at its last rate (a head moves smoothly).
         motion = self._motion + self._rate
         gate = c.outlier_mm if self._res_sigma is None else min(
@@ -587,7 +589,7 @@ class TipHeight:
             ata[np.diag_indices(6)] += 1e-9 * np.trace(ata)
             step = _solve_spd(ata, aw @ res)
             motion += step
-            if float(np.abs(step[:3]).max()) < 0.3 and float(np.abs(step[3:]).max()) < 0.01:
+            if float(np.abs(step[:3]).max()) < 1.0 and float(np.abs(step[3:]).max()) < 0.01:
                 break
         # The residuals after the last step, to first order.
         res = res - step @ cols
