@@ -100,6 +100,34 @@ def test_the_region_does_not_drift_while_the_head_nods(scan_rig):
     assert np.max(np.abs(d)) < 0.15, np.round(d, 3)
 
 
+@pytest.mark.timeout(120)
+def test_the_tip_is_followed_where_the_faces_motion_carries_it():
+    """The head sliding 6 mm along the pillow (7 px) and nodding 3 deg: the followed tip (where
+    the region's fitted motion carries the track's tip) moves with the true tip's pixel."""
+    from tracker.calibration import Calibration
+    from tracker.recording import Frame
+    from tracker.synth import HeadPose, KinectRig
+    from tracker.vision.pipeline import HeightTracker
+    rig = KinectRig(face="scan", camera_height_mm=750.0, seed=6)
+    tr = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "test"))
+    offsets = []
+    for i in range(24):
+        pose = HeadPose(slide_mm=6.0 * i / 23, roll_deg=3.0 * i / 23)
+        depth, _, _ = rig.render(pose, colour=False)
+        m = tr.process(Frame(i, i / 30, depth))
+        assert m.status == "ok"
+        u, v, _ = rig.nose_tip_pixel(pose)
+        offsets.append((m.tip_uv[0] - u, m.tip_uv[1] - v))
+    # The followed tip is the surface's extremum, within a pixel of the model's pronasale;
+    # what must hold is that it moves with it, once its place (an average of the frames' tip
+    # fits) has settled over the first frames.
+    offsets = np.array(offsets)
+    settled = offsets[6:] - offsets[6:].mean(0)
+    assert np.abs(offsets.mean(0)).max() < 1.5, offsets.mean(0)
+    assert np.abs(settled).max() < 0.5, np.round(offsets, 2)
+    assert np.abs(offsets - offsets[6:].mean(0)).max() < 0.8, np.round(offsets, 2)
+
+
 def test_the_tips_place_in_the_region_is_kept_after_its_first_frames():
     """(tip fit - D) is averaged over the first `tip_frames` frames of a track, then kept: a
     later frame's tip fit no longer moves the height."""

@@ -16,7 +16,7 @@ from .face import HeightField, nan_box_mean, peak_check, ring_peak_of, ring_poin
 class NoseConfig:
     search_radius_mm: float = 20.0     # how far the tip may move between two frames
     # The tip's quadratic is fitted with weights falling from 1 at its centre to 0 at this
-    # radius: wider flattens a pointed tip (the mannequin reads 0.2 mm low at 8 mm, 0.05 at
+    # radius: wider flattens a pointed tip (the mannequin reads 0.2 mm low at 8 mm, 0.1 at
     # 6), narrower is noisier. A fit that fails is tried again 1.5 times as wide.
     tip_fit_radius_mm: float = 6.0
     turned_fit_share: float = 0.625    # ... and this share of it on a face turned 20 deg or more
