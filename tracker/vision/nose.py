@@ -7,7 +7,6 @@ from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
-from scipy.linalg.lapack import dposv as _dposv
 
 from .face import HeightField, nan_box_mean, peak_check, ring_peak_of, ring_points
 
@@ -75,11 +74,23 @@ class _Cap:
 _EYE6 = 1e-9 * np.eye(6)
 
 
+try:   # numpy's own solver without np.linalg.solve's checks: a fifth of its time at 6 x 6
+    from numpy.linalg import _umath_linalg as _ul
+    _solve1 = _ul.solve1
+except (ImportError, AttributeError):   # pragma: no cover - another numpy
+    _solve1 = None
+
+
 def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with a x = b for a small symmetric positive definite a (Cholesky: a quarter of
-    np.linalg.solve's overhead, which dominates at this size)."""
-    _, x, info = _dposv(a, b)
-    return x if info == 0 else np.linalg.solve(a, b)
+    """x with a x = b for a small well-conditioned (ridged, positive definite) a (6 x 6), float64.
+
+    At this size np.linalg.solve's argument checks cost four times the solve; the checks
+    are not needed here, and a non-finite answer falls back to it."""
+    if _solve1 is not None:
+        x = _solve1(a, b, signature="dd->d")
+        if np.isfinite(x).all():
+            return x
+    return np.linalg.solve(a, b)
 
 
 @lru_cache(maxsize=32)
@@ -466,9 +477,8 @@ class TipHeight:
         self.ref_h = np.where(valid, z * self._g + float(field.d), 0.0)
         self.ref_n = valid.astype(np.float64)
         # The rotations are about the tip's point in the reference pose.
-        self._tip_ref = np.array([tip_z_mm * (u - k.cx) / k.fx, tip_z_mm * (v - k.cy) / k.fy,
-                                  tip_z_mm])
-        self._centre = self._tip_ref.copy()
+        self._tip_ref = (tip_z_mm * (u - k.cx) / k.fx, tip_z_mm * (v - k.cy) / k.fy, tip_z_mm)
+        self._centre = np.array(self._tip_ref)
         self._tip_count = 1
         # The reference's known points (only these are fitted), and each one's mirror through
         # the tip among them (-1: not known).
@@ -528,26 +538,32 @@ class TipHeight:
         """Height read in this frame where each reference point lands under `motion`, minus
         its moved height, mm (P,), and whether the frame has a reading there (P,) bool."""
         k = field.k
-        t, w = motion[:3], motion[3:]
-        p = _rotation(w) @ q + (self._centre + t)[:, None]
-        zc = np.maximum(p[2], 100.0)
-        uu = k.fx * p[0] / zc + k.cx
-        vv = k.fy * p[1] / zc + k.cy
+        p = _rotation(motion[3:]) @ q
+        p += (self._centre + motion[:3])[:, None]
+        inv_z = 1.0 / p[2]
+        uu = p[0] * inv_z
+        uu *= k.fx
+        uu += k.cx
+        vv = p[1] * inv_z
+        vv *= k.fy
+        vv += k.cy
         H, W = depth_mm.shape
-        x0 = np.floor(uu)
-        y0 = np.floor(vv)
-        ok = (x0 >= 0) & (x0 < W - 1) & (y0 >= 0) & (y0 < H - 1)
-        i = np.where(ok, y0 * W + x0, 0).astype(np.intp)
-        ax, ay = uu - x0, vv - y0
+        ok = (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
+        x0 = uu.astype(np.intp)   # the floor, where inside
+        y0 = vv.astype(np.intp)
+        i = y0 * W + x0
+        i[~ok] = 0
+        ax = uu - x0
+        ay = vv - y0
         flat = depth_mm.reshape(-1)
         z00, z01, z10, z11 = flat[i], flat[i + 1], flat[i + W], flat[i + W + 1]
-        ok &= (z00 > 0) & (z01 > 0) & (z10 > 0) & (z11 > 0)
-        z0 = z00 + ax * (z01.astype(np.float64) - z00)
-        z = z0 + ay * (z10 + ax * (z11.astype(np.float64) - z10) - z0)
+        ok &= np.minimum(np.minimum(z00, z01), np.minimum(z10, z11)) > 0
+        z0 = z00 + ax * (z01 - z00.astype(np.float64))
+        z = z0 + ay * (z10 + ax * (z11 - z10.astype(np.float64)) - z0)
+        # The height read there is z n . ray = z (n . p) / Z', the point's own n . p + d.
         nx, ny, nz = field.normal
-        g = nx * (uu - k.cx) / k.fx + ny * (vv - k.cy) / k.fy + nz
-        h = z * g + float(field.d)
-        return h - (nx * p[0] + ny * p[1] + nz * p[2] + float(field.d)), ok
+        n_p = nx * p[0] + ny * p[1] + nz * p[2]
+        return n_p * (z * inv_z - 1.0), ok
 
     def _fit(self, depth_mm: np.ndarray, field: HeightField) -> np.ndarray | None:
         """The face's motion since the reference (t mm, w rad), or None when too little of
@@ -638,26 +654,32 @@ class TipHeight:
             ref_n[i] = n
             nx, ny, nz = field.normal
             if c.rigid:
-                r_m = _rotation(self._motion[3:])
-                t_m = self._motion[:3]
-                cen = self._centre
+                tx, ty, tz, wx, wy, wz = self._motion.tolist()
+                r = _rotation_rows(wx, wy, wz)
+                cx, cy, cz = self._centre.tolist()
+                k = field.k
                 if fix is not None:
                     # The track's tip in the reference's pose: the average of the frames' tip
                     # fits moved back by the face's motion (over the last `reference_frames`
                     # of them, so that a drift of the motion cannot carry the tip away).
-                    k = field.k
-                    p = fix.z_mm * np.array([(fix.u - k.cx) / k.fx, (fix.v - k.cy) / k.fy, 1.0])
-                    back = r_m.T @ (p - cen - t_m) + cen
+                    px = fix.z_mm * (fix.u - k.cx) / k.fx - cx - tx
+                    py = fix.z_mm * (fix.v - k.cy) / k.fy - cy - ty
+                    pz = fix.z_mm - cz - tz
+                    back = (r[0][0] * px + r[1][0] * py + r[2][0] * pz + cx,
+                            r[0][1] * px + r[1][1] * py + r[2][1] * pz + cy,
+                            r[0][2] * px + r[1][2] * py + r[2][2] * pz + cz)
                     self._tip_count = min(self._tip_count + 1, c.reference_frames)
-                    self._tip_ref = self._tip_ref + (back - self._tip_ref) / self._tip_count
-                tip_now = r_m @ (self._tip_ref - cen) + cen + t_m
-                d_tip = tip_now - (self._tip_ref)
-                d_h = nx * d_tip[0] + ny * d_tip[1] + nz * d_tip[2]
-                d_z = float(d_tip[2])
+                    f = 1.0 / self._tip_count
+                    self._tip_ref = tuple(a + (b - a) * f for a, b in zip(self._tip_ref, back))
+                qx, qy, qz = (a - b for a, b in zip(self._tip_ref, (cx, cy, cz)))
+                now = tuple(ri[0] * qx + ri[1] * qy + ri[2] * qz + ci + ti
+                            for ri, ci, ti in zip(r, (cx, cy, cz), (tx, ty, tz)))
+                dx, dy, dz = (a - b for a, b in zip(now, self._tip_ref))
+                d_h = nx * dx + ny * dy + nz * dz
+                d_z = dz
                 if fix is not None:
-                    k = field.k
-                    tu = k.fx * tip_now[0] / tip_now[2] + k.cx
-                    tv = k.fy * tip_now[1] / tip_now[2] + k.cy
+                    tu = k.fx * now[0] / now[2] + k.cx
+                    tv = k.fy * now[1] / now[2] + k.cy
                     tip_z_mm = fix.depth_at(tu, tv)
                     tip_height_mm = float(field.d) + tip_z_mm * (
                         nx * (tu - k.cx) / k.fx + ny * (tv - k.cy) / k.fy + nz)
@@ -698,14 +720,22 @@ class TipHeight:
         return (diff - self._plain_d).ravel()[self._idx], use.ravel()[self._idx]
 
 
-def _rotation(w: np.ndarray) -> np.ndarray:
+def _rotation(w) -> np.ndarray:
     """The rotation matrix (3, 3) of the rotation vector w, rad (Rodrigues)."""
-    a = float(np.sqrt(w @ w))
+    return np.array(_rotation_rows(*(float(c) for c in w)))
+
+
+def _rotation_rows(wx: float, wy: float, wz: float) -> tuple[tuple[float, float, float], ...]:
+    """Rodrigues' rotation matrix of (wx, wy, wz) rad as three row tuples (plain floats: at
+    3 x 3 much faster than numpy)."""
+    a = math.sqrt(wx * wx + wy * wy + wz * wz)
     if a < 1e-12:
-        return np.eye(3)
-    x, y, z = w / a
-    kx = np.array([[0.0, -z, y], [z, 0.0, -x], [-y, x, 0.0]])
-    return np.eye(3) + math.sin(a) * kx + (1.0 - math.cos(a)) * (kx @ kx)
+        return ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    x, y, z = wx / a, wy / a, wz / a
+    s, c = math.sin(a), 1.0 - math.cos(a)
+    return ((1.0 - c * (y * y + z * z), c * x * y - s * z, c * x * z + s * y),
+            (c * x * y + s * z, 1.0 - c * (x * x + z * z), c * y * z - s * x),
+            (c * x * z - s * y, c * y * z + s * x, 1.0 - c * (x * x + y * y)))
 
 
 @lru_cache(maxsize=16)
