@@ -125,11 +125,17 @@ def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
     if m.sum() < 12:
         return None
     x, y, r2 = x[m], y[m], r2[m]
+    am = np.empty((6, x.size))
+    am[0] = 1.0
+    am[1] = x
+    am[2] = y
+    np.multiply(x, x, out=am[3])
+    np.multiply(x, y, out=am[4])
+    np.multiply(y, y, out=am[5])
     wt = 1.0 - r2
     wt *= wt
-    am = np.stack((np.ones_like(x), x, y, x * x, x * y, y * y))
     aw = am * wt
-    c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m].astype(np.float64)).tolist()
+    c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m]).tolist()
     h00, h01, h11 = 2 * c[3], c[4], 2 * c[5]
     det = h00 * h11 - h01 * h01
     if not (h00 > 0 and det > 0):
