@@ -683,9 +683,10 @@ class TipHeight:
                 dx, dy, dz = (a - b for a, b in zip(now, self._tip_ref))
                 d_h = nx * dx + ny * dy + nz * dz
                 d_z = dz
-                if fix is not None:
-                    tu = k.fx * now[0] / now[2] + k.cx
-                    tv = k.fy * now[1] / now[2] + k.cy
+                tu = k.fx * now[0] / now[2] + k.cx
+                tv = k.fy * now[1] / now[2] + k.cy
+                # Read there, unless this frame's tip lies well away (then the given reading).
+                if fix is not None and abs(tu - fix.u) + abs(tv - fix.v) <= 4.0:
                     tip_z_mm = fix.depth_at(tu, tv)
                     tip_height_mm = float(field.d) + tip_z_mm * (
                         nx * (tu - k.cx) / k.fx + ny * (tv - k.cy) / k.fy + nz)

@@ -254,7 +254,8 @@ class HeightTracker:
         got = self._tip_height.update(depth, self.field, u, v, ppm, tip_h, z_tip, fix)
         if got is None:
             return None
-        # The next frame looks for the tip where the face's motion carried it.
+        # The next frame looks for the tip where the face's motion carried it (unless this
+        # frame's own tip lay well away from there: `tip_uv` is then the followed tip).
         self._tip = dbg.tip_uv = self._tip_height.tip_uv
         return region, fix, got[0], got[1]
 
