@@ -1,4 +1,4 @@
-"""Faster helpers of the per-frame path give the very values of what they replace, bit for bit."""
+"""Faster helpers of the per-frame path give the values of what they replace: bit for bit, or to rounding where the maths changed form."""
 
 from __future__ import annotations
 
@@ -60,8 +60,9 @@ def _nan_box_mean_before(a, size):
 
 
 def _peak_check_before(z_smooth, iy, ix, radius_px, max_drop_mm=60.0):
-    """face.peak_check as it was (numpy sort of the drops): the reference for the faster one."""
-    from tracker.vision.face import _DIRS_F, _EYE3
+    """face.peak_check as it was (numpy least squares and sort): the reference for the faster one."""
+    from tracker.vision.face import _DIRS_F
+    _EYE3 = 1e-6 * np.eye(3)
     hh, ww = z_smooth.shape
     c = float(z_smooth[iy, ix])
     pts, n_far = [], 0
@@ -106,7 +107,7 @@ def test_nan_box_mean_is_the_same_bit_for_bit():
             assert a.dtype == b.dtype and np.array_equal(a.view(np.uint32), b.view(np.uint32))
 
 
-def test_peak_check_is_the_same_bit_for_bit():
+def test_peak_check_in_closed_form_is_the_least_squares_one():
     from tracker.vision.face import nan_box_mean, peak_check
     rng = np.random.default_rng(4)
     for z in _depth_crops(5, 60):
@@ -116,7 +117,10 @@ def test_peak_check_is_the_same_bit_for_bit():
             iy, ix = int(rng.integers(0, h)), int(rng.integers(0, w))
             r = float(rng.uniform(2.0, 0.7 * max(h, w)))
             got, want = peak_check(zs, iy, ix, r), _peak_check_before(zs, iy, ix, r)
-            assert got[1] == want[1] and _bits(got[0]) == _bits(want[0]), (got, want)
+            # The ring's plane is solved in closed form now: the same to rounding.
+            assert got[1] == want[1], (got, want)
+            assert (np.isnan(got[0]) and np.isnan(want[0])) or got[0] == want[0] \
+                or abs(got[0] - want[0]) <= 1e-9 * max(1.0, abs(want[0])), (got, want)
 
 
 def _anterior_before(name, roll, slope_x, slope_y):

@@ -8,13 +8,16 @@ from functools import lru_cache
 
 import numpy as np
 
-from .face import HeightField, nan_box_mean, peak_check
+from .face import HeightField, nan_box_mean, peak_check, ring_peak_of, ring_points
 
 
 @dataclass(frozen=True)
 class NoseConfig:
     search_radius_mm: float = 20.0     # how far the tip may move between two frames
-    tip_fit_radius_mm: float = 8.0     # the quadratic of the tip is fitted over this disc,
+    # The tip's quadratic is fitted with weights falling from 1 at its centre to 0 at this
+    # radius: wider flattens a pointed tip (the mannequin reads 0.2 mm low at 8 mm, 0.1 at
+    # 6), narrower is noisier. A fit that fails is tried again 1.5 times as wide.
+    tip_fit_radius_mm: float = 6.0
     turned_fit_share: float = 0.625    # ... and this share of it on a face turned 20 deg or more
     region_radius_mm: float = 14.0     # the nose region: a disc around the tip ...
     min_region_px: int = 700           # ... widened on a far camera to hold this many pixels,
@@ -27,66 +30,201 @@ class NoseConfig:
 class TipFix:
     u: float            # subpixel column of the tip
     v: float
-    z_mm: float         # the tip's depth: the minimum of the fitted quadratic
+    z_mm: float         # the tip's depth: the extremum of the fitted cap
     peak_mm: float      # how far it stands out of the 25 mm ring (`ring_peak`), NaN when unknown
+    cap: "_Cap | None" = None   # the fitted cap, to read the tip's depth at a nearby point
+
+    def depth_at(self, u: float, v: float) -> float:
+        """The fitted cap's depth mm at pixel (u, v) (within its disc; else the tip's)."""
+        if self.cap is None:
+            return self.z_mm
+        return self.cap.depth_at(u, v)
+
+
+@dataclass(frozen=True)
+class _Cap:
+    """A quadratic z = c . (1, x, y, x^2, xy, y^2) fitted around a subpixel centre, with
+    x = (u - cu) / a, y = (v - cv) / a; z is depth along the face's backward direction, so
+    depth is z / w (`w_at`)."""
+
+    cu: float
+    cv: float
+    a: float
+    c: tuple[float, ...]
+    w_coef: tuple[float, float, float] | None   # w = A u + B v + C = -n . ray (None: w = 1)
+
+    def z_at(self, u: float, v: float) -> float:
+        x, y = (u - self.cu) / self.a, (v - self.cv) / self.a
+        c = self.c
+        return c[0] + c[1] * x + c[2] * y + c[3] * x * x + c[4] * x * y + c[5] * y * y
+
+    def w_at(self, u: float, v: float) -> float:
+        if self.w_coef is None:
+            return 1.0
+        a, b, c = self.w_coef
+        return a * u + b * v + c
+
+    def depth_at(self, u: float, v: float) -> float:
+        x, y = (u - self.cu) / self.a, (v - self.cv) / self.a
+        if x * x + y * y > 1.0:
+            u, v = self.cu, self.cv
+        return self.z_at(u, v) / self.w_at(u, v)
 
 
 _EYE6 = 1e-9 * np.eye(6)
 
 
+try:   # numpy's own solver without np.linalg.solve's checks: a fifth of its time at 6 x 6
+    from numpy.linalg import _umath_linalg as _ul
+    _solve1 = _ul.solve1
+except (ImportError, AttributeError):   # pragma: no cover - another numpy
+    _solve1 = None
+
+
+def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """x with a x = b for a small well-conditioned (ridged, positive definite) a (6 x 6), float64.
+
+    At this size np.linalg.solve's argument checks cost four times the solve; the checks
+    are not needed here, and a non-finite answer falls back to it."""
+    if _solve1 is not None:
+        x = _solve1(a, b, signature="dd->d")
+        if np.isfinite(x).all():
+            return x
+    return np.linalg.solve(a, b)
+
+
 @lru_cache(maxsize=32)
-def _quad_design(ri: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Integer offsets (P,) dy, dx of a (2 ri + 1)^2 window and its quadratic design (P, 6)."""
+def _offsets(ri: int) -> tuple[np.ndarray, np.ndarray]:
+    """Integer row and column offsets (P,) float64 of a (2 ri + 1)^2 window."""
     dy, dx = np.mgrid[-ri:ri + 1, -ri:ri + 1]
-    dy, dx = dy.ravel().astype(np.float64), dx.ravel().astype(np.float64)
-    x, y = dx / ri, dy / ri
-    return dy, dx, np.column_stack([np.ones_like(x), x, y, x * x, x * y, y * y])
+    return dy.ravel().astype(np.float64), dx.ravel().astype(np.float64)
 
 
-def _quadratic_min(raw: np.ndarray, x0: int, y0: int, u0: float, v0: float,
-                   r: float, w: np.ndarray | None = None) -> tuple[float, float, float] | None:
-    """Fit z = quadratic(u, v) to the valid pixels within r of (u0, v0); its minimum (u, v, z).
+def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
+             ) -> tuple[tuple[float, ...], float, float] | None:
+    """Weighted least-squares quadratic of `zd` (a crop whose pixel [0, 0] is image pixel
+    (x0, y0); NaN: no reading) around the subpixel centre (cu, cv), radius a px.
 
-    `raw` is a depth crop (0: no reading) whose pixel [0, 0] is image pixel (x0, y0); `w`
-    (broadcastable to it) turns depth into depth along the face's backward direction. None
-    when the surface there is not a cap facing the camera (no minimum inside the disc)."""
-    ri = max(2, int(round(r)))
-    iu, iv = int(round(u0)) - x0, int(round(v0)) - y0
-    hh, ww = raw.shape
+    The weights (1 - r^2 / a^2)^2 fall smoothly to 0 at the disc's edge, so the fit moves
+    smoothly with its centre: a hard-edged disc at the nearest pixel changes the tip's depth
+    by up to 0.5 mm when the centre crosses from one pixel to the next. Returns the
+    coefficients and the stationary point (sx, sy) in units of a from the centre, or None
+    when too few pixels are known or the surface is not a cap toward the camera."""
+    ri = int(a) + 1
+    iu, iv = int(round(cu)) - x0, int(round(cv)) - y0
+    hh, ww = zd.shape
     if iv - ri < 0 or iu - ri < 0 or iv + ri >= hh or iu + ri >= ww:
-        return None   # too near the crop's edge to fit (the crop reaches well beyond the tip)
-    rows, cols = slice(iv - ri, iv + ri + 1), slice(iu - ri, iu + ri + 1)
-    win = raw[rows, cols].ravel()
-    ok = win > 0
-    if w is not None:
-        win = win * np.broadcast_to(w, raw.shape)[rows, cols].ravel()
-    dy, dx, a = _quad_design(ri)
-    m = ok & (dx * dx + dy * dy <= ri * ri)
+        return None   # too near the crop's edge (the crop reaches well beyond the tip)
+    win = zd[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
+    dy, dx = _offsets(ri)
+    inv_a = 1.0 / a
+    x = (dx - (cu - x0 - iu)) * inv_a
+    y = (dy - (cv - y0 - iv)) * inv_a
+    r2 = x * x + y * y
+    m = (r2 < 1.0) & (win == win)
     if m.sum() < 12:
         return None
-    am = a[m]
-    c = np.linalg.solve(am.T @ am + _EYE6, am.T @ win[m].astype(np.float64)).tolist()
+    x, y, r2 = x[m], y[m], r2[m]
+    am = np.empty((6, x.size))
+    am[0] = 1.0
+    am[1] = x
+    am[2] = y
+    np.multiply(x, x, out=am[3])
+    np.multiply(x, y, out=am[4])
+    np.multiply(y, y, out=am[5])
+    wt = 1.0 - r2
+    wt *= wt
+    aw = am * wt
+    c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m]).tolist()
     h00, h01, h11 = 2 * c[3], c[4], 2 * c[5]
     det = h00 * h11 - h01 * h01
     if not (h00 > 0 and det > 0):
         return None
     sx = (-c[1] * h11 + c[2] * h01) / det
     sy = (c[1] * h01 - c[2] * h00) / det
-    if sx * sx + sy * sy > 1.0:
+    return tuple(c), sx, sy
+
+
+def _w_coef(k, n) -> tuple[float, float, float] | None:
+    """w = A u + B v + C = -n . ray(u, v): depth times w is depth along the face's backward
+    direction (None: the face looks along the optical axis, w = 1)."""
+    if k is None or (n[0] == 0.0 and n[1] == 0.0):
         return None
-    zmin = c[0] + 0.5 * (c[1] * sx + c[2] * sy)   # at a quadratic's stationary point
-    return x0 + iu + sx * ri, y0 + iv + sy * ri, zmin
+    return (-n[0] / k.fx, -n[1] / k.fy, n[0] * k.cx / k.fx + n[1] * k.cy / k.fy - n[2])
+
+
+def _fit_radii(cfg: NoseConfig, u0: float, v0: float, k, n) -> tuple[float, ...]:
+    """The cap's radii mm to try, in order."""
+    rf_mm = cfg.tip_fit_radius_mm
+    if k is not None:
+        # A face turned from the line of sight shows its nose's steep side within the fit's
+        # disc: a smaller disc there (from 10 deg of turn on, down to a share at 20 deg).
+        rx, ry = (u0 - k.cx) / k.fx, (v0 - k.cy) / k.fy
+        cos_turn = -(n[0] * rx + n[1] * ry + n[2]) / math.sqrt(rx * rx + ry * ry + 1.0)
+        turn = math.degrees(math.acos(min(1.0, max(-1.0, cos_turn))))
+        rf_mm *= 1.0 - (1.0 - cfg.turned_fit_share) * min(1.0, max(0.0, (turn - 10.0) / 10.0))
+    return tuple(dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm, 1.5 * cfg.tip_fit_radius_mm)))
+
+
+def _refine(zr: np.ndarray, x0: int, y0: int, start: tuple[float, float], radii_mm, px_per_mm,
+            max_move_px: float = math.inf):
+    """The cap fitted around `start` (re-centred while its extremum lies more than a pixel
+    away), for the first of `radii_mm` that fits: (coefficients, centre u, v, stationary
+    point sx, sy, radius px), or None; also None when the centre would move further than
+    `max_move_px` from the start."""
+    for radius_mm in radii_mm:
+        a = max(3.0, radius_mm * px_per_mm)
+        cu, cv = start
+        fit = None
+        for _ in range(4):
+            got = _cap_fit(zr, x0, y0, cu, cv, a)
+            if got is None:
+                fit = None
+                break
+            c, sx, sy = got
+            s = math.hypot(sx, sy)
+            fit = (c, cu, cv, sx, sy, a) if s <= 0.5 else None
+            if s * a <= max(1.0, 0.3 * a):
+                break
+            if s > 0.5:   # the extremum lies outside: step toward it
+                sx, sy = 0.5 * sx / s, 0.5 * sy / s
+            cu, cv = cu + sx * a, cv + sy * a
+            if abs(cu - start[0]) + abs(cv - start[1]) > max_move_px:
+                return None
+        if fit is not None:
+            return fit
+    return None
+
+
+def _tip_fix(fit, w_coef, peak_ring: tuple[float, int]) -> TipFix:
+    c, cu, cv, sx, sy, a = fit
+    cap = _Cap(cu, cv, a, c, w_coef)
+    u, v = cu + sx * a, cv + sy * a
+    z_tip = (c[0] + 0.5 * (c[1] * sx + c[2] * sy)) / cap.w_at(u, v)
+    peak, n_ring = peak_ring
+    # A verified face is followed with one ring sample fewer than a new candidate needs.
+    return TipFix(u, v, z_tip, peak if n_ring >= 5 else float("nan"), cap)
 
 
 def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg: NoseConfig,
                peak_radius_mm: float, k=None,
-               anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)) -> TipFix | None:
+               anterior: tuple[float, float, float] = (0.0, 0.0, -1.0), follow: bool = False
+               ) -> TipFix | None:
     """Find the tip near (u0, v0): the face's most anterior point within the search radius
     (on the smoothed surface), refined to the extremum of a quadratic fitted to the raw depth.
 
     `anterior` is the face's forward direction in the camera frame (from the face fit): a
     turned face's nose tip (the pronasale) is not the point nearest the camera but the one
-    farthest forward along it. `k` (Intrinsics) is needed unless it is (0, 0, -1)."""
+    farthest forward along it. `k` (Intrinsics) is needed unless it is (0, 0, -1).
+    `follow`: (u0, v0) is where the tip is expected; the quadratic is fitted there first,
+    and the search runs only when its extremum lies more than 2 px (3/4 of its radius) away."""
+    n = anterior
+    w_coef = _w_coef(k, n)
+    radii = _fit_radii(cfg, float(u0), float(v0), k, n)
+    if follow:
+        fix = _follow_tip(depth_mm, float(u0), float(v0), px_per_mm, radii, peak_radius_mm, w_coef)
+        if fix is not None:
+            return fix
     H, W = depth_mm.shape
     r = max(3, int(np.ceil(cfg.search_radius_mm * px_per_mm)))
     ring = int(np.ceil(peak_radius_mm * px_per_mm)) + 2
@@ -100,18 +238,17 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
     raw = depth_mm[y0:y1, x0:x1]
     z = raw.astype(np.float32)
     z[raw == 0] = np.nan
-    zs = nan_box_mean(z, max(3, int(round(3.0 * px_per_mm)) | 1))  # ~3 mm against noise
+    zs = nan_box_mean(z, _box_px(px_per_mm))  # ~3 mm against noise
     ys = np.arange(y0, y1, dtype=np.float64)[:, None]
     xs = np.arange(x0, x1, dtype=np.float64)[None, :]
     dy, dx = ys - v0, xs - u0
     fin = np.isfinite(zs)
     # Depth along the face's backward direction: Z w(u, v) with w = -anterior . ray(u, v).
-    n = anterior
-    if k is None or (n[0] == 0.0 and n[1] == 0.0):
+    if w_coef is None:
         w = None
         zd = zs
     else:
-        w = -(n[0] * (xs - k.cx) / k.fx + n[1] * (ys - k.cy) / k.fy + n[2])
+        w = (w_coef[0] * xs + w_coef[1] * ys + w_coef[2]).astype(np.float32)
         zd = zs * w
     cand = np.where((dy * dy + dx * dx <= r * r) & fin, zd, np.inf)
     j = int(np.argmin(cand))
@@ -119,41 +256,87 @@ def locate_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, cfg
         return None
     jy, jx = divmod(j, cand.shape[1])
     u, v = float(x0 + jx), float(y0 + jy)
-    rf_mm = cfg.tip_fit_radius_mm
-    if k is not None:
-        # A face turned from the line of sight shows its nose's steep side within the fit's
-        # disc: a smaller disc there (8 mm facing the camera, 5 mm from 20 deg of turn on).
-        ray = np.array([(u0 - k.cx) / k.fx, (v0 - k.cy) / k.fy, 1.0])
-        cos_turn = -float(np.dot(n, ray)) / float(np.linalg.norm(ray))
-        turn = np.degrees(np.arccos(min(1.0, max(-1.0, cos_turn))))
-        rf_mm *= 1.0 - (1.0 - cfg.turned_fit_share) * min(1.0, max(0.0, (turn - 10.0) / 10.0))
-    u_s, v_s = u, v
-    q = None
-    for radius_mm in dict.fromkeys((rf_mm, cfg.tip_fit_radius_mm)):   # the full disc if need be
-        rf = max(2.5, radius_mm * px_per_mm)
-        u, v = u_s, v_s
-        for _ in range(2):   # re-centred once: the fit is best balanced around its own minimum
-            q2 = _quadratic_min(raw, x0, y0, u, v, rf, w)
-            if q2 is None:
-                break
-            moved = abs(q2[0] - u) + abs(q2[1] - v)
-            q = q2
-            u, v = q[0], q[1]
-            if moved < 0.5:
-                break
-        if q is not None:
-            break
-    if q is None:
+    # The fit's disc is centred on the last (smoothed) tip when the surface's most forward
+    # pixel is near it, and moved only when this frame's extremum lies more than a pixel
+    # away: a disc that follows each frame's noisy extremum would move the reading with it
+    # (an asymmetric nose fits differently from a disc a pixel away).
+    start = (u0, v0) if abs(u - u0) + abs(v - v0) <= 2.0 else (u, v)
+    fit = _refine(z if w is None else z * w, x0, y0, start, radii, px_per_mm)
+    if fit is None:
         return None
-    if w is None:
-        z_tip = q[2]
-    else:
-        wy = min(max(int(round(v)) - y0, 0), zs.shape[0] - 1)
-        wx = min(max(int(round(u)) - x0, 0), zs.shape[1] - 1)
-        z_tip = q[2] / float(np.broadcast_to(w, zs.shape)[wy, wx])
-    peak, n = peak_check(zs, int(round(v)) - y0, int(round(u)) - x0, peak_radius_mm * px_per_mm)
-    # A verified face is followed with one ring sample fewer than a new candidate needs.
-    return TipFix(u, v, z_tip, peak if n >= 5 else float("nan"))
+    tu, tv = fit[1] + fit[3] * fit[5], fit[2] + fit[4] * fit[5]
+    peak = peak_check(zs, int(round(tv)) - y0, int(round(tu)) - x0, peak_radius_mm * px_per_mm)
+    return _tip_fix(fit, w_coef, peak)
+
+
+def _box_px(px_per_mm: float) -> int:
+    return max(3, int(round(3.0 * px_per_mm)) | 1)
+
+
+def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, radii,
+                peak_radius_mm: float, w_coef) -> TipFix | None:
+    """`locate_tip` from the last tip, on a small window: None when the cap's extremum is
+    not within 2 px (or 3/4 of its radius) of it (then the search runs)."""
+    H, W = depth_mm.shape
+    half = int(max(radii) * px_per_mm) + 5
+    iu, iv = int(round(u0)), int(round(v0))
+    y0, x0 = iv - half, iu - half
+    if y0 < 0 or x0 < 0 or iv + half >= H or iu + half >= W:
+        return None
+    raw = depth_mm[y0:iv + half + 1, x0:iu + half + 1]
+    z = raw.astype(np.float32)
+    z[raw == 0] = np.nan
+    if w_coef is not None:
+        ys = np.arange(y0, iv + half + 1, dtype=np.float32)[:, None]
+        xs = np.arange(x0, iu + half + 1, dtype=np.float32)[None, :]
+        z *= np.float32(w_coef[0]) * xs + np.float32(w_coef[1]) * ys + np.float32(w_coef[2])
+    # One fit at the last tip, for the first radius that fits (no re-centring: the height is
+    # read at the followed tip, which this frame's extremum only nudges).
+    fit = None
+    for radius_mm in radii:
+        a = max(3.0, radius_mm * px_per_mm)
+        got = _cap_fit(z, x0, y0, u0, v0, a)
+        if got is not None:
+            c, sx, sy = got
+            if sx * sx + sy * sy <= 0.75 ** 2:
+                fit = (c, u0, v0, sx, sy, a)
+            break
+    if fit is None:
+        return None
+    tu, tv = fit[1] + fit[3] * fit[5], fit[2] + fit[4] * fit[5]
+    if math.hypot(tu - u0, tv - v0) > max(2.0, 0.75 * fit[5]):
+        return None
+    # The ring test on box means (the search's smoothed surface) at its nine points only.
+    iy, ix = int(round(tv)), int(round(tu))
+    pts = [(iy, ix)] + ring_points(iy, ix, peak_radius_mm * px_per_mm)
+    b = _box_px(px_per_mm)
+    means = _box_means(depth_mm, pts, b)
+    return _tip_fix(fit, w_coef, ring_peak_of(means[0], means[1:]))
+
+
+@lru_cache(maxsize=8)
+def _box_offsets(b: int) -> tuple[np.ndarray, np.ndarray]:
+    o = np.arange(b) - b // 2
+    return o[:, None].repeat(b, 1).ravel(), o[None, :].repeat(b, 0).ravel()
+
+
+def _box_means(depth_mm: np.ndarray, pts: list[tuple[int, int]], b: int) -> list[float]:
+    """Mean of the readings in a b x b box around each (row, column), NaN where none."""
+    H, W = depth_mm.shape
+    oy, ox = _box_offsets(b)
+    p = np.array(pts)
+    yy = p[:, :1] + oy[None, :]
+    xx = p[:, 1:] + ox[None, :]
+    h = b // 2
+    if p[:, 0].min() - h >= 0 and p[:, 1].min() - h >= 0 and p[:, 0].max() + h < H and \
+            p[:, 1].max() + h < W:
+        vals = depth_mm[yy, xx]
+    else:   # outside the image is no reading
+        inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
+        vals = np.where(inside, depth_mm[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)], 0)
+    cnt = (vals > 0).sum(1)
+    tot = vals.sum(1, dtype=np.float64)
+    return [float(t / c) if c else float("nan") for t, c in zip(tot.tolist(), cnt.tolist())]
 
 
 @dataclass
@@ -210,27 +393,47 @@ class TipHeightConfig:
     radius_at_ref_mm: float = 25.0
     ref_depth_mm: float = 600.0
     outlier_mm: float = 8.0           # a pixel this far from the face's own shape is not the face
-    min_valid_fraction: float = 0.4   # of the disc, after symmetry and outliers
+    # ... nor one more than this many robust sigmas of the last frame's residuals (at least
+    # `min_outlier_mm`): where the face hides itself as it moves (a nose's side over a cheek)
+    # the readings change in ways no rigid motion does.
+    outlier_sigmas: float = 4.0
+    min_outlier_mm: float = 1.5
+    max_slope: float = 2.5            # points steeper than this (mm per mm) are left out of the fit
+    min_valid_fraction: float = 0.4   # of the disc with readings, for a reference
+    min_seen_fraction: float = 0.6    # of the reference's points (symmetric), seen in a frame
     reference_frames: int = 30        # the reference shape follows the face over about this many
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
+    # The tip's place in the region is a property of the face: averaged over this many frames
+    # of a track, then kept. Averaging on would mix in the Kinect's depth rounding at the
+    # tip, which changes with the tip's depth (+-0.3 mm as the head rises 8 mm).
+    tip_frames: int = 30
     # The displacement at the tip from a small rigid motion of the reference shape, not the
     # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
     rigid: bool = True
-    fit_stride: int = 2               # the fit uses every n-th pixel (the noise is correlated)
+    fit_stride: int = 2               # the region is sampled every n-th pixel (the noise is correlated)
+    # Gauss-Newton steps per frame, from the motion predicted from the last frames: one, and
+    # more (up to this many) while a step is large (a jump, a dropped frame).
+    fit_iterations: int = 3
+    columns_every: int = 8            # frames between re-derivations of the fit from the reference
 
 
 class TipHeight:
-    """The nose tip's height over one track: a wide face region's displacement, plus the tip.
+    """The nose tip's height over one track: a wide face region's motion, plus the tip.
 
-    Each frame, the region around the tip (pixel offsets from it) is compared with the
-    track's own reference shape of that region: over pixels valid at both an offset and its
-    mirror through the tip and within `outlier_mm` of the moved shape (a hand or a blanket
-    edge moving in is left out), a small rigid motion of the reference shape is fitted to
-    the differences (`_rigid_fit`); its height shift at the tip is the region's displacement
-    `D` since the reference. The tip's height is `D` plus the tip's height in the reference,
-    which is the track's average of (quadratic tip fit - D): averaging many pixels makes it
-    quiet, the tip fit makes it the tip's.
+    The first frame of a track anchors a reference: the heights of the face region around
+    the tip on a grid of every `fit_stride`-th pixel. Each later frame, the reference's
+    points are moved by a small rigid motion of the face (three translations and three
+    rotations about the tip, in the camera's perspective) and looked up in the frame, and
+    the motion is fitted by least squares to the height differences (`_fit`, two
+    Gauss-Newton steps from the last frame's motion); points more than `outlier_mm` off the
+    moved shape (a hand or a blanket edge) are left out. The tip's height change under that
+    motion is the region's displacement `D` since the reference. The reference is the
+    running average of the frames moved back into its pose (their residuals: they carry no
+    motion, so the reference gets quieter without drifting). The tip's height is `D` plus
+    the tip's height in the reference, the average over the track's first `tip_frames`
+    frames of (tip fit - D): averaging many pixels makes it quiet, the tip fit makes it the
+    tip's.
     """
 
     def __init__(self, cfg: TipHeightConfig | None = None):
@@ -240,119 +443,259 @@ class TipHeight:
     def reset(self) -> None:
         self.r_px: int | None = None
         self.ref_h = self.ref_n = None
-        self._g_mean = -1.0
+        self.tip_uv: tuple[float, float] | None = None
+        self._motion = np.zeros(6)   # t (mm), w (rad): the face since the reference, camera frame
+        self._rate = np.zeros(6)     # its change over the last frame
+        self._res_sigma: float | None = None   # robust sigma of the last fit's residuals, mm
+        self._cols = None            # the fit's columns, from the reference's shape
+        self._since_cols = 0
         self.n_tip = 0
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
-
-    def _rigid_fit(self, res_h: np.ndarray, known: np.ndarray, use: np.ndarray,
-                   px_per_mm: float) -> float | None:
-        """Height change mm at the tip from a least-squares small rigid motion of the
-        reference shape f onto this frame (point to plane, linearised): res = t_z
-        + w_x (y + f f_y) - w_y (x + f f_x) - t_x f_x - t_y f_y, x, y mm from the tip, on a
-        grid of every `fit_stride`-th pixel through the tip (the noise is correlated over
-        ~1.5 px, so the others add little). Fitted on `use`, then again on the pixels of
-        `known` within `outlier_mm` of the moved shape (a turn moves the face's steep sides
-        by more than the margin around the plain shift). None when too few pixels."""
-        r, st = self.r_px, self.cfg.fit_stride
-        k = (r - 1) // st
-        n = 2 * k + 1
-        a0 = r - st * k
-
-        def grid(dr: int, dc: int) -> tuple[slice, slice]:   # the grid moved by (dr, dc) px
-            return (slice(a0 + dr, a0 + dr + st * (n - 1) + 1, st),
-                    slice(a0 + dc, a0 + dc + st * (n - 1) + 1, st))
-
-        at, left, right, up, down = grid(0, 0), grid(0, -1), grid(0, 1), grid(-1, 0), grid(1, 0)
-        f, ok = self.ref_h, self.ref_n > 0
-        # A gradient is only known where its neighbours are too.
-        inner = ok[at] & ok[left] & ok[right] & ok[up] & ok[down]
-        fx = (f[right] - f[left]) * np.float32(0.5 * px_per_mm)   # per mm
-        fy = (f[down] - f[up]) * np.float32(0.5 * px_per_mm)
-        fc = f[at] - f[r, r]
-        step_mm = np.float32(st / px_per_mm)
-        yy, xx = (g * step_mm for g in _grid(n))
-        cols = np.stack((np.ones_like(fc), yy + fc * fy, xx + fc * fx, fx, fy)).reshape(5, -1)
-        cols = cols.astype(np.float64)
-        res = res_h[at].ravel().astype(np.float64)
-        coef = None
-        m = (use[at] & inner).ravel()
-        for second in (False, True):
-            if second:   # outliers judged again from the moved shape
-                near = np.abs(res - coef @ cols) <= self.cfg.outlier_mm
-                m2 = (known[at] & inner).ravel() & near
-                m = m2 & m2[::-1]   # the grid is symmetric through the tip: its mirror
-            if m.sum() < 50:
-                break
-            aw = cols * m
-            ata = aw @ cols.T
-            ata[np.diag_indices(5)] += 1e-6
-            coef = np.linalg.solve(ata, aw @ res)
-        return None if coef is None else float(coef[0])
 
     def radius_mm(self, z_mm: float) -> float:
         c = self.cfg
         r = c.radius_at_ref_mm * (z_mm / c.ref_depth_mm) ** 3
         return float(min(max(r, c.min_radius_mm), c.max_radius_mm))
 
-    def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
-               px_per_mm: float, tip_height_mm: float, tip_z_mm: float
-               ) -> tuple[float, float] | None:
-        """(tip height, tip depth) mm for this frame, or None when the region is too empty."""
+    def _start(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
+               px_per_mm: float, tip_z_mm: float) -> bool:
+        """Anchor the reference grid at the tip; False when too little of it is seen."""
         c = self.cfg
-        if self.r_px is None:
-            self.r_px = max(3, int(round(self.radius_mm(tip_z_mm) * px_per_mm)))
-        r = self.r_px
-        H, W = depth_mm.shape
+        st = c.fit_stride
+        self.r_px = max(3 * st, st * int(round(self.radius_mm(tip_z_mm) * px_per_mm / st)))
+        nk = self.r_px // st
+        k = field.k
+        o = np.arange(-nk, nk + 1, dtype=np.float64) * st
         iu, iv = int(round(u)), int(round(v))
-        z = np.zeros((2 * r + 1, 2 * r + 1), np.float32)
-        y0, y1 = max(0, iv - r), min(H, iv + r + 1)
-        x0, x1 = max(0, iu - r), min(W, iu + r + 1)
-        if y1 <= y0 or x1 <= x0:
-            return None
-        z[y0 - (iv - r):y1 - (iv - r), x0 - (iu - r):x1 - (iu - r)] = depth_mm[y0:y1, x0:x1]
-        g = np.zeros_like(z)
-        g[y0 - (iv - r):y1 - (iv - r), x0 - (iu - r):x1 - (iu - r)] = field.g[y0:y1, x0:x1]
-        disc = _disc(r)
-        valid = disc & (z > 0)
-        h = z * g + field.d
-        n_min = c.min_valid_fraction * _disc_count(r)
+        us, vs = np.meshgrid(iu + o, iv + o)
+        H, W = depth_mm.shape
+        inside = (us >= 0) & (us < W) & (vs >= 0) & (vs < H)
+        z = np.zeros(us.shape, np.float64)
+        z[inside] = depth_mm[vs[inside].astype(np.intp), us[inside].astype(np.intp)]
+        valid = _disc_grid(nk) & (z > 0)
+        if valid.sum() < c.min_valid_fraction * _disc_grid_count(nk):
+            self.r_px = None
+            return False
+        nx, ny, nz = field.normal
+        self._xn, self._yn = (us - k.cx) / k.fx, (vs - k.cy) / k.fy
+        self._g = nx * self._xn + ny * self._yn + nz
+        self.ref_h = np.where(valid, z * self._g + float(field.d), 0.0)
+        self.ref_n = valid.astype(np.float64)
+        # The rotations are about the tip's point in the reference pose.
+        self._tip_ref = (tip_z_mm * (u - k.cx) / k.fx, tip_z_mm * (v - k.cy) / k.fy, tip_z_mm)
+        self._centre = np.array(self._tip_ref)
+        self._tip_count = 1
+        # The reference's known points (only these are fitted), and each one's mirror through
+        # the tip among them (-1: not known).
+        self._idx = np.flatnonzero(valid)
+        where = np.full(valid.size, -1)
+        where[self._idx] = np.arange(self._idx.size)
+        self._mirror = where[valid.size - 1 - self._idx]
+        self._motion = np.zeros(6)
+        self._rate = np.zeros(6)
+        self._res_sigma = None
+        self._cols = None
+        return True
+
+    def _columns(self, field: HeightField) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The reference's known points Q (3, P) relative to the rotation centre, mm; the
+        fit's columns (6, P): how the height read at a point's image position changes with
+        each motion parameter; and which points have them (P,) bool.
+
+        Linearised in the camera's perspective: a reference point P (depth Z, normalised image
+        coordinates xn, yn) moved by dP = w x (P - P_tip) + t changes its height by n . dP
+        (n the table's normal) and moves in the image by du = fx (dX - xn dZ) / Z,
+        dv = fy (dY - yn dZ) / Z, so the height read there changes by K . dP with
+        K = n - H_u fx / Z e_x - H_v fy / Z e_y + (H_u fx xn + H_v fy yn) / Z e_z, H_u, H_v the
+        reference's height gradients per pixel. So a lift toward the camera also magnifies
+        the face about the principal point (an 8.1 mm lift read 0.2 mm long at 0.47 m without
+        it), and a nod about the tip, seen off the optical axis, changes the heights it reads
+        by more than a parallel projection says (0.3 mm at 5 deg)."""
+        f, ok = self.ref_h, self.ref_n > 0
+        st = float(self.cfg.fit_stride)
+        k = field.k
+        h_u = np.zeros_like(f)
+        h_v = np.zeros_like(f)
+        h_u[:, 1:-1] = (f[:, 2:] - f[:, :-2]) / (2 * st)
+        h_v[1:-1] = (f[2:] - f[:-2]) / (2 * st)
+        inner = np.zeros_like(ok)
+        # A gradient is only known where its neighbours are too.
+        inner[1:-1, 1:-1] = (ok[1:-1, 1:-1] & ok[1:-1, 2:] & ok[1:-1, :-2] & ok[2:, 1:-1]
+                             & ok[:-2, 1:-1])
+        nx, ny, nz = field.normal
+        z_r = np.where(ok, (f - float(field.d)) / self._g, self._tip_ref[2])
+        gu = h_u * k.fx / z_r
+        gv = h_v * k.fy / z_r
+        # Where the face is seen nearly edge-on (its nose's sides on a turned head, the rim of
+        # an occluded cheek) a reading moves a lot with a small shift and the gradient is
+        # poorly known: left out.
+        inner &= gu * gu + gv * gv <= self.cfg.max_slope ** 2
+        kx, ky, kz = nx - gu, ny - gv, nz + gu * self._xn + gv * self._yn
+        c = self._centre
+        qx, qy, qz = z_r * self._xn - c[0], z_r * self._yn - c[1], z_r - c[2]
+        cols = np.stack((kx, ky, kz, qy * kz - qz * ky, qz * kx - qx * kz, qx * ky - qy * kx))
+        i = self._idx
+        return (np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i],
+                inner.ravel()[i])
+
+    def _residual(self, depth_mm: np.ndarray, field: HeightField, q: np.ndarray,
+                  motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Height read in this frame where each reference point lands under `motion`, minus
+        its moved height, mm (P,), and whether the frame has a reading there (P,) bool."""
+        k = field.k
+        p = _rotation(motion[3:]) @ q
+        p += (self._centre + motion[:3])[:, None]
+        inv_z = 1.0 / p[2]
+        uu = p[0] * inv_z
+        uu *= k.fx
+        uu += k.cx
+        vv = p[1] * inv_z
+        vv *= k.fy
+        vv += k.cy
+        H, W = depth_mm.shape
+        ok = (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
+        x0 = uu.astype(np.intp)   # the floor, where inside
+        y0 = vv.astype(np.intp)
+        i = y0 * W + x0
+        i[~ok] = 0
+        ax = uu - x0
+        ay = vv - y0
+        flat = depth_mm.reshape(-1)
+        z00, z01, z10, z11 = flat[i], flat[i + 1], flat[i + W], flat[i + W + 1]
+        ok &= np.minimum(np.minimum(z00, z01), np.minimum(z10, z11)) > 0
+        z0 = z00 + ax * (z01 - z00.astype(np.float64))
+        z = z0 + ay * (z10 + ax * (z11 - z10.astype(np.float64)) - z0)
+        # The height read there is z n . ray = z (n . p) / Z', the point's own n . p + d.
+        nx, ny, nz = field.normal
+        n_p = nx * p[0] + ny * p[1] + nz * p[2]
+        return n_p * (z * inv_z - 1.0), ok
+
+    def _fit(self, depth_mm: np.ndarray, field: HeightField) -> np.ndarray | None:
+        """The face's motion since the reference (t mm, w rad), or None when too little of
+        the region is seen. Sets `_last_res`: the residuals after the fit (P,) and the
+        points (P,) bool that update the reference."""
+        c = self.cfg
+        self._since_cols += 1
+        if self._cols is None or self._since_cols >= c.columns_every:
+            # The reference settles over its first frames: its gradients are taken again.
+            self._cols = self._columns(field)
+            self._since_cols = 0
+        q, cols, inner = self._cols
+        mirror = self._mirror
+        has_mirror = mirror >= 0
+        # Enough of the reference must be seen again, and symmetric through the tip.
+        n_min = c.min_seen_fraction * int(has_mirror.sum())
+        # From the last motion moved on at its last rate (a head moves smoothly).
+        motion = self._motion + self._rate
+        gate = c.outlier_mm if self._res_sigma is None else min(
+            c.outlier_mm, max(c.min_outlier_mm, c.outlier_sigmas * self._res_sigma))
+        for it in range(c.fit_iterations):
+            res, m = self._residual(depth_mm, field, q, motion)
+            inl = m & (np.abs(res) <= gate)
+            if it == 0 and inl.sum() < 0.5 * m.sum() and m.any():
+                # A jump since the last frame (a step, a held gap): judged around the median.
+                med = float(np.median(res[m]))
+                motion[:3] += med * np.asarray(field.normal)
+                res, m = self._residual(depth_mm, field, q, motion)
+                gate = c.outlier_mm
+                inl = m & (np.abs(res) <= gate)
+            if (m & has_mirror & m[mirror]).sum() < n_min:
+                return None   # too little of the region seen (symmetric through the tip)
+            grid = inl & inner
+            use = grid & has_mirror & grid[mirror]
+            if use.sum() < 50:
+                return None
+            aw = cols * use
+            ata = aw @ cols.T
+            ata[np.diag_indices(6)] += 1e-9 * np.trace(ata)
+            step = _solve_spd(ata, aw @ res)
+            motion += step
+            if float(np.abs(step[:3]).max()) < 1.0 and float(np.abs(step[3:]).max()) < 0.01:
+                break
+        # The residuals after the last step, to first order.
+        res = res - step @ cols
+        a = np.abs(res[m])
+        k = a.size // 2
+        self._res_sigma = 1.4826 * float(np.partition(a, k)[k])
+        self._last_res = (res, m & (np.abs(res) <= gate))
+        return motion
+
+    def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
+               px_per_mm: float, tip_height_mm: float, tip_z_mm: float,
+               fix: TipFix | None = None) -> tuple[float, float] | None:
+        """(tip height, tip depth) mm for this frame, or None when the region is too empty.
+
+        (u, v) is the followed tip and `tip_height_mm`, `tip_z_mm` this frame's tip fit
+        there. With `fix` (this frame's tip fit) the tip is instead placed where the face's
+        fitted motion carries the track's tip (`tip_uv`, px): far less noisy than a frame's
+        own tip (a pixel at 0.85 m), and the fit's depth is read there."""
+        c = self.cfg
+        self.tip_uv = (u, v)
         if self.ref_h is None:
-            if valid.sum() < n_min:
+            if not self._start(depth_mm, field, u, v, px_per_mm, tip_z_mm):
                 return None
-            self.ref_h = np.where(valid, h, np.float32(0))
-            self.ref_n = valid.astype(np.float32)
-            self._g_mean = float(g[valid].mean())
-            d_h = 0.0
+            d_h = d_z = 0.0
         else:
-            known = valid & (self.ref_n > 0)
-            res_h = h - self.ref_h
-            # Outliers are judged from the last displacement (the head moves little between
-            # frames), or from the median right after the reference was made.
-            centres = ([] if self._last_d is None else [self._last_d]) + [None]
-            for med in centres:   # a step of the head: judged again around the median
-                if med is None:
-                    if not known.any():
-                        return None
-                    med = float(np.median(res_h[known]))
-                inl = known & (np.abs(res_h - med) <= c.outlier_mm)
-                use = inl & inl[::-1, ::-1]
-                if use.sum() >= n_min:
-                    break
+            if c.rigid:
+                motion = self._fit(depth_mm, field)
+                if motion is None:
+                    return None
+                rate = motion - self._motion
+                # A head moves smoothly; a jump (after a gap, or a step) is not a rate.
+                smooth = float(np.abs(rate[:3]).max()) <= 2.0 and float(np.abs(rate[3:]).max()) <= 0.02
+                self._rate = rate if smooth else np.zeros(6)
+                self._motion = motion
+                res, upd = self._last_res
             else:
-                return None
-            d_h = self._rigid_fit(res_h, known, use, px_per_mm) if c.rigid else None
-            if d_h is None:
-                d_h = float(res_h[use].mean())
-            # The reference follows the face's shape (a slow turn) but not its displacement.
-            upd = valid & ((self.ref_n == 0) | (np.abs(res_h - d_h) <= c.outlier_mm))
-            n = np.minimum(self.ref_n + 1, np.float32(c.reference_frames))
-            self.ref_h += np.where(upd, (h - d_h - self.ref_h) / n, np.float32(0))
-            self.ref_n = np.where(upd, n, self.ref_n)
-        # h = g Z + d per pixel: a displacement d_h in height is d_h / g in depth.
-        d_z = d_h / self._g_mean
+                # The plain mean of the height change at fixed pixels (no motion model).
+                res, upd = self._plain(depth_mm, field)
+                if res is None:
+                    return None
+            # The reference: the running average of the frames moved back into its pose.
+            i = self._idx[upd]
+            ref_n = self.ref_n.reshape(-1)
+            n = np.minimum(ref_n[i] + 1, c.reference_frames)
+            self.ref_h.reshape(-1)[i] += res[upd] / n
+            ref_n[i] = n
+            nx, ny, nz = field.normal
+            if c.rigid:
+                tx, ty, tz, wx, wy, wz = self._motion.tolist()
+                r = _rotation_rows(wx, wy, wz)
+                cx, cy, cz = self._centre.tolist()
+                k = field.k
+                if fix is not None:
+                    # The track's tip in the reference's pose: the average of the frames' tip
+                    # fits moved back by the face's motion (over the last `reference_frames`
+                    # of them, so that a drift of the motion cannot carry the tip away).
+                    px = fix.z_mm * (fix.u - k.cx) / k.fx - cx - tx
+                    py = fix.z_mm * (fix.v - k.cy) / k.fy - cy - ty
+                    pz = fix.z_mm - cz - tz
+                    back = (r[0][0] * px + r[1][0] * py + r[2][0] * pz + cx,
+                            r[0][1] * px + r[1][1] * py + r[2][1] * pz + cy,
+                            r[0][2] * px + r[1][2] * py + r[2][2] * pz + cz)
+                    self._tip_count = min(self._tip_count + 1, c.reference_frames)
+                    f = 1.0 / self._tip_count
+                    self._tip_ref = tuple(a + (b - a) * f for a, b in zip(self._tip_ref, back))
+                qx, qy, qz = (a - b for a, b in zip(self._tip_ref, (cx, cy, cz)))
+                now = tuple(ri[0] * qx + ri[1] * qy + ri[2] * qz + ci + ti
+                            for ri, ci, ti in zip(r, (cx, cy, cz), (tx, ty, tz)))
+                dx, dy, dz = (a - b for a, b in zip(now, self._tip_ref))
+                d_h = nx * dx + ny * dy + nz * dz
+                d_z = dz
+                tu = k.fx * now[0] / now[2] + k.cx
+                tv = k.fy * now[1] / now[2] + k.cy
+                # Read there, unless this frame's tip lies well away (then the given reading).
+                if fix is not None and abs(tu - fix.u) + abs(tv - fix.v) <= 4.0:
+                    tip_z_mm = fix.depth_at(tu, tv)
+                    tip_height_mm = float(field.d) + tip_z_mm * (
+                        nx * (tu - k.cx) / k.fx + ny * (tv - k.cy) / k.fy + nz)
+                    self.tip_uv = (tu, tv)
+            else:
+                d_h = self._plain_d
+                d_z = d_h / float(np.mean(self._g))
         a_h, a_z = tip_height_mm - d_h, tip_z_mm - d_z
-        if math.isfinite(a_h) and math.isfinite(a_z) and (
+        if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip < c.tip_frames and (
                 self.n_tip < 5 or abs(a_h - self.tip_h) <= c.max_tip_dev_mm):
             self.n_tip += 1
             self.tip_h += (a_h - self.tip_h) / self.n_tip
@@ -360,20 +703,55 @@ class TipHeight:
         self._last_d = d_h
         return d_h + self.tip_h, d_z + self.tip_z
 
+    def _plain(self, depth_mm: np.ndarray, field: HeightField):
+        """Without the motion model: the mean height change at the reference's own pixels."""
+        c = self.cfg
+        st = c.fit_stride
+        nk = self.r_px // st
+        k = field.k
+        us = np.rint(self._xn * k.fx + k.cx).astype(np.intp)
+        vs = np.rint(self._yn * k.fy + k.cy).astype(np.intp)
+        H, W = depth_mm.shape
+        inside = (us >= 0) & (us < W) & (vs >= 0) & (vs < H)
+        z = np.zeros(us.shape)
+        z[inside] = depth_mm[vs[inside], us[inside]]
+        h = z * self._g + float(field.d)
+        known = (z > 0) & (self.ref_n > 0)
+        diff = h - self.ref_h
+        last = self._last_d or 0.0
+        inl = known & (np.abs(diff - last) <= c.outlier_mm)
+        use = inl & inl[::-1, ::-1]
+        if use.sum() < c.min_valid_fraction * _disc_grid_count(nk):
+            return None, None
+        self._plain_d = float(diff[use].mean())
+        return (diff - self._plain_d).ravel()[self._idx], use.ravel()[self._idx]
+
+
+def _rotation(w) -> np.ndarray:
+    """The rotation matrix (3, 3) of the rotation vector w, rad (Rodrigues)."""
+    return np.array(_rotation_rows(*(float(c) for c in w)))
+
+
+def _rotation_rows(wx: float, wy: float, wz: float) -> tuple[tuple[float, float, float], ...]:
+    """Rodrigues' rotation matrix of (wx, wy, wz) rad as three row tuples (plain floats: at
+    3 x 3 much faster than numpy)."""
+    a = math.sqrt(wx * wx + wy * wy + wz * wz)
+    if a < 1e-12:
+        return ((1.0, 0.0, 0.0), (0.0, 1.0, 0.0), (0.0, 0.0, 1.0))
+    x, y, z = wx / a, wy / a, wz / a
+    s, c = math.sin(a), 1.0 - math.cos(a)
+    return ((1.0 - c * (y * y + z * z), c * x * y - s * z, c * x * z + s * y),
+            (c * x * y + s * z, 1.0 - c * (x * x + z * z), c * y * z - s * x),
+            (c * x * z - s * y, c * y * z + s * x, 1.0 - c * (x * x + y * y)))
+
 
 @lru_cache(maxsize=16)
-def _disc_count(r: int) -> int:
-    return int(_disc(r).sum())
+def _disc_grid(nk: int) -> np.ndarray:
+    """(2 nk + 1)^2 bool: the grid points within nk steps of the centre."""
+    yy, xx = np.mgrid[-nk:nk + 1, -nk:nk + 1]
+    return xx * xx + yy * yy <= nk * nk
 
 
 @lru_cache(maxsize=16)
-def _disc(r: int) -> np.ndarray:
-    yy, xx = np.mgrid[-r:r + 1, -r:r + 1]
-    return xx * xx + yy * yy <= r * r
-
-
-@lru_cache(maxsize=16)
-def _grid(n: int) -> tuple[np.ndarray, np.ndarray]:
-    """(n, n) float32 row and column offsets of an odd grid from its centre."""
-    yy, xx = np.mgrid[:n, :n].astype(np.float32) - np.float32((n - 1) // 2)
-    return yy, xx
+def _disc_grid_count(nk: int) -> int:
+    return int(_disc_grid(nk).sum())

@@ -168,12 +168,39 @@ class HeightTracker:
         x0, y0 = max(0, int(u) - half), max(0, int(v) - half)
         x1, y1 = min(W, int(u) + half + 1), min(H, int(v) + half + 1)
         zmap = depth_map(depth, slice(y0, y1), slice(x0, x1), s)
-        fit = verify_face(zmap, s, u, v, z, self.k.fx, self.k.fy, self.cfg.face.verify,
+        # The templates are anchored where a search finds a face's tip, the surface's most
+        # forward point toward the camera: on a turned face that lies a few mm from the
+        # pronasale followed here, so the fit is tried there first.
+        au, av, az = self._nearest_peak(zmap, s, x0, y0, u, v, z)
+        fit = verify_face(zmap, s, au, av, az, self.k.fx, self.k.fy, self.cfg.face.verify,
                           origin=(x0, y0))
+        if not fit.accepted and (au, av) != (u, v):
+            fit = verify_face(zmap, s, u, v, z, self.k.fx, self.k.fy, self.cfg.face.verify,
+                              origin=(x0, y0))
         self._face_score = fit.score
         if fit.accepted:
             self._anterior = fit.anterior
         return fit.accepted
+
+    def _nearest_peak(self, zmap: np.ndarray, s: int, x0: int, y0: int, u: float, v: float,
+                      z: float) -> tuple[float, float, float]:
+        """The most forward point (u, v px, depth mm) of the smoothed map `zmap` (every s-th
+        pixel from (x0, y0)) within 10 mm of the tip (u, v); the tip itself if none."""
+        r = 10.0 * self._px_per_mm(z) / s
+        cu, cv = (u - x0) / s, (v - y0) / s
+        i0, i1 = max(0, int(cv - r)), min(zmap.shape[0], int(cv + r) + 2)
+        j0, j1 = max(0, int(cu - r)), min(zmap.shape[1], int(cu + r) + 2)
+        win = zmap[i0:i1, j0:j1]
+        if win.size == 0 or not np.isfinite(win).any():
+            return u, v, z
+        ii, jj = np.mgrid[i0:i1, j0:j1]
+        near = (ii - cv) ** 2 + (jj - cu) ** 2 <= r * r
+        cand = np.where(near & np.isfinite(win), win, np.inf)
+        j = int(np.argmin(cand))
+        if not np.isfinite(cand.flat[j]):
+            return u, v, z
+        bi, bj = divmod(j, win.shape[1])
+        return float(x0 + s * (j0 + bj)), float(y0 + s * (i0 + bi)), float(cand.flat[j])
 
     def _measure(self, depth: np.ndarray, dbg: FrameDebug
                  ) -> tuple[NoseRegion, TipFix, float, float] | None:
@@ -183,7 +210,7 @@ class HeightTracker:
         u0, v0 = self._tip
         ppm = self._px_per_mm(self._tip_z or 700.0)
         fix = locate_tip(depth, u0, v0, ppm, cfg.nose, cfg.face.peak_radius_mm, self.k,
-                         self._anterior)
+                         self._anterior, follow=self._smooth)
         if fix is None or not (fix.peak_mm >= cfg.face.min_peak_mm) or (
                 self.roi is not None and not _inside(self.roi, fix.u, fix.v)):
             self._misses += 1
@@ -216,13 +243,20 @@ class HeightTracker:
         if region is None:
             return None
         k = self.k
-        tip_h = float(self.field.d + fix.z_mm * (
-            self.calibration.table_plane[0] * (fix.u - k.cx) / k.fx
-            + self.calibration.table_plane[1] * (fix.v - k.cy) / k.fy
+        # The tip's depth read from this frame's fitted cap at the followed (smoothed) tip,
+        # not at this frame's own extremum: the extremum of a noisy fit lies nearer the
+        # camera than the surface's, by more the noisier the frame (0.3 mm at 0.85 m).
+        z_tip = fix.depth_at(u, v)
+        tip_h = float(self.field.d + z_tip * (
+            self.calibration.table_plane[0] * (u - k.cx) / k.fx
+            + self.calibration.table_plane[1] * (v - k.cy) / k.fy
             + self.calibration.table_plane[2]))
-        got = self._tip_height.update(depth, self.field, u, v, ppm, tip_h, fix.z_mm)
+        got = self._tip_height.update(depth, self.field, u, v, ppm, tip_h, z_tip, fix)
         if got is None:
             return None
+        # The next frame looks for the tip where the face's motion carried it (unless this
+        # frame's own tip lay well away from there: `tip_uv` is then the followed tip).
+        self._tip = dbg.tip_uv = self._tip_height.tip_uv
         return region, fix, got[0], got[1]
 
 
