@@ -2,7 +2,7 @@
 
 For each kind: a short recording is rendered by `tracker synth`, played by `tracker --fast`.
 With a face, every `ok` height is compared with the nose tip's true height in the file: no
-kind may give a height from anything but the nose tip, and all but two give one on every
+kind may give a height from anything but the nose tip, and all but one give one on every
 non-empty frame, the first included. Without a face (an empty couch, a bare pillow, a hand,
 a ball or a fist the size of a nose, shoulders alone) no frame may be `ok`; with a hand held
 over the face, no `ok` height may be the hand's.
