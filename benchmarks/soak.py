@@ -77,6 +77,7 @@ class Monitor:
         self.faults: list[tuple[float, str | None]] = []   # controller fault changes
         self._fault: str | None = "unset"
         self.last_controller: dict | None = None
+        self.controller_seqs: list[tuple[float, bool, int | None]] = []   # (t, hold, last seq), fault runs
         self.last_twin: dict | None = None
         self.commands: list[tuple[float, bool, int]] = []  # (sent wall s, hold, commander)
         self.recent_commands: list[SentCommand] = []
@@ -139,6 +140,8 @@ class Monitor:
             return
         with self.lock:
             self.last_controller = d
+            if self.keep_received:
+                self.controller_seqs.append((float(d.get("t", 0.0)), bool(d.get("hold")), d.get("last_seq")))
             if not self.setpoint or self.setpoint[-1][1] != d["setpoint_mm"]:
                 self.setpoint.append((time.monotonic(), float(d["setpoint_mm"])))
             if d.get("fault") != self._fault:
@@ -381,9 +384,20 @@ class FaultRun:
                 switch_s = t_b
                 break
         last_good = None if switch_s is None else self.last_good_pub_s(switch_s)
+        # The same against the last reading the controller itself took (its state at the hold
+        # names it): a kill between the tracker's sends can leave the monitor one reading ahead.
+        ctl_good = None
+        if switch_s is not None:
+            with self.mon.lock:
+                seq = next((q for t, hold, q in self.mon.controller_seqs
+                            if hold and t >= switch_s - 0.005), None)
+                pub = {s: p for s, p, st in self.mon.received if st == "ok"}
+            ctl_good = pub.get(seq)
         return {"fault": kind, "t": t_fault,
                 "hold_after_last_good_ms": None if last_good is None
-                else round((switch_s - last_good) * 1e3, 1)}
+                else round((switch_s - last_good) * 1e3, 1),
+                "hold_after_controllers_last_good_ms": None if ctl_good is None
+                else round((switch_s - ctl_good) * 1e3, 1)}
 
     def kill(self, name: str) -> dict:
         rig = self.rig
@@ -593,6 +607,11 @@ def faults(args, out: Path) -> int:
     if holds:
         print(f"hold after the last good reading over {len(holds)} outages: max {max(holds):.1f} ms, "
               f"median {float(np.median(holds)):.1f} ms (target <= 200 ms)")
+    own = [r["hold_after_controllers_last_good_ms"] for r in run.results
+           if r.get("hold_after_controllers_last_good_ms") is not None]
+    if own:
+        print(f"  ... after the last good reading the controller itself took: max {max(own):.1f} ms, "
+              f"median {float(np.median(own)):.1f} ms ({len(own)} outages)")
     ctl_holds = [(r["hold_after_kill_ms"], r["hold_after_last_command_ms"]) for r in run.results
                  if r.get("hold_after_kill_ms") is not None]
     if ctl_holds:

@@ -308,7 +308,7 @@ class ControllerService:
                 "height_mm": self.sup.last_height_mm, "u": d.command.u, "inflate": d.command.inflate,
                 "deflate": d.command.deflate, "hold": d.command.hold, "fault": d.fault,
                 "beam_hold": d.beam_hold, "valve": self.valve.kind, "rate_hz": self.sup.rate.rate_hz,
-                "counts": dict(self.sup.counts), "drops": self.drops()})
+                "counts": dict(self.sup.counts), "drops": self.drops(), "last_seq": self.last_seq})
             if self.rerun is not None:
                 twin = getattr(self.valve, "twin", None)
                 # On the tracker's clock (the capture time of the last height), so that both
