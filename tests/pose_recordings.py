@@ -23,3 +23,17 @@ def write_pose_recording(path: Path, poses: Sequence, *, covered: Sequence[int] 
             depth, _, truth = r.render(pose, colour=False)
             w.append(depth, i / fps, None, truth, r.camera_from_head(pose))
     return path
+
+
+def capture_reference(folder: Path, n_frames: int, seconds: float) -> tuple[Path, Path]:
+    """`tracker reference` from a still head (noise seed 3) of n_frames: (recording, reference)."""
+    from tracker.synth import HeadPose
+
+    from .util import run_cli
+
+    still = write_pose_recording(folder / "still.npz", [HeadPose()] * n_frames, seed=3)
+    ref = folder / "rest-ref.npz"
+    proc = run_cli("reference", "--source", str(still), "--out", str(ref), "--seconds", str(seconds),
+                   "--quiet", timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    return still, ref

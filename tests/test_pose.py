@@ -13,7 +13,7 @@ from tracker.synth import HeadPose, KinectRig
 from tracker.vision import pose as P
 from tracker.vision.pipeline import HeightTracker
 
-from .pose_recordings import write_pose_recording
+from .pose_recordings import capture_reference, write_pose_recording
 from .util import run_cli
 
 
@@ -82,13 +82,7 @@ def _pose_rows(path):
 @pytest.fixture(scope="module")
 def still_reference(tmp_path_factory):
     """A reference file taken by `tracker reference` from a still head (another noise seed)."""
-    folder = tmp_path_factory.mktemp("poseref")
-    rec = write_pose_recording(folder / "still.npz", [HeadPose()] * 12, seed=3)
-    ref = folder / "rest-ref.npz"
-    proc = run_cli("reference", "--source", str(rec), "--out", str(ref), "--seconds", "0.35",
-                   "--quiet", timeout=120)
-    assert proc.returncode == 0, proc.stderr
-    return ref
+    return capture_reference(tmp_path_factory.mktemp("poseref"), 12, 0.35)[1]
 
 
 def _errors(rec, rows, ref):

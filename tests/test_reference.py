@@ -11,18 +11,14 @@ from tracker import reference
 from tracker.recording import RecordingReader, RecordingWriter
 from tracker.synth import HeadPose
 
-from .pose_recordings import write_pose_recording
+from .pose_recordings import capture_reference, write_pose_recording
 from .util import run_cli
 
 
 @pytest.fixture(scope="module")
 def files(tmp_path_factory):
     folder = tmp_path_factory.mktemp("ref")
-    still = write_pose_recording(folder / "still.npz", [HeadPose()] * 10, seed=3)
-    ref = folder / "rest-ref.npz"
-    proc = run_cli("reference", "--source", str(still), "--out", str(ref), "--seconds", "0.3",
-                   "--quiet", timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    still, ref = capture_reference(folder, 10, 0.3)
     return {"folder": folder, "still": still, "ref": ref}
 
 
