@@ -5,7 +5,6 @@ from __future__ import annotations
 import csv
 import json
 import os
-import signal
 import subprocess
 import sys
 import threading
@@ -17,7 +16,7 @@ import pytest
 from tracker.transport import zenoh_io
 
 from .test_publish import free_port
-from .util import REPO, run_cli
+from .util import REPO, run_cli, stop_processes
 
 SETPOINT_MM = 253.2
 RUN_S = 60.0          # after the controller takes control
@@ -80,14 +79,7 @@ def test_three_processes_settle_where_tracker_loop_does(tmp_path):
         for s in subs:
             s.close()
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.send_signal(signal.SIGTERM)
-        for p in procs:
-            try:
-                p.wait(15)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
         log.close()
         for s in (session, session2):
             if s is not None:

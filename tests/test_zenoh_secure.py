@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 import os
 import shutil
-import signal
 import socket
 import subprocess
 import sys
@@ -21,7 +20,7 @@ from tracker.control.valves import SentCommand, command_to_dict
 from tracker.transport.zenoh_secure import make_certificates, write_configs
 
 from .test_publish import free_port
-from .util import REPO, run_cli
+from .util import REPO, run_cli, stop_processes
 
 pytestmark = pytest.mark.skipif(shutil.which("openssl") is None, reason="needs openssl")
 
@@ -77,14 +76,7 @@ def _operator_and_intruder(cfg, sessions: list):
 def _stop_all(procs, sessions=()):
     for s in sessions:
         s.close()
-    for p in procs:
-        if p.poll() is None:
-            p.send_signal(signal.SIGTERM)
-    for p in procs:
-        try:
-            p.wait(15)
-        except subprocess.TimeoutExpired:
-            p.kill()
+    stop_processes(procs)
 
 
 @pytest.mark.slow

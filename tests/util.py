@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import os
+import signal
 import subprocess
 import sys
 from pathlib import Path
@@ -53,3 +54,15 @@ def write_kind_recording(path: Path, kind: str, seconds: float = 0.5, *, width: 
     opts.update(overrides)
     motion = opts.pop("motion", "step")
     return synthesize(path, seconds, motion, width=width, height=height, kind=kind, **opts)
+
+
+def stop_processes(procs, grace_s: float = 15.0) -> None:
+    """SIGTERM every process still running, wait up to grace_s for each, SIGKILL the stragglers."""
+    for p in procs:
+        if p.poll() is None:
+            p.send_signal(signal.SIGTERM)
+    for p in procs:
+        try:
+            p.wait(grace_s)
+        except subprocess.TimeoutExpired:
+            p.kill()
