@@ -401,6 +401,16 @@ class TipHeightConfig:
     max_slope: float = 2.5            # points steeper than this (mm per mm) are left out of the fit
     min_valid_fraction: float = 0.4   # of the disc with readings, for a reference
     min_seen_fraction: float = 0.6    # of the reference's points (symmetric), seen in a frame
+    # Below this share seen, the reference is anchored again at this frame, the height carried
+    # over (`_reanchor`): a face that moves shows other parts of itself (a turned face's nose
+    # shadows a band of its cheek, and the band moves across the face as it rises), and a
+    # reference from the first pose lost the 30 deg-turned face within half its 8.1 mm step.
+    reanchor_seen_fraction: float = 0.7
+    # The frames' own tip fits, averaged over this many frames, may disagree with the height
+    # by this much before the track's tip place is corrected by their mean (`_drift_guard`).
+    drift_frames: int = 15
+    max_drift_mm: float = 1.0
+    restart_after: int = 3            # fits in a row that fail: the reference starts again
     reference_frames: int = 30        # the reference shape follows the face over about this many
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
     # The tip's place in the region is a property of the face: averaged over this many frames
@@ -452,6 +462,11 @@ class TipHeight:
         self.n_tip = 0
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
+        self._seen = 1.0             # share of the reference seen in the last fit
+        self._fails = 0              # fits in a row that saw too little of the reference
+        self.reanchors = 0           # re-anchorings on this track
+        self._dis: list[tuple[float, float]] = []   # the last frames' (tip fit - height, depth)
+        self.drift_corrections = 0
 
     def radius_mm(self, z_mm: float) -> float:
         c = self.cfg
@@ -600,7 +615,8 @@ class TipHeight:
                 res, m = self._residual(depth_mm, field, q, motion)
                 gate = c.outlier_mm
                 inl = m & (np.abs(res) <= gate)
-            if (m & has_mirror & m[mirror]).sum() < n_min:
+            n_seen = int((m & has_mirror & m[mirror]).sum())
+            if n_seen < n_min:
                 return None   # too little of the region seen (symmetric through the tip)
             grid = inl & inner
             use = grid & has_mirror & grid[mirror]
@@ -619,6 +635,7 @@ class TipHeight:
         k = a.size // 2
         self._res_sigma = 1.4826 * float(np.partition(a, k)[k])
         self._last_res = (res, m & (np.abs(res) <= gate))
+        self._seen = n_seen / max(1, int(has_mirror.sum()))
         return motion
 
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
@@ -640,7 +657,15 @@ class TipHeight:
             if c.rigid:
                 motion = self._fit(depth_mm, field)
                 if motion is None:
-                    return None
+                    self._fails += 1
+                    if self._fails < c.restart_after:
+                        return None
+                    # The face is still followed (its tip and face checks hold) but its
+                    # region no longer fits: a new reference here, as at a track's start.
+                    self.reset()
+                    return self.update(depth_mm, field, u, v, px_per_mm, tip_height_mm,
+                                       tip_z_mm, fix)
+                self._fails = 0
                 rate = motion - self._motion
                 # A head moves smoothly; a jump (after a gap, or a step) is not a rate.
                 smooth = float(np.abs(rate[:3]).max()) <= 2.0 and float(np.abs(rate[3:]).max()) <= 0.02
@@ -701,7 +726,62 @@ class TipHeight:
             self.tip_h += (a_h - self.tip_h) / self.n_tip
             self.tip_z += (a_z - self.tip_z) / self.n_tip
         self._last_d = d_h
-        return d_h + self.tip_h, d_z + self.tip_z
+        out = d_h + self.tip_h, d_z + self.tip_z
+        if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip >= c.tip_frames:
+            out = self._drift_guard(tip_height_mm - out[0], tip_z_mm - out[1], out)
+        if c.rigid and self._seen < c.reanchor_seen_fraction and d_h != 0.0:
+            self._reanchor(depth_mm, field, now, px_per_mm, d_h, d_z)
+        return out
+
+    def _drift_guard(self, dis_h: float, dis_z: float, out: tuple[float, float]
+                     ) -> tuple[float, float]:
+        """`out` corrected when the frames' own tip fits disagree with it, on average over
+        the last `drift_frames`, by more than `max_drift_mm`: the region's motion has drifted.
+
+        A one-frame tip fit is noisy (0.2-0.8 mm) but has no memory; the region's motion is
+        quiet but summed over the track. On a face turned 30 deg about every axis the
+        region lies nearly flat along part of the lift, and its fit read the 8.1 mm step
+        2.5 mm short for the rest of the track while the tip fits stayed within 0.3 mm."""
+        c = self.cfg
+        self._dis.append((dis_h, dis_z))
+        if len(self._dis) > c.drift_frames:
+            self._dis.pop(0)
+        if len(self._dis) < c.drift_frames:
+            return out
+        m_h = sum(d[0] for d in self._dis) / len(self._dis)
+        if abs(m_h) <= c.max_drift_mm:
+            return out
+        m_z = sum(d[1] for d in self._dis) / len(self._dis)
+        self.tip_h += m_h
+        self.tip_z += m_z
+        self._dis.clear()
+        self.drift_corrections += 1
+        return out[0] + m_h, out[1] + m_z
+
+    def _reanchor(self, depth_mm: np.ndarray, field: HeightField, tip_now, px_per_mm: float,
+                  d_h: float, d_z: float) -> None:
+        """Anchor the reference again at this frame, around the tip's place `tip_now` (3,)
+        mm under this frame's motion, keeping the height: the tip's place in the new
+        reference is this frame's `D` plus its place in the old one.
+
+        The old reference, averaged over many frames, is quieter than one frame; but once
+        too little of it is seen the fit fails (or drifts: with 55 % seen the turned face's
+        step read 2.6 mm short). Re-anchoring while the old fit still holds passes the height
+        on without a jump. Kept as it is when the new frame holds too little of the region."""
+        k = field.k
+        r_px = self.r_px
+        tu = k.fx * tip_now[0] / tip_now[2] + k.cx
+        tv = k.fy * tip_now[1] / tip_now[2] + k.cy
+        rate, sigma, count = self._rate, self._res_sigma, self._tip_count
+        if not self._start(depth_mm, field, tu, tv, px_per_mm, tip_now[2]):
+            self.r_px = r_px
+            return
+        # The face keeps moving as it did; the tip's average goes on in the new pose.
+        self._rate, self._res_sigma, self._tip_count = rate, sigma, count
+        self.tip_h += d_h
+        self.tip_z += d_z
+        self._last_d = 0.0
+        self.reanchors += 1
 
     def _plain(self, depth_mm: np.ndarray, field: HeightField):
         """Without the motion model: the mean height change at the reference's own pixels."""

@@ -172,15 +172,45 @@ class HeightTracker:
         # forward point toward the camera: on a turned face that lies a few mm from the
         # pronasale followed here, so the fit is tried there first.
         au, av, az = self._nearest_peak(zmap, s, x0, y0, u, v, z)
-        fit = verify_face(zmap, s, au, av, az, self.k.fx, self.k.fy, self.cfg.face.verify,
-                          origin=(x0, y0))
-        if not fit.accepted and (au, av) != (u, v):
-            fit = verify_face(zmap, s, u, v, z, self.k.fx, self.k.fy, self.cfg.face.verify,
+        fit = None
+        for cu, cv in self._anchors(au, av, u, v, s):
+            # The anchor's depth from the same smoothed map, as a search reads a candidate's.
+            iy, ix = int(round((cv - y0) / s)), int(round((cu - x0) / s))
+            if not (0 <= iy < zmap.shape[0] and 0 <= ix < zmap.shape[1]):
+                continue
+            cz = az if (cu, cv) == (au, av) else z if (cu, cv) == (u, v) else float(zmap[iy, ix])
+            if not math.isfinite(cz):
+                continue
+            got = verify_face(zmap, s, cu, cv, cz, self.k.fx, self.k.fy, self.cfg.face.verify,
                               origin=(x0, y0))
-        self._face_score = fit.score
-        if fit.accepted:
+            if fit is None or got.score > fit.score:
+                fit = got
+            if got.accepted:
+                fit = got
+                break
+        self._face_score = fit.score if fit is not None else 0.0
+        if fit is not None and fit.accepted:
             self._anterior = fit.anterior
-        return fit.accepted
+        return fit is not None and fit.accepted
+
+    def _anchors(self, au: float, av: float, u: float, v: float, s: int):
+        """Where the re-check anchors the templates, in order: the most forward point near
+        the tip, the tip, then the forward point's 8 neighbours on the coarse grid.
+
+        On a face turned 30-40 deg from the camera the most forward point lies on the nose's
+        side, which is nearly flat along the line of sight: which of its pixels is nearest
+        the camera is decided by noise, and the templates (which have no free shift in the
+        image) fit one pixel well and the next badly (a turned parametric face's re-check
+        failed once every 2 s, and its track was dropped). A face fits at one of the
+        anchors a search could have found; a ball, a fist or a hand fits at none (they are
+        refused at every candidate a search finds)."""
+        yield au, av
+        if (au, av) != (u, v):
+            yield u, v
+        for dv in (0, -s, s):
+            for du in (0, -s, s):
+                if du or dv:
+                    yield au + du, av + dv
 
     def _nearest_peak(self, zmap: np.ndarray, s: int, x0: int, y0: int, u: float, v: float,
                       z: float) -> tuple[float, float, float]:
