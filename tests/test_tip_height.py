@@ -197,3 +197,66 @@ def test_the_mannequins_tip_height_from_the_cli(tmp_path, size):
     assert ev["ok_share"] == 1.0 and ev["first_status"] == "ok"
     assert abs(ev["bias_mm"]) < 0.25, ev
     assert ev["sigma_mm"] < 0.1 and ev["max_dev_mm"] < 0.45, ev
+
+
+def test_a_drifted_region_is_corrected_by_the_frames_tip_fits():
+    """Once the tip's place is kept, frames whose own tip fits all read 2 mm above the height
+    (the region's motion has drifted: a 30 deg-turned face read its step 2.5 mm short) move it
+    there after `drift_frames` frames; tip fits within `max_drift_mm` of it do not."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(seed=4)
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    th = TipHeight(TipHeightConfig(tip_frames=4, drift_frames=5))
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    ppm = rig.intrinsics.fx / z
+    kept = [th.update(depth, field, u, v, ppm, 245.0, z)[0] for _ in range(4)][-1]
+    near = [th.update(depth, field, u, v, ppm, 245.0 + 0.8 * (-1) ** i, z)[0] for i in range(12)]
+    assert np.ptp(near + [kept]) < 1e-6 and th.drift_corrections == 0
+    far = [th.update(depth, field, u, v, ppm, 247.0, z)[0] for _ in range(15)]
+    assert abs(far[0] - kept) < 1e-6 and th.drift_corrections >= 1
+    assert abs(far[-1] - 247.0) < 0.05, np.round(far, 3)
+
+
+def test_a_region_that_loses_sight_of_itself_is_anchored_again():
+    """A band of the region without readings that widens frame by frame (a turned nose's
+    shadow crossing the cheek as the face rises) takes the reference's points away: before
+    too few are seen the reference is anchored again at the current frame, so that every
+    frame still has a height, and the height is carried over (the face does not move)."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(face="scan", camera_height_mm=750.0, disparity_noise_px=0.0,
+                    dropout_rate=0.0, seed=3)
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    th = TipHeight()
+    depth = _ideal(rig, HeadPose())
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    ppm = rig.intrinsics.fx / z
+    r = int(th.radius_mm(z) * ppm)
+    heights = []
+    for i in range(16):
+        d = depth.copy()
+        # Columns from the region's left edge, 2 px more each frame, then held at 20 px (short of the nose).
+        d[:, int(u) - r:int(u) - r + min(2 * i, 20)] = 0.0
+        got = th.update(d, field, u, v, ppm, 245.0, z)
+        assert got is not None, i
+        heights.append(got[0])
+    assert th.reanchors >= 1
+    assert np.ptp(heights) < 0.1, np.round(heights, 3)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(400)
+def test_a_face_turned_30_deg_about_every_axis_is_followed_through_its_step(tmp_path):
+    """The parametric face turned 30 deg about all three axes (41 deg from the camera), the
+    paper's step: the re-check of the followed face tries the nearest point's neighbours
+    (it failed there every 2 s), the region is anchored again as its shadowed band moves,
+    and the tip fits correct the region's drift. Before: 82 % of frames ok; the height read
+    2.4 mm short after the step without the drift correction."""
+    proc = run_cli("synth", "--kind", "param-turned", "--seconds", "5", "--no-rgb", "--quiet",
+                   "--seed", "7", "--out", "t.npz", cwd=tmp_path, timeout=300)
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("evaluate", "t.npz", "--no-plot", "--json", "e.json", cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    ev = json.loads((tmp_path / "e.json").read_text())
+    assert ev["ok_share"] >= 0.98 and ev["first_status"] == "ok", ev
+    assert abs(ev["bias_mm"]) < 0.8, ev

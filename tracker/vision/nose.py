@@ -649,6 +649,7 @@ class TipHeight:
         own tip (a pixel at 0.85 m), and the fit's depth is read there."""
         c = self.cfg
         self.tip_uv = (u, v)
+        fitted = False   # this frame's motion was fitted to the reference
         if self.ref_h is None:
             if not self._start(depth_mm, field, u, v, px_per_mm, tip_z_mm):
                 return None
@@ -666,6 +667,7 @@ class TipHeight:
                     return self.update(depth_mm, field, u, v, px_per_mm, tip_height_mm,
                                        tip_z_mm, fix)
                 self._fails = 0
+                fitted = True
                 rate = motion - self._motion
                 # A head moves smoothly; a jump (after a gap, or a step) is not a rate.
                 smooth = float(np.abs(rate[:3]).max()) <= 2.0 and float(np.abs(rate[3:]).max()) <= 0.02
@@ -729,7 +731,7 @@ class TipHeight:
         out = d_h + self.tip_h, d_z + self.tip_z
         if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip >= c.tip_frames:
             out = self._drift_guard(tip_height_mm - out[0], tip_z_mm - out[1], out)
-        if c.rigid and self._seen < c.reanchor_seen_fraction and d_h != 0.0:
+        if fitted and self._seen < c.reanchor_seen_fraction:
             self._reanchor(depth_mm, field, now, px_per_mm, d_h, d_z)
         return out
 
@@ -737,6 +739,7 @@ class TipHeight:
                      ) -> tuple[float, float]:
         """`out` corrected when the frames' own tip fits disagree with it, on average over
         the last `drift_frames`, by more than `max_drift_mm`: the region's motion has drifted.
+        The tip's place in the region is then averaged again over the next `tip_frames`.
 
         A one-frame tip fit is noisy (0.2-0.8 mm) but has no memory; the region's motion is
         quiet but summed over the track. On a face turned 30 deg about every axis the
@@ -754,6 +757,9 @@ class TipHeight:
         m_z = sum(d[1] for d in self._dis) / len(self._dis)
         self.tip_h += m_h
         self.tip_z += m_z
+        # ... and learnt again from the next frames, as at a track's start (the window's
+        # mean may hold frames from before the drift).
+        self.n_tip = 0
         self._dis.clear()
         self.drift_corrections += 1
         return out[0] + m_h, out[1] + m_z
