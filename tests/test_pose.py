@@ -274,3 +274,37 @@ def test_at_the_kinect_near_limit_a_moved_head_is_a_good_fit():
                                   ref.table_plane).as_array()
         err = res.values.as_array() - truth
         assert np.all(np.abs(err[:3]) < 0.4) and np.all(np.abs(err[3:]) < 0.3), err
+
+
+def test_the_reference_keeps_normals_out_to_the_faces_rim():
+    """A sphere of 80 mm radius seen from 700 mm, cut at 85 mm from its front: every pixel of
+    the cut face has a normal, the rim's steep ones too (one-sided differences there), each
+    near the sphere's own. Central differences alone lose a 2 px ring at the rim, the pixels
+    seen most edge-on, which say most about a sideways shift or a turn."""
+    k = Intrinsics(580.0, 580.0, 319.5, 239.5, 640, 480)
+    centre, radius = np.array([0.0, 0.0, 780.0]), 80.0
+    u = (np.arange(640) - k.cx) / k.fx
+    v = (np.arange(480) - k.cy) / k.fy
+    ray = np.stack(np.broadcast_arrays(u[None, :], v[:, None], np.ones((1, 1))), axis=-1)
+    ray /= np.linalg.norm(ray, axis=-1, keepdims=True)
+    b = ray @ centre
+    disc = b * b - (centre @ centre - radius ** 2)
+    with np.errstate(invalid="ignore"):
+        t = b - np.sqrt(disc)
+    pts = ray * t[..., None]
+    depth = np.where(disc > 0, pts[..., 2], 0.0)
+    front = np.array([0.0, 0.0, 700.0])
+    cut = (disc > 0) & (np.linalg.norm(np.nan_to_num(pts) - front, axis=-1) <= 85.0)
+    depth = np.where(cut, depth, 0.0).astype(np.float32)
+    ref = P.ReferenceSurface(depth, k, front, np.array([0.0, 0.0, -1.0, 1000.0]))
+    have = np.isfinite(ref.normals[..., 0])
+    assert have[cut].all(), f"{int((cut & ~have).sum())} of {int(cut.sum())} face pixels have no normal"
+    assert ref.n_face_px == int(cut.sum())
+    true_n = (pts - centre) / radius
+    cos = np.sum(ref.normals[cut] * true_n[cut], axis=-1)
+    # The rim is seen nearly edge-on here (some 65 deg from its normal).
+    rim_view = np.abs(np.sum(ray[cut] * true_n[cut], axis=-1))
+    assert rim_view.min() < 0.5
+    err_deg = np.degrees(np.arccos(np.clip(cos, -1, 1)))
+    # Rough at the rim (the smoothing leans on the inner side), close inside it.
+    assert err_deg.max() < 20.0 and np.median(err_deg) < 2.0, (err_deg.max(), np.median(err_deg))

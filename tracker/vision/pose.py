@@ -232,9 +232,9 @@ class ReferenceSurface:
 
 
 def _normals(z: np.ndarray, k: Intrinsics, r: int = 2) -> np.ndarray:
-    """Unit normals (H, W, 3) float32 of a depth map (NaN = none), toward the camera; NaN where
-    a neighbour is missing or across a depth edge. Central differences over +-r px of a
-    lightly smoothed surface."""
+    """Unit normals (H, W, 3) float32 of a depth map (NaN = none), toward the camera; NaN at
+    a depth edge. Central differences over +-r px of a lightly smoothed surface
+    (one-sided where a neighbour is missing)."""
     valid = np.isfinite(z)
     zf = np.where(valid, z, 0).astype(np.float32)
     wsum = cv2.GaussianBlur(valid.astype(np.float32), (0, 0), 1.2)
@@ -249,6 +249,24 @@ def _normals(z: np.ndarray, k: Intrinsics, r: int = 2) -> np.ndarray:
     dv = np.full_like(p, np.nan)
     du[:, r:-r] = p[:, 2 * r:] - p[:, :-2 * r]
     dv[r:-r] = p[2 * r:] - p[:-2 * r]
+    # At the face's rim (a neighbour missing on one side): one-sided differences, scaled to
+    # the same span, so the rim's steep pixels, which say most about a sideways shift or a
+    # turn, keep their normals and so meet the reference. (Rougher there: the smoothing leans
+    # on the inner side. Unsmoothed differences, truer on a noise-free sphere, did worse on
+    # the synthetic Kinect's noisy faces.)
+    fwd_u = np.full_like(p, np.nan)
+    bwd_u = np.full_like(p, np.nan)
+    fwd_u[:, :-r] = 2.0 * (p[:, r:] - p[:, :-r])
+    bwd_u[:, r:] = 2.0 * (p[:, r:] - p[:, :-r])
+    fwd_v = np.full_like(p, np.nan)
+    bwd_v = np.full_like(p, np.nan)
+    fwd_v[:-r] = 2.0 * (p[r:] - p[:-r])
+    bwd_v[r:] = 2.0 * (p[r:] - p[:-r])
+    for d, f, b in ((du, fwd_u, bwd_u), (dv, fwd_v, bwd_v)):
+        miss = ~np.isfinite(d[..., 2])
+        d[miss] = f[miss]
+        miss = ~np.isfinite(d[..., 2])
+        d[miss] = b[miss]
     n = np.cross(du, dv)
     norm = np.linalg.norm(n, axis=-1, keepdims=True)
     with np.errstate(invalid="ignore", divide="ignore"):
@@ -507,7 +525,9 @@ class PoseFilter:
         gain = p[:, :, 0] / (p[:, 0, 0] + var)[:, None]            # (6, 3)
         self._x = x + (gain * inn[:, None]).T
         self._p = p - gain[:, :, None] * p[:, 0, None, :]
-        jump = np.abs(inn) > self.GATE_SIGMAS * sv
+        # Judged against the innovation's own spread (the prediction's and the noise's): just
+        # after a (re)start the prediction is loose, and a merely noisy frame is no move.
+        jump = np.abs(inn) > self.GATE_SIGMAS * np.sqrt(p[:, 0, 0] + var)
         if np.any(jump):
             self._restart(z, var, jump)
         return self._x[0].copy()
