@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import math
+import dataclasses
 from dataclasses import dataclass
 from functools import lru_cache
 
 import numpy as np
 
 from .face import HeightField, nan_box_mean, peak_check, ring_peak_of, ring_points
+from .smoothing import DisplacementFilter, SmoothingConfig
 
 
 @dataclass(frozen=True)
@@ -426,6 +428,11 @@ class TipHeightConfig:
     # more (up to this many) while a step is large (a jump, a dropped frame).
     fit_iterations: int = 3
     columns_every: int = 8            # frames between re-derivations of the fit from the reference
+    # A causal Kalman filter on the region's displacement D (`smoothing.py`): a still head's
+    # height quieter, a step followed within a frame or two, a jump passed on at once. Off:
+    # D as fitted, frame by frame.
+    smooth: bool = True
+    smoothing: SmoothingConfig = dataclasses.field(default_factory=SmoothingConfig)
 
 
 class TipHeight:
@@ -467,6 +474,8 @@ class TipHeight:
         self.reanchors = 0           # re-anchorings on this track
         self._dis: list[tuple[float, float]] = []   # the last frames' (tip fit - height, depth)
         self.drift_corrections = 0
+        # A new reference: the filter starts again with it.
+        self.smoother = DisplacementFilter(self.cfg.smoothing) if self.cfg.smooth else None
 
     def radius_mm(self, z_mm: float) -> float:
         c = self.cfg
@@ -728,11 +737,17 @@ class TipHeight:
             self.tip_h += (a_h - self.tip_h) / self.n_tip
             self.tip_z += (a_z - self.tip_z) / self.n_tip
         self._last_d = d_h
-        out = d_h + self.tip_h, d_z + self.tip_z
+        f_h, f_z = (d_h, d_z) if self.smoother is None else self.smoother.update(d_h, d_z)
+        out = f_h + self.tip_h, f_z + self.tip_z
         if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip >= c.tip_frames:
             out = self._drift_guard(tip_height_mm - out[0], tip_z_mm - out[1], out)
         if fitted and self._seen < c.reanchor_seen_fraction:
+            n = self.reanchors
             self._reanchor(depth_mm, field, now, px_per_mm, d_h, d_z)
+            if self.smoother is not None and self.reanchors != n:
+                # D starts from 0 at the new reference (the tip's place took this frame's D):
+                # the filter's state moves with it, so the height goes on without a step.
+                self.smoother.shift(-d_h, -d_z)
         return out
 
     def _drift_guard(self, dis_h: float, dis_z: float, out: tuple[float, float]

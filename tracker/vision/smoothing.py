@@ -1,0 +1,140 @@
+"""A causal filter on the tip height's region displacement: quieter on a still head, a jump passed at once."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class SmoothingConfig:
+    """A Kalman filter per frame (not per second: the tracker sees no timestamps) on the
+    region's displacement `D`, mm, with a motion model of polynomial `order` (2: constant
+    velocity, 3: constant acceleration) driven by white noise in its highest derivative.
+
+    The measurement noise is learnt from the frames themselves (their second differences,
+    which a steady motion does not move), so that a noisier scene (a far camera, a smaller
+    face) is smoothed as much, relative to its noise, as a quiet one."""
+
+    order: int = 3
+    # The highest derivative's noise relative to the measurement's, per frame (the filter's
+    # tracking index): smaller is quieter and slower.
+    tracking_index: float = 0.05
+    # A step this many sigmas of the predicted innovation off the prediction is a manoeuvre
+    # (the paper's 8.1 mm step in 0.5 s): the prediction's uncertainty is widened by
+    # `manoeuvre_index` (relative to the noise) for this frame, so the filter follows within
+    # a frame or two.
+    manoeuvre_sigmas: float = 2.5
+    manoeuvre_index: float = 3.0
+    # ... and beyond this many sigmas (and at least `jump_min_mm`) it is a jump: passed on
+    # unfiltered at once, the filter started again there.
+    jump_sigmas: float = 8.0
+    jump_min_mm: float = 1.0
+    noise_prior_mm: float = 0.15      # the measurement noise before the frames have said
+    noise_prior_frames: int = 5       # ... weighted as this many frames
+    noise_frames: int = 30            # the noise is learnt over about this many frames
+
+
+class KalmanChannel:
+    """One displacement channel (mm) through the polynomial Kalman filter of `SmoothingConfig`."""
+
+    def __init__(self, cfg: SmoothingConfig):
+        self.cfg = cfg
+        n = cfg.order
+        f = np.eye(n)
+        for i in range(n):
+            for j in range(i + 1, n):
+                f[i, j] = 1.0 / math.factorial(j - i)
+        self._f = f
+        g = np.array([1.0 / math.factorial(n - 1 - i) for i in range(n)])
+        self._gg = np.outer(g, g)   # process noise shape: white noise in the highest derivative
+        self.reset()
+
+    def reset(self) -> None:
+        self.x: np.ndarray | None = None   # state: value (mm), its per-frame derivatives
+        self.p: np.ndarray | None = None
+        self._last: list[float] = []        # the last two raw values, for the noise
+        self._var = self.cfg.noise_prior_mm ** 2
+        self._n_var = self.cfg.noise_prior_frames
+        self.jumps = 0
+        self.manoeuvres = 0
+
+    def shift(self, delta_mm: float) -> None:
+        """The measured quantity's origin moved by `delta_mm` (a new reference, the height
+        carried over): the state and the noise's memory follow it."""
+        if self.x is not None:
+            self.x[0] += delta_mm
+        self._last = [v + delta_mm for v in self._last]
+
+    def _start(self, value: float) -> float:
+        n = self.cfg.order
+        self.x = np.zeros(n)
+        self.x[0] = value
+        # The derivatives are unknown: wide, so that the first frames pass almost unfiltered.
+        self.p = np.diag([self._var] + [(self.cfg.jump_min_mm) ** 2] * (n - 1))
+        return value
+
+    def _learn_noise(self, value: float) -> None:
+        c = self.cfg
+        last = self._last
+        if len(last) == 2:
+            # A second difference of white noise has 6 times its variance; a smooth motion
+            # adds its (small) acceleration, a step or jump far more: clipped.
+            d2 = value - 2.0 * last[1] + last[0]
+            s = min(d2 * d2 / 6.0, 9.0 * self._var)
+            self._n_var = min(self._n_var + 1, c.noise_frames)
+            self._var += (s - self._var) / self._n_var
+        last.append(value)
+        if len(last) > 2:
+            last.pop(0)
+
+    def update(self, value: float) -> float:
+        """The filtered value for this frame's raw `value`, mm."""
+        c = self.cfg
+        self._learn_noise(value)
+        if self.x is None:
+            return self._start(value)
+        r_var = self._var
+        x = self._f @ self.x
+        p = self._f @ self.p @ self._f.T + self._gg * (c.tracking_index ** 2 * r_var)
+        innov = value - x[0]
+        s = p[0, 0] + r_var
+        if abs(innov) > max(c.jump_min_mm, c.jump_sigmas * math.sqrt(s)):
+            self.jumps += 1
+            return self._start(value)
+        if innov * innov > c.manoeuvre_sigmas ** 2 * s:
+            self.manoeuvres += 1
+            p = p + self._gg * (c.manoeuvre_index ** 2 * r_var)
+            s = p[0, 0] + r_var
+        k = p[:, 0] / s
+        self.x = x + k * innov
+        self.p = p - np.outer(k, p[0])
+        return float(self.x[0])
+
+
+class DisplacementFilter:
+    """The region's displacement at the tip (height and depth, mm) through two channels;
+    a jump in the height restarts both."""
+
+    def __init__(self, cfg: SmoothingConfig | None = None):
+        self.cfg = cfg or SmoothingConfig()
+        self.h = KalmanChannel(self.cfg)
+        self.z = KalmanChannel(self.cfg)
+
+    def reset(self) -> None:
+        self.h.reset()
+        self.z.reset()
+
+    def shift(self, d_h_mm: float, d_z_mm: float) -> None:
+        self.h.shift(d_h_mm)
+        self.z.shift(d_z_mm)
+
+    def update(self, d_h_mm: float, d_z_mm: float) -> tuple[float, float]:
+        jumps = self.h.jumps
+        h = self.h.update(d_h_mm)
+        z = self.z.update(d_z_mm)
+        if self.h.jumps != jumps:
+            z = self.z._start(d_z_mm)
+        return h, z
