@@ -69,19 +69,6 @@ def test_a_jump_is_passed_at_once(jump_mm):
     assert abs(f.z.x[0] - 2.0 * raw[-1]) < 1.0   # the depth channel restarted with it
 
 
-def test_a_shifted_origin_carries_the_value_over():
-    """A re-anchored reference: D starts again from 0, the filter's state moves with it."""
-    ch = KalmanChannel(SmoothingConfig())
-    rng = np.random.default_rng(7)
-    for v in 7.0 + rng.normal(0.0, 0.1, 60):
-        ch.update(float(v))
-    before = float(ch.x[0])
-    ch.shift(-7.0)
-    after = ch.update(float(rng.normal(0.0, 0.1)))
-    assert abs(after + 7.0 - before) < 0.1
-    assert ch.jumps == 0
-
-
 def _heights(path, smooth: bool) -> np.ndarray:
     from tracker.sources.npz import NpzSource
     from tracker.calibration import resolve

@@ -219,32 +219,6 @@ def test_a_drifted_region_is_corrected_by_the_frames_tip_fits():
     assert abs(far[-1] - 247.0) < 0.05, np.round(far, 3)
 
 
-def test_a_region_that_loses_sight_of_itself_is_anchored_again():
-    """A band of the region without readings that widens frame by frame (a turned nose's
-    shadow crossing the cheek as the face rises) takes the reference's points away: before
-    too few are seen the reference is anchored again at the current frame, so that every
-    frame still has a height, and the height is carried over (the face does not move)."""
-    from tracker.synth import HeadPose, KinectRig
-    rig = KinectRig(face="scan", camera_height_mm=750.0, disparity_noise_px=0.0,
-                    dropout_rate=0.0, seed=3)
-    field = HeightField(rig.intrinsics, rig.table_plane)
-    th = TipHeight()
-    depth = _ideal(rig, HeadPose())
-    u, v, z = rig.nose_tip_pixel(HeadPose())
-    ppm = rig.intrinsics.fx / z
-    r = int(th.radius_mm(z) * ppm)
-    heights = []
-    for i in range(16):
-        d = depth.copy()
-        # Columns from the region's left edge, 2 px more each frame, then held at 20 px (short of the nose).
-        d[:, int(u) - r:int(u) - r + min(2 * i, 20)] = 0.0
-        got = th.update(d, field, u, v, ppm, 245.0, z)
-        assert got is not None, i
-        heights.append(got[0])
-    assert th.reanchors >= 1
-    assert np.ptp(heights) < 0.1, np.round(heights, 3)
-
-
 @pytest.mark.slow
 @pytest.mark.timeout(400)
 def test_a_face_turned_30_deg_about_every_axis_is_followed_through_its_step(tmp_path):

@@ -403,16 +403,20 @@ class TipHeightConfig:
     max_slope: float = 2.5            # points steeper than this (mm per mm) are left out of the fit
     min_valid_fraction: float = 0.4   # of the disc with readings, for a reference
     min_seen_fraction: float = 0.6    # of the reference's points (symmetric), seen in a frame
-    # Below this share seen, the reference is anchored again at this frame, the height carried
-    # over (`_reanchor`): a face that moves shows other parts of itself (a turned face's nose
-    # shadows a band of its cheek, and the band moves across the face as it rises), and a
-    # reference from the first pose lost the 30 deg-turned face within half its 8.1 mm step.
-    reanchor_seen_fraction: float = 0.7
     # The frames' own tip fits, averaged over this many frames, may disagree with the height
-    # by this much before the track's tip place is corrected by their mean (`_drift_guard`).
+    # by this much before the track's tip place is corrected by their mean (`_drift_guard`),
+    # at `ref_depth_mm` and nearer; beyond, by more, as the Kinect's depth step grows with
+    # Z^2: there the tip fits themselves are off by up to ~1 mm at 0.85 m, by the rounding at
+    # the tip and the pose, and a 1 mm limit "corrected" heights that were right (seated
+    # kinds: sigma 0.15 -> 0.23-0.31 mm).
     drift_frames: int = 15
     max_drift_mm: float = 1.0
-    restart_after: int = 3            # fits in a row that fail: the reference starts again
+    # Fits in a row that fail (too little of the reference seen: a face that moves shows other
+    # parts of itself, as a turned face's nose shadows a moving band of its cheek) before the
+    # reference starts again at this frame. At once is best: on the 30 deg-turned face, 3
+    # held frames each time cost 2 % of its frames, and re-anchoring the reference before it
+    # failed (the height carried over) drifted by 2.5 mm (sigma 0.64 mm against 0.21).
+    restart_after: int = 1
     reference_frames: int = 30        # the reference shape follows the face over about this many
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
     # The tip's place in the region is a property of the face: averaged over this many frames
@@ -469,9 +473,7 @@ class TipHeight:
         self.n_tip = 0
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
-        self._seen = 1.0             # share of the reference seen in the last fit
         self._fails = 0              # fits in a row that saw too little of the reference
-        self.reanchors = 0           # re-anchorings on this track
         self._dis: list[tuple[float, float]] = []   # the last frames' (tip fit - height, depth)
         self.drift_corrections = 0
         # A new reference: the filter starts again with it.
@@ -644,7 +646,6 @@ class TipHeight:
         k = a.size // 2
         self._res_sigma = 1.4826 * float(np.partition(a, k)[k])
         self._last_res = (res, m & (np.abs(res) <= gate))
-        self._seen = n_seen / max(1, int(has_mirror.sum()))
         return motion
 
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
@@ -658,7 +659,6 @@ class TipHeight:
         own tip (a pixel at 0.85 m), and the fit's depth is read there."""
         c = self.cfg
         self.tip_uv = (u, v)
-        fitted = False   # this frame's motion was fitted to the reference
         if self.ref_h is None:
             if not self._start(depth_mm, field, u, v, px_per_mm, tip_z_mm):
                 return None
@@ -676,7 +676,6 @@ class TipHeight:
                     return self.update(depth_mm, field, u, v, px_per_mm, tip_height_mm,
                                        tip_z_mm, fix)
                 self._fails = 0
-                fitted = True
                 rate = motion - self._motion
                 # A head moves smoothly; a jump (after a gap, or a step) is not a rate.
                 smooth = float(np.abs(rate[:3]).max()) <= 2.0 and float(np.abs(rate[3:]).max()) <= 0.02
@@ -741,13 +740,6 @@ class TipHeight:
         out = f_h + self.tip_h, f_z + self.tip_z
         if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip >= c.tip_frames:
             out = self._drift_guard(tip_height_mm - out[0], tip_z_mm - out[1], out)
-        if fitted and self._seen < c.reanchor_seen_fraction:
-            n = self.reanchors
-            self._reanchor(depth_mm, field, now, px_per_mm, d_h, d_z)
-            if self.smoother is not None and self.reanchors != n:
-                # D starts from 0 at the new reference (the tip's place took this frame's D):
-                # the filter's state moves with it, so the height goes on without a step.
-                self.smoother.shift(-d_h, -d_z)
         return out
 
     def _drift_guard(self, dis_h: float, dis_z: float, out: tuple[float, float]
@@ -767,7 +759,7 @@ class TipHeight:
         if len(self._dis) < c.drift_frames:
             return out
         m_h = sum(d[0] for d in self._dis) / len(self._dis)
-        if abs(m_h) <= c.max_drift_mm:
+        if abs(m_h) <= c.max_drift_mm * max(1.0, (out[1] / c.ref_depth_mm) ** 2):
             return out
         m_z = sum(d[1] for d in self._dis) / len(self._dis)
         self.tip_h += m_h
@@ -778,31 +770,6 @@ class TipHeight:
         self._dis.clear()
         self.drift_corrections += 1
         return out[0] + m_h, out[1] + m_z
-
-    def _reanchor(self, depth_mm: np.ndarray, field: HeightField, tip_now, px_per_mm: float,
-                  d_h: float, d_z: float) -> None:
-        """Anchor the reference again at this frame, around the tip's place `tip_now` (3,)
-        mm under this frame's motion, keeping the height: the tip's place in the new
-        reference is this frame's `D` plus its place in the old one.
-
-        The old reference, averaged over many frames, is quieter than one frame; but once
-        too little of it is seen the fit fails (or drifts: with 55 % seen the turned face's
-        step read 2.6 mm short). Re-anchoring while the old fit still holds passes the height
-        on without a jump. Kept as it is when the new frame holds too little of the region."""
-        k = field.k
-        r_px = self.r_px
-        tu = k.fx * tip_now[0] / tip_now[2] + k.cx
-        tv = k.fy * tip_now[1] / tip_now[2] + k.cy
-        rate, sigma, count = self._rate, self._res_sigma, self._tip_count
-        if not self._start(depth_mm, field, tu, tv, px_per_mm, tip_now[2]):
-            self.r_px = r_px
-            return
-        # The face keeps moving as it did; the tip's average goes on in the new pose.
-        self._rate, self._res_sigma, self._tip_count = rate, sigma, count
-        self.tip_h += d_h
-        self.tip_z += d_z
-        self._last_d = 0.0
-        self.reanchors += 1
 
     def _plain(self, depth_mm: np.ndarray, field: HeightField):
         """Without the motion model: the mean height change at the reference's own pixels."""

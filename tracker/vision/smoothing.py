@@ -61,13 +61,6 @@ class KalmanChannel:
         self.jumps = 0
         self.manoeuvres = 0
 
-    def shift(self, delta_mm: float) -> None:
-        """The measured quantity's origin moved by `delta_mm` (a new reference, the height
-        carried over): the state and the noise's memory follow it."""
-        if self.x is not None:
-            self.x[0] += delta_mm
-        self._last = [v + delta_mm for v in self._last]
-
     def _start(self, value: float) -> float:
         n = self.cfg.order
         self.x = np.zeros(n)
@@ -126,10 +119,6 @@ class DisplacementFilter:
     def reset(self) -> None:
         self.h.reset()
         self.z.reset()
-
-    def shift(self, d_h_mm: float, d_z_mm: float) -> None:
-        self.h.shift(d_h_mm)
-        self.z.shift(d_z_mm)
 
     def update(self, d_h_mm: float, d_z_mm: float) -> tuple[float, float]:
         jumps = self.h.jumps
