@@ -219,6 +219,25 @@ def test_a_drifted_region_is_corrected_by_the_frames_tip_fits():
     assert abs(far[-1] - 247.0) < 0.05, np.round(far, 3)
 
 
+def test_the_drift_limit_grows_with_the_depth_step():
+    """At 0.85 m a Kinect's depth step is ~2 mm and the frames' own tip fits are off by up to
+    ~1 mm with the pose: tip fits 1.5 mm off the height are no drift there (a flat 1 mm limit
+    mis-corrected the seated kinds), 3 mm off still are."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(seed=4, camera_height_mm=1100.0)
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    th = TipHeight(TipHeightConfig(tip_frames=4, drift_frames=5))
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    assert 820.0 < z < 880.0
+    ppm = rig.intrinsics.fx / z
+    kept = [th.update(depth, field, u, v, ppm, 245.0, z)[0] for _ in range(4)][-1]
+    near = [th.update(depth, field, u, v, ppm, 246.5, z)[0] for _ in range(12)]
+    assert np.ptp(near + [kept]) < 1e-6 and th.drift_corrections == 0
+    far = [th.update(depth, field, u, v, ppm, 248.0, z)[0] for _ in range(15)]
+    assert th.drift_corrections >= 1 and abs(far[-1] - 248.0) < 0.05, np.round(far, 3)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(400)
 def test_a_face_turned_30_deg_about_every_axis_is_followed_through_its_step(tmp_path):
