@@ -4,7 +4,8 @@
 
 Prints one row per scene kind of `tracker.synth.scenes` (bias, sigma, max |error - bias|
 against the nose tip's true height, ok share, whether the first frame was ok, p50/p99 ms per
-frame, the whole-frame acquisition's time) against issue 8's targets, then whole-process
+frame (wall), the CPU p50 of the frames that followed a face, the whole-frame acquisition's
+time) against issue 8's targets, then whole-process
 `--fast` playback frames/s and the reader's peak memory on a short and a long recording.
 """
 
@@ -33,7 +34,7 @@ from tracker.synth.writer import repeat_recording, synthesize  # noqa: E402
 
 # Issue 8's targets; the scene kinds are tracker.synth.scenes.SCENES (every one is run).
 TARGETS = {"sigma_mm": 0.10, "max_dev_mm": 0.4, "abs_bias_mm": 1.5, "ok_share": 0.99,
-           "p50_ms": 0.5, "playback_fps": 1000.0}
+           "p50_ms": 0.5, "track_cpu_p50_ms": 0.5, "playback_fps": 1000.0}
 QUICK = ("supine", "supine-far-tilted", "scan", "seated", "param-turned", "no-calibration")
 
 
@@ -66,8 +67,9 @@ def main() -> int:
     print(f"scenes of {seconds:g} s at 30 Hz, 640x480, Kinect v1 noise, 2 % dropped and 1 % empty "
           "frames; error against the nose tip's true height")
     print(f"{'scene':20} {'motion':8} {'bias':>8} {'sigma':>7} {'maxdev':>7} {'ok %':>7} {'1st':>4} "
-          f"{'p50 ms':>7} {'p99 ms':>7}  {'acq ms':>6}  {'sigma>1s':>8} {'maxdev>1s':>9}")
-    worst = {"sigma_mm": 0.0, "max_dev_mm": 0.0, "abs_bias_mm": 0.0, "ok_share": 1.0, "p50_ms": 0.0}
+          f"{'p50 ms':>7} {'p99 ms':>7} {'cpu p50':>7}  {'acq ms':>6}  {'sigma>1s':>8} {'maxdev>1s':>9}")
+    worst = {"sigma_mm": 0.0, "max_dev_mm": 0.0, "abs_bias_mm": 0.0, "ok_share": 1.0, "p50_ms": 0.0,
+             "track_cpu_p50_ms": 0.0}
     first_path = None
     for name in kinds:
         opts = scene_kind(name)
@@ -77,6 +79,7 @@ def main() -> int:
         ev, series = evaluate(str(path), eval_args())
         first_ok = ev.first_status
         acq = float("nan") if ev.acquire_max_ms is None else ev.acquire_max_ms
+        cpu50 = float("nan") if ev.track_cpu_p50_ms is None else ev.track_cpu_p50_ms
         # The same figures from one second into the recording on: the tip's place in the
         # region is a track average, so the first frames carry one frame's tip noise.
         t = series["t_s"] - series["t_s"][0]
@@ -86,12 +89,13 @@ def main() -> int:
         md1 = float(np.max(np.abs(e - e.mean()))) if e.size else float("nan")
         print(f"{name:20} {motion:8} {ev.bias_mm:+8.3f} {ev.sigma_mm:7.3f} {ev.max_dev_mm:7.3f} "
               f"{100 * ev.ok_share:7.2f} {first_ok:>4} {ev.process_p50_ms:7.3f} "
-              f"{ev.process_p99_ms:7.3f}  {acq:6.1f}  {sd1:8.3f} {md1:9.3f}", flush=True)
+              f"{ev.process_p99_ms:7.3f} {cpu50:7.3f}  {acq:6.1f}  {sd1:8.3f} {md1:9.3f}", flush=True)
         worst["sigma_mm"] = max(worst["sigma_mm"], ev.sigma_mm)
         worst["max_dev_mm"] = max(worst["max_dev_mm"], ev.max_dev_mm)
         worst["abs_bias_mm"] = max(worst["abs_bias_mm"], abs(ev.bias_mm))
         worst["ok_share"] = min(worst["ok_share"], ev.ok_share)
         worst["p50_ms"] = max(worst["p50_ms"], ev.process_p50_ms)
+        worst["track_cpu_p50_ms"] = max(worst["track_cpu_p50_ms"], cpu50)
         if first_path is None and opts.get("calib", "plane") == "plane" and motion == "step":
             first_path = path
         else:

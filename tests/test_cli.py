@@ -161,6 +161,8 @@ def test_evaluate_reports_accuracy_and_speed(tmp_path, step_recording):
     ev = json.loads((tmp_path / "e.json").read_text())
     assert ev["frames"] == 40 and ev["non_empty_frames"] == 37 and ev["held_frames"] == 3
     assert ev["ok_share"] == 1.0
+    # CPU time per frame, as well as wall time: the tracking frames' median is among them.
+    assert 0 < ev["track_cpu_p50_ms"] <= ev["cpu_p99_ms"]
     assert (tmp_path / "step-eval.png").exists()
 
 

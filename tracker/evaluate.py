@@ -32,6 +32,10 @@ class Evaluation:
     first_status: str = ""                # status of the first non-empty frame
     acquisitions: int = 0                 # whole-frame searches that ran
     acquire_max_ms: float | None = None   # the slowest of them
+    # CPU time of this thread per frame (wall time grows with other work on the machine):
+    # the frames that followed a face, and every frame.
+    track_cpu_p50_ms: float | None = None
+    cpu_p99_ms: float | None = None
 
     def lines(self) -> list[str]:
         out = [f"frames               {self.frames} ({self.non_empty_frames} non-empty)",
@@ -43,7 +47,10 @@ class Evaluation:
             out += [f"bias                 {self.bias_mm:+.3f} mm  (measured - true)",
                     f"sigma                {self.sigma_mm:.3f} mm",
                     f"max |error - bias|   {self.max_dev_mm:.3f} mm"]
-        out += [f"processing / frame   p50 {self.process_p50_ms:.3f} ms   p99 {self.process_p99_ms:.3f} ms",
+        out += [f"processing / frame   p50 {self.process_p50_ms:.3f} ms   p99 {self.process_p99_ms:.3f} ms"
+                f" wall; CPU: tracking p50 "
+                + ("-" if self.track_cpu_p50_ms is None else f"{self.track_cpu_p50_ms:.3f} ms")
+                + f", p99 {self.cpu_p99_ms:.3f} ms",
                 f"whole-frame search   {self.acquisitions} x, slowest "
                 + ("-" if self.acquire_max_ms is None else f"{self.acquire_max_ms:.1f} ms"),
                 f"first non-empty      {self.first_status}",
@@ -81,11 +88,12 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
         if source.reader.header.truth_camera_from_head is not None or reference is not None:
             poses = PoseEvaluation(tracker.k, tracker.calibration, reference,
                                    getattr(args, "reference_seconds", 1.0), path, source.meta)
-        t, meas, truth, status, dt_ms, empty, acquired = [], [], [], [], [], [], []
+        t, meas, truth, status, dt_ms, cpu_ms, empty, acquired = [], [], [], [], [], [], [], []
         for frame in frames:
-            t0 = time.perf_counter()
+            t0, c0 = time.perf_counter(), time.thread_time()
             r = tracker.process(frame)
             dt_ms.append(1e3 * (time.perf_counter() - t0))
+            cpu_ms.append(1e3 * (time.thread_time() - c0))
             if poses is not None:
                 poses.feed(frame, r)
             acquired.append(r.acquired)
@@ -101,6 +109,8 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
     err = (m_a - tr_a)[ok & np.isfinite(tr_a)]
     acq = np.array(acquired, bool)
     dt_a = np.array(dt_ms)
+    cpu_a = np.array(cpu_ms)
+    tracked = ok & ~acq
     first = st[non_empty][0] if non_empty.any() else "none"
     bias = sigma = max_dev = None
     if err.size:
@@ -112,7 +122,9 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
                     float((ok & non_empty).sum() / max(1, non_empty.sum())), bias, sigma, max_dev,
                     float(np.percentile(dt_ms, 50)), float(np.percentile(dt_ms, 99)),
                     tracker.calibration.origin, str(first), int(acq.sum()),
-                    float(dt_a[acq].max()) if acq.any() else None)
+                    float(dt_a[acq].max()) if acq.any() else None,
+                    float(np.percentile(cpu_a[tracked], 50)) if tracked.any() else None,
+                    float(np.percentile(cpu_a, 99)))
     series = {"t_s": t_a, "measured_mm": m_a, "truth_mm": tr_a, "status": st, "acquired": acq,
               "process_ms": dt_a, "pose": poses.figures() if poses is not None else None}
     return ev, series
