@@ -93,6 +93,22 @@ def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.solve(a, b)
 
 
+@lru_cache(maxsize=8)
+def _column_pair(a: float, b: float) -> np.ndarray:
+    """(2, 1) float64 [[a], [b]] (read-only, shared)."""
+    out = np.array([[a], [b]], dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=8)
+def _row(a: float, b: float, c: float) -> np.ndarray:
+    """(3,) float64 [a, b, c] (read-only, shared)."""
+    out = np.array([a, b, c], dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
 @lru_cache(maxsize=32)
 def _offsets(ri: int) -> tuple[np.ndarray, np.ndarray]:
     """Integer row and column offsets (P,) float64 of a (2 ri + 1)^2 window."""
@@ -507,16 +523,19 @@ class TipHeight:
         where = np.full(valid.size, -1)
         where[self._idx] = np.arange(self._idx.size)
         self._mirror = where[valid.size - 1 - self._idx]
+        self._has_mirror = self._mirror >= 0
+        self._n_mirror = int(np.count_nonzero(self._has_mirror))
         self._motion = np.zeros(6)
         self._rate = np.zeros(6)
         self._res_sigma = None
         self._cols = None
         return True
 
-    def _columns(self, field: HeightField) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The reference's known points Q (3, P) relative to the rotation centre, mm; the
-        fit's columns (6, P): how the height read at a point's image position changes with
-        each motion parameter; and which points have them (P,) bool.
+    def _columns(self, field: HeightField
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The reference's known points Q (3, P) relative to the rotation centre, mm; the fit's columns (6, P): how the height read at a point's
+        image position changes with each motion parameter; which points have them (P,) bool;
+        and which of those have a mirror point too.
 
         Linearised in the camera's perspective: a reference point P (depth Z, normalised image
         coordinates xn, yn) moved by dP = w x (P - P_tip) + t changes its height by n . dP
@@ -551,40 +570,49 @@ class TipHeight:
         qx, qy, qz = z_r * self._xn - c[0], z_r * self._yn - c[1], z_r - c[2]
         cols = np.stack((kx, ky, kz, qy * kz - qz * ky, qz * kx - qx * kz, qx * ky - qy * kx))
         i = self._idx
-        return (np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i],
-                inner.ravel()[i])
+        inner = inner.ravel()[i]
+        return np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i], inner, inner & self._has_mirror
 
     def _residual(self, depth_mm: np.ndarray, field: HeightField, q: np.ndarray,
                   motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Height read in this frame where each reference point lands under `motion`, minus
-        its moved height, mm (P,), and whether the frame has a reading there (P,) bool."""
+        its moved height, mm (P,), and whether the frame has a reading there (P,) bool.
+
+        `q` (3, P): the points relative to the rotation centre. (The points are moved and
+        projected in the same steps as ever: a reference point on a pixel's centre lands
+        exactly there at zero motion, and which neighbours are read depends on it.)"""
         k = field.k
         p = _rotation(motion[3:]) @ q
         p += (self._centre + motion[:3])[:, None]
         inv_z = 1.0 / p[2]
-        uu = p[0] * inv_z
-        uu *= k.fx
-        uu += k.cx
-        vv = p[1] * inv_z
-        vv *= k.fy
-        vv += k.cy
+        uv = p[:2] * inv_z
+        f, c = _column_pair(k.fx, k.fy), _column_pair(k.cx, k.cy)
+        uv *= f
+        uv += c
+        uu, vv = uv
         H, W = depth_mm.shape
         ok = (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
-        x0 = uu.astype(np.intp)   # the floor, where inside
-        y0 = vv.astype(np.intp)
-        i = y0 * W + x0
-        i[~ok] = 0
-        ax = uu - x0
-        ay = vv - y0
-        flat = depth_mm.reshape(-1)
-        z00, z01, z10, z11 = flat[i], flat[i + 1], flat[i + W], flat[i + W + 1]
-        ok &= np.minimum(np.minimum(z00, z01), np.minimum(z10, z11)) > 0
-        z0 = z00 + ax * (z01 - z00.astype(np.float64))
-        z = z0 + ay * (z10 + ax * (z11 - z10.astype(np.float64)) - z0)
+        xy0 = uv.astype(np.intp)   # the floor, where inside
+        i = xy0[1] * W
+        i += xy0[0]
+        i *= ok
+        axy = uv - xy0
+        ax, ay = axy
+        # The four neighbours in one lookup: (4, P) rows z00, z01, z10, z11.
+        z4 = depth_mm.reshape(-1).take(i + self._quad_offsets(W))
+        ok &= z4.min(0) > 0
+        z4 = z4.astype(np.float64)
+        z01 = z4[0::2] + ax * (z4[1::2] - z4[0::2])   # z0 (row y0) and z1 (row y0 + 1)
+        z = z01[0] + ay * (z01[1] - z01[0])
         # The height read there is z n . ray = z (n . p) / Z', the point's own n . p + d.
-        nx, ny, nz = field.normal
-        n_p = nx * p[0] + ny * p[1] + nz * p[2]
-        return n_p * (z * inv_z - 1.0), ok
+        return _row(*field.normal) @ p * (z * inv_z - 1.0), ok
+
+    @staticmethod
+    @lru_cache(maxsize=8)
+    def _quad_offsets(width: int) -> np.ndarray:
+        """(4, 1) flat offsets of a pixel and its neighbours right, below and below right."""
+        return np.array([[0], [1], [width], [width + 1]], dtype=np.intp)
+
 
     def _fit(self, depth_mm: np.ndarray, field: HeightField) -> np.ndarray | None:
         """The face's motion since the reference (t mm, w rad), or None when too little of
@@ -596,46 +624,58 @@ class TipHeight:
             # The reference settles over its first frames: its gradients are taken again.
             self._cols = self._columns(field)
             self._since_cols = 0
-        q, cols, inner = self._cols
+        q, cols, inner, inner_m = self._cols
         mirror = self._mirror
-        has_mirror = mirror >= 0
+        has_mirror = self._has_mirror
+        n_mirror = self._n_mirror
         # Enough of the reference must be seen again, and symmetric through the tip.
-        n_min = c.min_seen_fraction * int(has_mirror.sum())
+        n_min = c.min_seen_fraction * n_mirror
         # From the last motion moved on at its last rate (a head moves smoothly).
         motion = self._motion + self._rate
         gate = c.outlier_mm if self._res_sigma is None else min(
             c.outlier_mm, max(c.min_outlier_mm, c.outlier_sigmas * self._res_sigma))
         for it in range(c.fit_iterations):
             res, m = self._residual(depth_mm, field, q, motion)
-            inl = m & (np.abs(res) <= gate)
-            if it == 0 and inl.sum() < 0.5 * m.sum() and m.any():
-                # A jump since the last frame (a step, a held gap): judged around the median.
-                med = float(np.median(res[m]))
-                motion[:3] += med * np.asarray(field.normal)
-                res, m = self._residual(depth_mm, field, q, motion)
-                gate = c.outlier_mm
-                inl = m & (np.abs(res) <= gate)
-            n_seen = int((m & has_mirror & m[mirror]).sum())
+            a = np.abs(res)
+            inl = a <= gate
+            inl &= m
+            if it == 0:
+                n_m = np.count_nonzero(m)
+                if np.count_nonzero(inl) < 0.5 * n_m and n_m:
+                    # A jump since the last frame (a step, a held gap): judged around the median.
+                    med = float(np.median(res[m]))
+                    motion[:3] += med * np.asarray(field.normal)
+                    res, m = self._residual(depth_mm, field, q, motion)
+                    gate = c.outlier_mm
+                    a = np.abs(res)
+                    inl = m & (a <= gate)
+            seen = m & has_mirror
+            n_seen = np.count_nonzero(seen[mirror] & seen)
             if n_seen < n_min:
                 return None   # too little of the region seen (symmetric through the tip)
-            grid = inl & inner
-            use = grid & has_mirror & grid[mirror]
-            if use.sum() < 50:
+            # inner_m and has_mirror are symmetric through the tip: a point and its mirror
+            # are both fitted, or neither.
+            inl &= inner_m
+            use = inl[mirror] & inl
+            if np.count_nonzero(use) < 50:
                 return None
             aw = cols * use
             ata = aw @ cols.T
-            ata[np.diag_indices(6)] += 1e-9 * np.trace(ata)
+            ata.flat[::7] += 1e-9 * ata.trace()
             step = _solve_spd(ata, aw @ res)
             motion += step
-            if float(np.abs(step[:3]).max()) < 1.0 and float(np.abs(step[3:]).max()) < 0.01:
+            s0, s1, s2, s3, s4, s5 = step.tolist()
+            if max(abs(s0), abs(s1), abs(s2)) < 1.0 and max(abs(s3), abs(s4), abs(s5)) < 0.01:
                 break
         # The residuals after the last step, to first order.
         res = res - step @ cols
-        a = np.abs(res[m])
-        k = a.size // 2
-        self._res_sigma = 1.4826 * float(np.partition(a, k)[k])
-        self._last_res = (res, m & (np.abs(res) <= gate))
-        self._seen = n_seen / max(1, int(has_mirror.sum()))
+        a = np.abs(res)
+        am = a[m]
+        k = am.size // 2
+        am.partition(k)
+        self._res_sigma = 1.4826 * float(am[k])
+        self._last_res = (res, m & (a <= gate))
+        self._seen = n_seen / max(1, n_mirror)
         return motion
 
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
