@@ -110,10 +110,12 @@ def _row(a: float, b: float, c: float) -> np.ndarray:
 
 
 @lru_cache(maxsize=32)
-def _offsets(ri: int) -> tuple[np.ndarray, np.ndarray]:
-    """Integer row and column offsets (P,) float64 of a (2 ri + 1)^2 window."""
+def _offsets(ri: int) -> np.ndarray:
+    """Integer column and row offsets (2, P) float64 of a (2 ri + 1)^2 window (read-only)."""
     dy, dx = np.mgrid[-ri:ri + 1, -ri:ri + 1]
-    return dy.ravel().astype(np.float64), dx.ravel().astype(np.float64)
+    out = np.stack((dx.ravel(), dy.ravel())).astype(np.float64)
+    out.flags.writeable = False
+    return out
 
 
 def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
@@ -131,24 +133,33 @@ def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
     hh, ww = zd.shape
     if iv - ri < 0 or iu - ri < 0 or iv + ri >= hh or iu + ri >= ww:
         return None   # too near the crop's edge (the crop reaches well beyond the tip)
-    win = zd[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
-    dy, dx = _offsets(ri)
+    win = zd[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1]
+    return _cap_window(win, cu - x0 - iu, cv - y0 - iv, a)
+
+
+def _cap_window(win: np.ndarray, fu: float, fv: float, a: float
+                ) -> tuple[tuple[float, ...], float, float] | None:
+    """`_cap_fit` on the (2 ri + 1)^2 window `win` (ri = int(a) + 1, NaN: no reading) whose
+    centre pixel lies (fu, fv) px from the fit's centre."""
+    ri = int(a) + 1
+    win = win.reshape(-1)
     inv_a = 1.0 / a
-    x = (dx - (cu - x0 - iu)) * inv_a
-    y = (dy - (cv - y0 - iv)) * inv_a
-    r2 = x * x + y * y
-    m = (r2 < 1.0) & (win == win)
-    if m.sum() < 12:
+    # The monomials (1, x, y, x^2, xy, y^2) at every window pixel, then the disc's known ones.
+    full = np.empty((6, win.size))
+    full[0] = 1.0
+    xy = full[1:3]
+    np.subtract(_offsets(ri), _column_pair(fu, fv), out=xy)
+    xy *= inv_a
+    np.multiply(xy[0], xy, out=full[3:5])
+    np.multiply(xy[1], xy[1], out=full[5])
+    r2 = full[3] + full[5]
+    m = r2 < 1.0
+    m &= win == win
+    n = np.count_nonzero(m)
+    if n < 12:
         return None
-    x, y, r2 = x[m], y[m], r2[m]
-    am = np.empty((6, x.size))
-    am[0] = 1.0
-    am[1] = x
-    am[2] = y
-    np.multiply(x, x, out=am[3])
-    np.multiply(x, y, out=am[4])
-    np.multiply(y, y, out=am[5])
-    wt = 1.0 - r2
+    am = np.compress(m, full, axis=1)   # C-ordered, as the products below expect
+    wt = 1.0 - r2[m]
     wt *= wt
     aw = am * wt
     c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m]).tolist()
@@ -299,19 +310,22 @@ def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, ra
     y0, x0 = iv - half, iu - half
     if y0 < 0 or x0 < 0 or iv + half >= H or iu + half >= W:
         return None
-    raw = depth_mm[y0:iv + half + 1, x0:iu + half + 1]
-    z = raw.astype(np.float32)
-    z[raw == 0] = np.nan
-    if w_coef is not None:
-        ys = np.arange(y0, iv + half + 1, dtype=np.float32)[:, None]
-        xs = np.arange(x0, iu + half + 1, dtype=np.float32)[None, :]
-        z *= np.float32(w_coef[0]) * xs + np.float32(w_coef[1]) * ys + np.float32(w_coef[2])
     # One fit at the last tip, for the first radius that fits (no re-centring: the height is
-    # read at the followed tip, which this frame's extremum only nudges).
+    # read at the followed tip, which this frame's extremum only nudges), on the fit's own
+    # window of the frame (within the crop above, which the search's fit needs).
     fit = None
     for radius_mm in radii:
         a = max(3.0, radius_mm * px_per_mm)
-        got = _cap_fit(z, x0, y0, u0, v0, a)
+        ri = int(a) + 1
+        wy0, wx0 = iv - ri, iu - ri
+        raw = depth_mm[wy0:iv + ri + 1, wx0:iu + ri + 1]
+        z = raw.astype(np.float32)
+        z[raw == 0] = np.nan
+        if w_coef is not None:
+            ys = np.arange(wy0, iv + ri + 1, dtype=np.float32)[:, None]
+            xs = np.arange(wx0, iu + ri + 1, dtype=np.float32)[None, :]
+            z *= np.float32(w_coef[0]) * xs + np.float32(w_coef[1]) * ys + np.float32(w_coef[2])
+        got = _cap_window(z, u0 - iu, v0 - iv, a)
         if got is not None:
             c, sx, sy = got
             if sx * sx + sy * sy <= 0.75 ** 2:
@@ -336,23 +350,34 @@ def _box_offsets(b: int) -> tuple[np.ndarray, np.ndarray]:
     return o[:, None].repeat(b, 1).ravel(), o[None, :].repeat(b, 0).ravel()
 
 
+@lru_cache(maxsize=8)
+def _box_flat_offsets(b: int, width: int) -> np.ndarray:
+    """(1, b * b) flat offsets of a b x b box's pixels from its centre in an image `width` wide."""
+    oy, ox = _box_offsets(b)
+    return (oy * width + ox).astype(np.intp)[None, :]
+
+
 def _box_means(depth_mm: np.ndarray, pts: list[tuple[int, int]], b: int) -> list[float]:
     """Mean of the readings in a b x b box around each (row, column), NaN where none."""
     H, W = depth_mm.shape
-    oy, ox = _box_offsets(b)
-    p = np.array(pts)
-    yy = p[:, :1] + oy[None, :]
-    xx = p[:, 1:] + ox[None, :]
     h = b // 2
-    if p[:, 0].min() - h >= 0 and p[:, 1].min() - h >= 0 and p[:, 0].max() + h < H and \
-            p[:, 1].max() + h < W:
-        vals = depth_mm[yy, xx]
+    rows = [p[0] for p in pts]
+    cols = [p[1] for p in pts]
+    if min(rows) - h >= 0 and min(cols) - h >= 0 and max(rows) + h < H and \
+            max(cols) + h < W and depth_mm.flags.c_contiguous:
+        centres = np.array([r * W + c for r, c in pts], dtype=np.intp)[:, None]
+        vals = depth_mm.reshape(-1).take(centres + _box_flat_offsets(b, W))
     else:   # outside the image is no reading
+        oy, ox = _box_offsets(b)
+        p = np.array(pts)
+        yy = p[:, :1] + oy[None, :]
+        xx = p[:, 1:] + ox[None, :]
         inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
         vals = np.where(inside, depth_mm[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)], 0)
-    cnt = (vals > 0).sum(1)
+    cnt = np.count_nonzero(vals, axis=1)   # depth is unsigned: a reading is > 0
     tot = vals.sum(1, dtype=np.float64)
     return [float(t / c) if c else float("nan") for t, c in zip(tot.tolist(), cnt.tolist())]
+
 
 
 @dataclass
