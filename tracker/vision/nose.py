@@ -494,6 +494,7 @@ class TipHeight:
     def reset(self) -> None:
         self.r_px: int | None = None
         self.ref_h = self.ref_n = None
+        self._grid_stale = False
         self.tip_uv: tuple[float, float] | None = None
         self._motion = np.zeros(6)   # t (mm), w (rad): the face since the reference, camera frame
         self._rate = np.zeros(6)     # its change over the last frame
@@ -548,6 +549,10 @@ class TipHeight:
         where = np.full(valid.size, -1)
         where[self._idx] = np.arange(self._idx.size)
         self._mirror = where[valid.size - 1 - self._idx]
+        # The reference at its known points (P,): updated there each frame (`_ref_grids`).
+        self._ref_hc = self.ref_h.reshape(-1)[self._idx]
+        self._ref_nc = self.ref_n.reshape(-1)[self._idx]
+        self._grid_stale = False
         self._has_mirror = self._mirror >= 0
         self._n_mirror = int(np.count_nonzero(self._has_mirror))
         self._motion = np.zeros(6)
@@ -555,6 +560,13 @@ class TipHeight:
         self._res_sigma = None
         self._cols = None
         return True
+
+    def _ref_grids(self) -> None:
+        """`ref_h` and `ref_n` (grids) brought up to date from their known points."""
+        if self._grid_stale:
+            self.ref_h.reshape(-1)[self._idx] = self._ref_hc
+            self.ref_n.reshape(-1)[self._idx] = self._ref_nc
+            self._grid_stale = False
 
     def _columns(self, field: HeightField
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -571,6 +583,7 @@ class TipHeight:
         the face about the principal point (an 8.1 mm lift read 0.2 mm long at 0.47 m without
         it), and a nod about the tip, seen off the optical axis, changes the heights it reads
         by more than a parallel projection says (0.3 mm at 5 deg)."""
+        self._ref_grids()
         f, ok = self.ref_h, self.ref_n > 0
         st = float(self.cfg.fit_stride)
         k = field.k
@@ -620,23 +633,20 @@ class TipHeight:
         xy0 = uv.astype(np.intp)   # the floor, where inside
         i = xy0[1] * W
         i += xy0[0]
-        i *= ok
-        axy = uv - xy0
-        ax, ay = axy
-        # The four neighbours in one lookup: (4, P) rows z00, z01, z10, z11.
-        z4 = depth_mm.reshape(-1).take(i + self._quad_offsets(W))
+        ax, ay = uv - xy0
+        # The four neighbours (4, P) z00, z01, z10, z11: lookups into the frame shifted by
+        # 0, 1, W and W + 1 pixels ("clip": a point outside the image reads some pixel, and
+        # is not `ok`).
+        flat = depth_mm.reshape(-1)
+        z4 = np.empty((4, i.size), flat.dtype)
+        for row, shift in enumerate((0, 1, W, W + 1)):
+            flat[shift:].take(i, out=z4[row], mode="clip")
         ok &= z4.min(0) > 0
         z4 = z4.astype(np.float64)
         z01 = z4[0::2] + ax * (z4[1::2] - z4[0::2])   # z0 (row y0) and z1 (row y0 + 1)
         z = z01[0] + ay * (z01[1] - z01[0])
         # The height read there is z n . ray = z (n . p) / Z', the point's own n . p + d.
         return _row(*field.normal) @ p * (z * inv_z - 1.0), ok
-
-    @staticmethod
-    @lru_cache(maxsize=8)
-    def _quad_offsets(width: int) -> np.ndarray:
-        """(4, 1) flat offsets of a pixel and its neighbours right, below and below right."""
-        return np.array([[0], [1], [width], [width + 1]], dtype=np.intp)
 
 
     def _fit(self, depth_mm: np.ndarray, field: HeightField) -> np.ndarray | None:
@@ -745,11 +755,12 @@ class TipHeight:
                 if res is None:
                     return None
             # The reference: the running average of the frames moved back into its pose.
-            i = self._idx[upd]
-            ref_n = self.ref_n.reshape(-1)
-            n = np.minimum(ref_n[i] + 1, c.reference_frames)
-            self.ref_h.reshape(-1)[i] += res[upd] / n
-            ref_n[i] = n
+            # (On the known points, `_ref_hc` and `_ref_nc`; the grids follow when read.)
+            n = self._ref_nc + 1.0
+            np.minimum(n, c.reference_frames, out=n)
+            np.add(self._ref_hc, res / n, out=self._ref_hc, where=upd)
+            np.copyto(self._ref_nc, n, where=upd)
+            self._grid_stale = True
             nx, ny, nz = field.normal
             if c.rigid:
                 tx, ty, tz, wx, wy, wz = self._motion.tolist()
@@ -856,6 +867,7 @@ class TipHeight:
 
     def _plain(self, depth_mm: np.ndarray, field: HeightField):
         """Without the motion model: the mean height change at the reference's own pixels."""
+        self._ref_grids()
         c = self.cfg
         st = c.fit_stride
         nk = self.r_px // st
