@@ -319,12 +319,16 @@ def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, ra
         ri = int(a) + 1
         wy0, wx0 = iv - ri, iu - ri
         raw = depth_mm[wy0:iv + ri + 1, wx0:iu + ri + 1]
-        z = raw.astype(np.float32)
-        z[raw == 0] = np.nan
         if w_coef is not None:
-            ys = np.arange(wy0, iv + ri + 1, dtype=np.float32)[:, None]
-            xs = np.arange(wx0, iu + ri + 1, dtype=np.float32)[None, :]
-            z *= np.float32(w_coef[0]) * xs + np.float32(w_coef[1]) * ys + np.float32(w_coef[2])
+            # w = (A x + B y) + C in float32, as on a whole crop.
+            at = _aranges32(max(H, W))
+            a32, b32, c32 = _float32s(*w_coef)
+            w = np.add((at[wx0:iu + ri + 1] * a32)[None, :], (at[wy0:iv + ri + 1] * b32)[:, None])
+            w += c32
+            w *= raw
+        else:
+            w = raw.astype(np.float32)
+        z = np.where(raw == 0, _NAN32, w)
         got = _cap_window(z, u0 - iu, v0 - iv, a)
         if got is not None:
             c, sx, sy = got
@@ -398,29 +402,60 @@ def region_mean(depth_mm: np.ndarray, field: HeightField, u: float, v: float,
     # Kinect noise grows with Z^2 while the nose shrinks in pixels: on a far camera the disc
     # widens so that the mean still averages enough readings.
     r = max(cfg.region_radius_mm * px_per_mm,
-            min(float(np.sqrt(cfg.min_region_px / np.pi)), cfg.max_region_radius_mm * px_per_mm), 2.0)
-    ri = int(np.ceil(r))
+            min(math.sqrt(cfg.min_region_px / math.pi), cfg.max_region_radius_mm * px_per_mm), 2.0)
+    ri = math.ceil(r)
     iu, iv = int(round(u)), int(round(v))
     y0, y1 = max(0, iv - ri), min(H, iv + ri + 1)
     x0, x1 = max(0, iu - ri), min(W, iu + ri + 1)
     if y1 <= y0 or x1 <= x0:
         return None
     z = depth_mm[y0:y1, x0:x1]
-    dy = (np.arange(y0, y1) - v)[:, None]
-    dx = (np.arange(x0, x1) - u)[None, :]
-    disc = dy * dy + dx * dx <= r * r
+    at = _aranges(max(H, W))
+    dy = at[y0:y1] - v
+    dx = at[x0:x1] - u
+    dy *= dy
+    dx *= dx
+    disc = np.add(dy[:, None], dx[None, :]) <= r * r
     # The part of the disc outside the image counts as missing, not as absent.
-    n_total = int(np.pi * r * r) if (y1 - y0, x1 - x0) != (2 * ri + 1, 2 * ri + 1) else int(disc.sum())
-    valid = disc & (z > 0)
-    n_valid = int(valid.sum())
+    n_total = int(np.pi * r * r) if (y1 - y0, x1 - x0) != (2 * ri + 1, 2 * ri + 1) \
+        else np.count_nonzero(disc)
+    valid = z > 0
+    valid &= disc
+    n_valid = np.count_nonzero(valid)
     if n_total == 0 or n_valid < cfg.min_valid_fraction * n_total:
         return None
     zf = z[valid].astype(np.float64)
     g = field.g[y0:y1, x0:x1][valid]
     # The plane distance is linear in the point, so the mean of the heights is the height
     # of the mean nose-region point: right under tilt, y_h - Z when looking straight down.
-    height = float(np.mean(zf * g) + field.d)
-    return NoseRegion(float(zf.mean()), height, n_valid, n_total, slice(y0, y1), slice(x0, x1), valid)
+    # (Sums over the count: np.mean's own arithmetic, without its overhead.)
+    height = float((zf * g).sum() / n_valid + field.d)
+    return NoseRegion(float(zf.sum() / n_valid), height, n_valid, n_total, slice(y0, y1),
+                      slice(x0, x1), valid)
+
+
+@lru_cache(maxsize=4)
+def _aranges(n: int) -> np.ndarray:
+    """0, 1, ..., n - 1 as float64 (read-only, shared)."""
+    out = np.arange(n, dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=4)
+def _aranges32(n: int) -> np.ndarray:
+    """0, 1, ..., n - 1 as float32 (read-only, shared)."""
+    out = np.arange(n, dtype=np.float32)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=8)
+def _float32s(*values: float) -> tuple[np.float32, ...]:
+    return tuple(np.float32(x) for x in values)
+
+
+_NAN32 = np.float32(np.nan)
 
 
 @dataclass(frozen=True)
