@@ -664,21 +664,26 @@ class TipHeight:
         uv += c
         uu, vv = uv
         H, W = depth_mm.shape
-        ok = (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
-        xy0 = uv.astype(np.intp)   # the floor, where inside
-        i = xy0[1] * W
-        i += xy0[0]
-        ax, ay = uv - xy0
-        # The four neighbours (4, P) z00, z01, z10, z11: lookups into the frame shifted by
-        # 0, 1, W and W + 1 pixels ("clip": a point outside the image reads some pixel, and
-        # is not `ok`).
+        if uv.min() >= 0.0 and uu.max() < W - 1 and vv.max() < H - 1:
+            ok = np.ones(uu.size, bool)   # the usual case: every point lands inside
+        else:
+            ok = (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
+        fl = np.floor(uv)   # (a point outside the image reads some pixel, and is not `ok`)
+        ax, ay = uv - fl
+        i = fl[1] * W
+        i += fl[0]
+        i = i.astype(np.intp)
+        # The four neighbours (4, P) z00, z10, z01, z11: lookups into the frame shifted by
+        # 0, W, 1 and W + 1 pixels ("clip": outside the image reads some pixel).
         flat = depth_mm.reshape(-1)
         z4 = np.empty((4, i.size), flat.dtype)
-        for row, shift in enumerate((0, 1, W, W + 1)):
+        for row, shift in enumerate((0, W, 1, W + 1)):
             flat[shift:].take(i, out=z4[row], mode="clip")
         ok &= z4.min(0) > 0
         z4 = z4.astype(np.float64)
-        z01 = z4[0::2] + ax * (z4[1::2] - z4[0::2])   # z0 (row y0) and z1 (row y0 + 1)
+        z01 = z4[2:] - z4[:2]
+        z01 *= ax
+        z01 += z4[:2]   # the rows y0 and y0 + 1 interpolated along x
         z = z01[0] + ay * (z01[1] - z01[0])
         # The height read there is z n . ray = z (n . p) / Z', the point's own n . p + d.
         return _row(*field.normal) @ p * (z * inv_z - 1.0), ok
