@@ -785,7 +785,8 @@ class TipHeight:
                 fitted = True
                 rate = motion - self._motion
                 # A head moves smoothly; a jump (after a gap, or a step) is not a rate.
-                smooth = float(np.abs(rate[:3]).max()) <= 2.0 and float(np.abs(rate[3:]).max()) <= 0.02
+                r0, r1, r2, r3, r4, r5 = rate.tolist()
+                smooth = max(abs(r0), abs(r1), abs(r2)) <= 2.0 and max(abs(r3), abs(r4), abs(r5)) <= 0.02
                 self._rate = rate if smooth else np.zeros(6)
                 self._motion = motion
                 res, upd = self._last_res
