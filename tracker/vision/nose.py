@@ -95,11 +95,29 @@ def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return np.linalg.solve(a, b)
 
 
+@lru_cache(maxsize=8)
+def _column_pair(a: float, b: float) -> np.ndarray:
+    """(2, 1) float64 [[a], [b]] (read-only, shared)."""
+    out = np.array([[a], [b]], dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=8)
+def _row(a: float, b: float, c: float) -> np.ndarray:
+    """(3,) float64 [a, b, c] (read-only, shared)."""
+    out = np.array([a, b, c], dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
 @lru_cache(maxsize=32)
-def _offsets(ri: int) -> tuple[np.ndarray, np.ndarray]:
-    """Integer row and column offsets (P,) float64 of a (2 ri + 1)^2 window."""
+def _offsets(ri: int) -> np.ndarray:
+    """Integer column and row offsets (2, P) float64 of a (2 ri + 1)^2 window (read-only)."""
     dy, dx = np.mgrid[-ri:ri + 1, -ri:ri + 1]
-    return dy.ravel().astype(np.float64), dx.ravel().astype(np.float64)
+    out = np.stack((dx.ravel(), dy.ravel())).astype(np.float64)
+    out.flags.writeable = False
+    return out
 
 
 def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
@@ -117,24 +135,33 @@ def _cap_fit(zd: np.ndarray, x0: int, y0: int, cu: float, cv: float, a: float
     hh, ww = zd.shape
     if iv - ri < 0 or iu - ri < 0 or iv + ri >= hh or iu + ri >= ww:
         return None   # too near the crop's edge (the crop reaches well beyond the tip)
-    win = zd[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1].ravel()
-    dy, dx = _offsets(ri)
+    win = zd[iv - ri:iv + ri + 1, iu - ri:iu + ri + 1]
+    return _cap_window(win, cu - x0 - iu, cv - y0 - iv, a)
+
+
+def _cap_window(win: np.ndarray, fu: float, fv: float, a: float
+                ) -> tuple[tuple[float, ...], float, float] | None:
+    """`_cap_fit` on the (2 ri + 1)^2 window `win` (ri = int(a) + 1, NaN: no reading) whose
+    centre pixel lies (fu, fv) px from the fit's centre."""
+    ri = int(a) + 1
+    win = win.reshape(-1)
     inv_a = 1.0 / a
-    x = (dx - (cu - x0 - iu)) * inv_a
-    y = (dy - (cv - y0 - iv)) * inv_a
-    r2 = x * x + y * y
-    m = (r2 < 1.0) & (win == win)
-    if m.sum() < 12:
+    # The monomials (1, x, y, x^2, xy, y^2) at every window pixel, then the disc's known ones.
+    full = np.empty((6, win.size))
+    full[0] = 1.0
+    xy = full[1:3]
+    np.subtract(_offsets(ri), _column_pair(fu, fv), out=xy)
+    xy *= inv_a
+    np.multiply(xy[0], xy, out=full[3:5])
+    np.multiply(xy[1], xy[1], out=full[5])
+    r2 = full[3] + full[5]
+    m = r2 < 1.0
+    m &= win == win
+    n = np.count_nonzero(m)
+    if n < 12:
         return None
-    x, y, r2 = x[m], y[m], r2[m]
-    am = np.empty((6, x.size))
-    am[0] = 1.0
-    am[1] = x
-    am[2] = y
-    np.multiply(x, x, out=am[3])
-    np.multiply(x, y, out=am[4])
-    np.multiply(y, y, out=am[5])
-    wt = 1.0 - r2
+    am = np.compress(m, full, axis=1)   # C-ordered, as the products below expect
+    wt = 1.0 - r2[m]
     wt *= wt
     aw = am * wt
     c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m]).tolist()
@@ -285,19 +312,26 @@ def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, ra
     y0, x0 = iv - half, iu - half
     if y0 < 0 or x0 < 0 or iv + half >= H or iu + half >= W:
         return None
-    raw = depth_mm[y0:iv + half + 1, x0:iu + half + 1]
-    z = raw.astype(np.float32)
-    z[raw == 0] = np.nan
-    if w_coef is not None:
-        ys = np.arange(y0, iv + half + 1, dtype=np.float32)[:, None]
-        xs = np.arange(x0, iu + half + 1, dtype=np.float32)[None, :]
-        z *= np.float32(w_coef[0]) * xs + np.float32(w_coef[1]) * ys + np.float32(w_coef[2])
     # One fit at the last tip, for the first radius that fits (no re-centring: the height is
-    # read at the followed tip, which this frame's extremum only nudges).
+    # read at the followed tip, which this frame's extremum only nudges), on the fit's own
+    # window of the frame (within the crop above, which the search's fit needs).
     fit = None
     for radius_mm in radii:
         a = max(3.0, radius_mm * px_per_mm)
-        got = _cap_fit(z, x0, y0, u0, v0, a)
+        ri = int(a) + 1
+        wy0, wx0 = iv - ri, iu - ri
+        raw = depth_mm[wy0:iv + ri + 1, wx0:iu + ri + 1]
+        if w_coef is not None:
+            # w = (A x + B y) + C in float32, as on a whole crop.
+            at = _aranges32(max(H, W))
+            a32, b32, c32 = _float32s(*w_coef)
+            w = np.add((at[wx0:iu + ri + 1] * a32)[None, :], (at[wy0:iv + ri + 1] * b32)[:, None])
+            w += c32
+            w *= raw
+        else:
+            w = raw.astype(np.float32)
+        z = np.where(raw == 0, _NAN32, w)
+        got = _cap_window(z, u0 - iu, v0 - iv, a)
         if got is not None:
             c, sx, sy = got
             if sx * sx + sy * sy <= 0.75 ** 2:
@@ -322,23 +356,34 @@ def _box_offsets(b: int) -> tuple[np.ndarray, np.ndarray]:
     return o[:, None].repeat(b, 1).ravel(), o[None, :].repeat(b, 0).ravel()
 
 
+@lru_cache(maxsize=8)
+def _box_flat_offsets(b: int, width: int) -> np.ndarray:
+    """(1, b * b) flat offsets of a b x b box's pixels from its centre in an image `width` wide."""
+    oy, ox = _box_offsets(b)
+    return (oy * width + ox).astype(np.intp)[None, :]
+
+
 def _box_means(depth_mm: np.ndarray, pts: list[tuple[int, int]], b: int) -> list[float]:
     """Mean of the readings in a b x b box around each (row, column), NaN where none."""
     H, W = depth_mm.shape
-    oy, ox = _box_offsets(b)
-    p = np.array(pts)
-    yy = p[:, :1] + oy[None, :]
-    xx = p[:, 1:] + ox[None, :]
     h = b // 2
-    if p[:, 0].min() - h >= 0 and p[:, 1].min() - h >= 0 and p[:, 0].max() + h < H and \
-            p[:, 1].max() + h < W:
-        vals = depth_mm[yy, xx]
+    rows = [p[0] for p in pts]
+    cols = [p[1] for p in pts]
+    if min(rows) - h >= 0 and min(cols) - h >= 0 and max(rows) + h < H and \
+            max(cols) + h < W and depth_mm.flags.c_contiguous:
+        centres = np.array([r * W + c for r, c in pts], dtype=np.intp)[:, None]
+        vals = depth_mm.reshape(-1).take(centres + _box_flat_offsets(b, W))
     else:   # outside the image is no reading
+        oy, ox = _box_offsets(b)
+        p = np.array(pts)
+        yy = p[:, :1] + oy[None, :]
+        xx = p[:, 1:] + ox[None, :]
         inside = (yy >= 0) & (yy < H) & (xx >= 0) & (xx < W)
         vals = np.where(inside, depth_mm[np.clip(yy, 0, H - 1), np.clip(xx, 0, W - 1)], 0)
-    cnt = (vals > 0).sum(1)
+    cnt = np.count_nonzero(vals, axis=1)   # depth is unsigned: a reading is > 0
     tot = vals.sum(1, dtype=np.float64)
     return [float(t / c) if c else float("nan") for t, c in zip(tot.tolist(), cnt.tolist())]
+
 
 
 @dataclass
@@ -359,29 +404,60 @@ def region_mean(depth_mm: np.ndarray, field: HeightField, u: float, v: float,
     # Kinect noise grows with Z^2 while the nose shrinks in pixels: on a far camera the disc
     # widens so that the mean still averages enough readings.
     r = max(cfg.region_radius_mm * px_per_mm,
-            min(float(np.sqrt(cfg.min_region_px / np.pi)), cfg.max_region_radius_mm * px_per_mm), 2.0)
-    ri = int(np.ceil(r))
+            min(math.sqrt(cfg.min_region_px / math.pi), cfg.max_region_radius_mm * px_per_mm), 2.0)
+    ri = math.ceil(r)
     iu, iv = int(round(u)), int(round(v))
     y0, y1 = max(0, iv - ri), min(H, iv + ri + 1)
     x0, x1 = max(0, iu - ri), min(W, iu + ri + 1)
     if y1 <= y0 or x1 <= x0:
         return None
     z = depth_mm[y0:y1, x0:x1]
-    dy = (np.arange(y0, y1) - v)[:, None]
-    dx = (np.arange(x0, x1) - u)[None, :]
-    disc = dy * dy + dx * dx <= r * r
+    at = _aranges(max(H, W))
+    dy = at[y0:y1] - v
+    dx = at[x0:x1] - u
+    dy *= dy
+    dx *= dx
+    disc = np.add(dy[:, None], dx[None, :]) <= r * r
     # The part of the disc outside the image counts as missing, not as absent.
-    n_total = int(np.pi * r * r) if (y1 - y0, x1 - x0) != (2 * ri + 1, 2 * ri + 1) else int(disc.sum())
-    valid = disc & (z > 0)
-    n_valid = int(valid.sum())
+    n_total = int(np.pi * r * r) if (y1 - y0, x1 - x0) != (2 * ri + 1, 2 * ri + 1) \
+        else np.count_nonzero(disc)
+    valid = z > 0
+    valid &= disc
+    n_valid = np.count_nonzero(valid)
     if n_total == 0 or n_valid < cfg.min_valid_fraction * n_total:
         return None
     zf = z[valid].astype(np.float64)
     g = field.g[y0:y1, x0:x1][valid]
     # The plane distance is linear in the point, so the mean of the heights is the height
     # of the mean nose-region point: right under tilt, y_h - Z when looking straight down.
-    height = float(np.mean(zf * g) + field.d)
-    return NoseRegion(float(zf.mean()), height, n_valid, n_total, slice(y0, y1), slice(x0, x1), valid)
+    # (Sums over the count: np.mean's own arithmetic, without its overhead.)
+    height = float((zf * g).sum() / n_valid + field.d)
+    return NoseRegion(float(zf.sum() / n_valid), height, n_valid, n_total, slice(y0, y1),
+                      slice(x0, x1), valid)
+
+
+@lru_cache(maxsize=4)
+def _aranges(n: int) -> np.ndarray:
+    """0, 1, ..., n - 1 as float64 (read-only, shared)."""
+    out = np.arange(n, dtype=np.float64)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=4)
+def _aranges32(n: int) -> np.ndarray:
+    """0, 1, ..., n - 1 as float32 (read-only, shared)."""
+    out = np.arange(n, dtype=np.float32)
+    out.flags.writeable = False
+    return out
+
+
+@lru_cache(maxsize=8)
+def _float32s(*values: float) -> tuple[np.float32, ...]:
+    return tuple(np.float32(x) for x in values)
+
+
+_NAN32 = np.float32(np.nan)
 
 
 @dataclass(frozen=True)
@@ -464,6 +540,7 @@ class TipHeight:
     def reset(self) -> None:
         self.r_px: int | None = None
         self.ref_h = self.ref_n = None
+        self._grid_stale = False
         self.tip_uv: tuple[float, float] | None = None
         self._motion = np.zeros(6)   # t (mm), w (rad): the face since the reference, camera frame
         self._rate = np.zeros(6)     # its change over the last frame
@@ -518,16 +595,30 @@ class TipHeight:
         where = np.full(valid.size, -1)
         where[self._idx] = np.arange(self._idx.size)
         self._mirror = where[valid.size - 1 - self._idx]
+        # The reference at its known points (P,): updated there each frame (`_ref_grids`).
+        self._ref_hc = self.ref_h.reshape(-1)[self._idx]
+        self._ref_nc = self.ref_n.reshape(-1)[self._idx]
+        self._grid_stale = False
+        self._has_mirror = self._mirror >= 0
+        self._n_mirror = int(np.count_nonzero(self._has_mirror))
         self._motion = np.zeros(6)
         self._rate = np.zeros(6)
         self._res_sigma = None
         self._cols = None
         return True
 
-    def _columns(self, field: HeightField) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-        """The reference's known points Q (3, P) relative to the rotation centre, mm; the
-        fit's columns (6, P): how the height read at a point's image position changes with
-        each motion parameter; and which points have them (P,) bool.
+    def _ref_grids(self) -> None:
+        """`ref_h` and `ref_n` (grids) brought up to date from their known points."""
+        if self._grid_stale:
+            self.ref_h.reshape(-1)[self._idx] = self._ref_hc
+            self.ref_n.reshape(-1)[self._idx] = self._ref_nc
+            self._grid_stale = False
+
+    def _columns(self, field: HeightField
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """The reference's known points Q (3, P) relative to the rotation centre, mm; the fit's columns (6, P): how the height read at a point's
+        image position changes with each motion parameter; which points have them (P,) bool;
+        and which of those have a mirror point too.
 
         Linearised in the camera's perspective: a reference point P (depth Z, normalised image
         coordinates xn, yn) moved by dP = w x (P - P_tip) + t changes its height by n . dP
@@ -538,6 +629,7 @@ class TipHeight:
         the face about the principal point (an 8.1 mm lift read 0.2 mm long at 0.47 m without
         it), and a nod about the tip, seen off the optical axis, changes the heights it reads
         by more than a parallel projection says (0.3 mm at 5 deg)."""
+        self._ref_grids()
         f, ok = self.ref_h, self.ref_n > 0
         st = float(self.cfg.fit_stride)
         k = field.k
@@ -562,40 +654,51 @@ class TipHeight:
         qx, qy, qz = z_r * self._xn - c[0], z_r * self._yn - c[1], z_r - c[2]
         cols = np.stack((kx, ky, kz, qy * kz - qz * ky, qz * kx - qx * kz, qx * ky - qy * kx))
         i = self._idx
-        return (np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i],
-                inner.ravel()[i])
+        inner = inner.ravel()[i]
+        return np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i], inner, inner & self._has_mirror
 
     def _residual(self, depth_mm: np.ndarray, field: HeightField, q: np.ndarray,
                   motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Height read in this frame where each reference point lands under `motion`, minus
-        its moved height, mm (P,), and whether the frame has a reading there (P,) bool."""
+        its moved height, mm (P,), and whether the frame has a reading there (P,) bool.
+
+        `q` (3, P): the points relative to the rotation centre. (The points are moved and
+        projected in the same steps as ever: a reference point on a pixel's centre lands
+        exactly there at zero motion, and which neighbours are read depends on it.)"""
         k = field.k
         p = _rotation(motion[3:]) @ q
         p += (self._centre + motion[:3])[:, None]
         inv_z = 1.0 / p[2]
-        uu = p[0] * inv_z
-        uu *= k.fx
-        uu += k.cx
-        vv = p[1] * inv_z
-        vv *= k.fy
-        vv += k.cy
+        uv = p[:2] * inv_z
+        f, c = _column_pair(k.fx, k.fy), _column_pair(k.cx, k.cy)
+        uv *= f
+        uv += c
+        uu, vv = uv
         H, W = depth_mm.shape
-        ok = (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
-        x0 = uu.astype(np.intp)   # the floor, where inside
-        y0 = vv.astype(np.intp)
-        i = y0 * W + x0
-        i[~ok] = 0
-        ax = uu - x0
-        ay = vv - y0
+        if uv.min() >= 0.0 and uu.max() < W - 1 and vv.max() < H - 1:
+            ok = np.ones(uu.size, bool)   # the usual case: every point lands inside
+        else:
+            ok = (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
+        fl = np.floor(uv)   # (a point outside the image reads some pixel, and is not `ok`)
+        ax, ay = uv - fl
+        i = fl[1] * W
+        i += fl[0]
+        i = i.astype(np.intp)
+        # The four neighbours (4, P) z00, z10, z01, z11: lookups into the frame shifted by
+        # 0, W, 1 and W + 1 pixels ("clip": outside the image reads some pixel).
         flat = depth_mm.reshape(-1)
-        z00, z01, z10, z11 = flat[i], flat[i + 1], flat[i + W], flat[i + W + 1]
-        ok &= np.minimum(np.minimum(z00, z01), np.minimum(z10, z11)) > 0
-        z0 = z00 + ax * (z01 - z00.astype(np.float64))
-        z = z0 + ay * (z10 + ax * (z11 - z10.astype(np.float64)) - z0)
+        z4 = np.empty((4, i.size), flat.dtype)
+        for row, shift in enumerate((0, W, 1, W + 1)):
+            flat[shift:].take(i, out=z4[row], mode="clip")
+        ok &= z4.min(0) > 0
+        z4 = z4.astype(np.float64)
+        z01 = z4[2:] - z4[:2]
+        z01 *= ax
+        z01 += z4[:2]   # the rows y0 and y0 + 1 interpolated along x
+        z = z01[0] + ay * (z01[1] - z01[0])
         # The height read there is z n . ray = z (n . p) / Z', the point's own n . p + d.
-        nx, ny, nz = field.normal
-        n_p = nx * p[0] + ny * p[1] + nz * p[2]
-        return n_p * (z * inv_z - 1.0), ok
+        return _row(*field.normal) @ p * (z * inv_z - 1.0), ok
+
 
     def _fit(self, depth_mm: np.ndarray, field: HeightField) -> np.ndarray | None:
         """The face's motion since the reference (t mm, w rad), or None when too little of
@@ -607,45 +710,57 @@ class TipHeight:
             # The reference settles over its first frames: its gradients are taken again.
             self._cols = self._columns(field)
             self._since_cols = 0
-        q, cols, inner = self._cols
+        q, cols, inner, inner_m = self._cols
         mirror = self._mirror
-        has_mirror = mirror >= 0
+        has_mirror = self._has_mirror
+        n_mirror = self._n_mirror
         # Enough of the reference must be seen again, and symmetric through the tip.
-        n_min = c.min_seen_fraction * int(has_mirror.sum())
+        n_min = c.min_seen_fraction * n_mirror
         # From the last motion moved on at its last rate (a head moves smoothly).
         motion = self._motion + self._rate
         gate = c.outlier_mm if self._res_sigma is None else min(
             c.outlier_mm, max(c.min_outlier_mm, c.outlier_sigmas * self._res_sigma))
         for it in range(c.fit_iterations):
             res, m = self._residual(depth_mm, field, q, motion)
-            inl = m & (np.abs(res) <= gate)
-            if it == 0 and inl.sum() < 0.5 * m.sum() and m.any():
-                # A jump since the last frame (a step, a held gap): judged around the median.
-                med = float(np.median(res[m]))
-                motion[:3] += med * np.asarray(field.normal)
-                res, m = self._residual(depth_mm, field, q, motion)
-                gate = c.outlier_mm
-                inl = m & (np.abs(res) <= gate)
-            n_seen = int((m & has_mirror & m[mirror]).sum())
+            a = np.abs(res)
+            inl = a <= gate
+            inl &= m
+            if it == 0:
+                n_m = np.count_nonzero(m)
+                if np.count_nonzero(inl) < 0.5 * n_m and n_m:
+                    # A jump since the last frame (a step, a held gap): judged around the median.
+                    med = float(np.median(res[m]))
+                    motion[:3] += med * np.asarray(field.normal)
+                    res, m = self._residual(depth_mm, field, q, motion)
+                    gate = c.outlier_mm
+                    a = np.abs(res)
+                    inl = m & (a <= gate)
+            seen = m & has_mirror
+            n_seen = np.count_nonzero(seen[mirror] & seen)
             if n_seen < n_min:
                 return None   # too little of the region seen (symmetric through the tip)
-            grid = inl & inner
-            use = grid & has_mirror & grid[mirror]
-            if use.sum() < 50:
+            # inner_m and has_mirror are symmetric through the tip: a point and its mirror
+            # are both fitted, or neither.
+            inl &= inner_m
+            use = inl[mirror] & inl
+            if np.count_nonzero(use) < 50:
                 return None
             aw = cols * use
             ata = aw @ cols.T
-            ata[np.diag_indices(6)] += 1e-9 * np.trace(ata)
+            ata.flat[::7] += 1e-9 * ata.trace()
             step = _solve_spd(ata, aw @ res)
             motion += step
-            if float(np.abs(step[:3]).max()) < 1.0 and float(np.abs(step[3:]).max()) < 0.01:
+            s0, s1, s2, s3, s4, s5 = step.tolist()
+            if max(abs(s0), abs(s1), abs(s2)) < 1.0 and max(abs(s3), abs(s4), abs(s5)) < 0.01:
                 break
         # The residuals after the last step, to first order.
         res = res - step @ cols
-        a = np.abs(res[m])
-        k = a.size // 2
-        self._res_sigma = 1.4826 * float(np.partition(a, k)[k])
-        self._last_res = (res, m & (np.abs(res) <= gate))
+        a = np.abs(res)
+        am = a[m]
+        k = am.size // 2
+        am.partition(k)
+        self._res_sigma = 1.4826 * float(am[k])
+        self._last_res = (res, m & (a <= gate))
         return motion
 
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
@@ -678,7 +793,8 @@ class TipHeight:
                 self._fails = 0
                 rate = motion - self._motion
                 # A head moves smoothly; a jump (after a gap, or a step) is not a rate.
-                smooth = float(np.abs(rate[:3]).max()) <= 2.0 and float(np.abs(rate[3:]).max()) <= 0.02
+                r0, r1, r2, r3, r4, r5 = rate.tolist()
+                smooth = max(abs(r0), abs(r1), abs(r2)) <= 2.0 and max(abs(r3), abs(r4), abs(r5)) <= 0.02
                 self._rate = rate if smooth else np.zeros(6)
                 self._motion = motion
                 res, upd = self._last_res
@@ -688,11 +804,12 @@ class TipHeight:
                 if res is None:
                     return None
             # The reference: the running average of the frames moved back into its pose.
-            i = self._idx[upd]
-            ref_n = self.ref_n.reshape(-1)
-            n = np.minimum(ref_n[i] + 1, c.reference_frames)
-            self.ref_h.reshape(-1)[i] += res[upd] / n
-            ref_n[i] = n
+            # (On the known points, `_ref_hc` and `_ref_nc`; the grids follow when read.)
+            n = self._ref_nc + 1.0
+            np.minimum(n, c.reference_frames, out=n)
+            np.add(self._ref_hc, res / n, out=self._ref_hc, where=upd)
+            np.copyto(self._ref_nc, n, where=upd)
+            self._grid_stale = True
             nx, ny, nz = field.normal
             if c.rigid:
                 tx, ty, tz, wx, wy, wz = self._motion.tolist()
@@ -773,6 +890,7 @@ class TipHeight:
 
     def _plain(self, depth_mm: np.ndarray, field: HeightField):
         """Without the motion model: the mean height change at the reference's own pixels."""
+        self._ref_grids()
         c = self.cfg
         st = c.fit_stride
         nk = self.r_px // st
