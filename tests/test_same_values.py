@@ -144,3 +144,33 @@ def test_face_direction_is_the_same_bit_for_bit():
         args = (float(rng.uniform(-7, 7)), float(rng.normal(0, 0.3)), float(rng.normal(0, 0.3)))
         got, want = template._anterior(name, *args), _anterior_before(name, *args)
         assert [_bits(x) for x in got] == [_bits(x) for x in want]
+
+
+def test_solve_is_numpys_bit_for_bit_and_refuses_a_singular_system():
+    rng = np.random.default_rng(8)
+    for shape, b_shape, dtype in (((5, 5), (5,), np.float64), ((12, 75, 5, 5), (12, 75, 5, 1), np.float32),
+                                  ((3, 3), (3, 2), np.float64), ((4, 4), (4,), np.float32)):
+        for _ in range(20):
+            a = rng.normal(size=shape).astype(dtype)
+            a = a @ np.swapaxes(a, -1, -2) + np.eye(shape[-1], dtype=dtype)
+            b = rng.normal(size=b_shape).astype(dtype)
+            got, want = template._solve(a, b), np.linalg.solve(a, b)
+            assert got.dtype == want.dtype and got.shape == want.shape
+            assert got.tobytes() == want.tobytes()
+    with pytest.raises(np.linalg.LinAlgError):
+        template._solve(np.zeros((5, 5)), np.ones(5))
+
+
+def test_coarse_fit_of_nan_holes_is_the_nan_to_num_one():
+    """The NaN-only fast path of `_coarse_fit` gives what np.nan_to_num gives (the path a
+    float64 or infinite observation takes), bit for bit."""
+    coarse, _ = template._grids_of(template.default_templates())
+    rng = np.random.default_rng(9)
+    for _ in range(10):
+        obs = rng.normal(0.0, 20.0, (12, coarse.xy_mm.shape[0])).astype(np.float32)
+        obs[rng.random(obs.shape) < 0.3] = np.nan
+        got = template._coarse_fit(obs, coarse.depth_mm, coarse.nose_mm, coarse.xy_mm)
+        want = template._coarse_fit(obs.astype(np.float64), coarse.depth_mm, coarse.nose_mm,
+                                    coarse.xy_mm)
+        for g, w in zip(got, want):
+            assert g.dtype == w.dtype and g.tobytes() == w.tobytes()

@@ -19,9 +19,14 @@ class NpzSource(Source):
         self.camera_height_mm = hd.camera_height_mm
         self.meta = hd.meta
         self.n_frames = hd.n_frames
-        dt = np.diff(hd.timestamps_s)
-        self.nominal_fps = float(1.0 / np.median(dt)) if dt.size else 30.0
         self.description = f"{path} ({hd.n_frames} frames, {hd.width}x{hd.height})"
+
+    @property
+    def nominal_fps(self) -> float:
+        # Worked out when asked: np.median's first call imports numpy.ma (~12 ms of start-up),
+        # and playing a file needs only its timestamps.
+        dt = np.diff(self.reader.header.timestamps_s)
+        return float(1.0 / np.median(dt)) if dt.size else 30.0
 
     def frames(self) -> Iterator[Frame]:
         return self.reader.frames()

@@ -8,12 +8,29 @@ import logging
 import os
 import re
 import threading
+from importlib import util as _importlib_util
 from typing import Any, Callable
-
-import zenoh
 
 from ..errors import InputError, TrackerError
 from .messages import MessageError, Pose, Reading, decode_json, decode_pose_json, encode_json
+
+
+def _lazy_import(name: str):
+    """`name` imported at its first attribute access: `tracker --no-zenoh` never pays for it."""
+    import sys
+    if name in sys.modules:
+        return sys.modules[name]
+    spec = _importlib_util.find_spec(name)
+    if spec is None or spec.loader is None:
+        raise ImportError(f"no module named {name!r}")
+    spec.loader = _importlib_util.LazyLoader(spec.loader)
+    module = _importlib_util.module_from_spec(spec)
+    sys.modules[name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+zenoh = _lazy_import("zenoh")
 
 log = logging.getLogger("tracker.transport.zenoh")
 

@@ -22,6 +22,12 @@ from pathlib import Path
 
 import numpy as np
 
+try:   # np.linalg.solve's own gufuncs and error handling, without its argument checks
+    from numpy.linalg import _umath_linalg as _ul
+    from numpy.linalg._linalg import _raise_linalgerror_singular
+except ImportError:   # pragma: no cover - another numpy
+    _ul = None
+
 TEMPLATE_FILE = Path(__file__).with_name("face_templates.npz")
 MAX_TEMPLATE_DEPTH_MM = 45.0   # template samples deeper behind the tip (the head's sides) are left out
 
@@ -173,8 +179,12 @@ def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, nose: np.ndarray, xy_mm:
     products (no (R, M, N) arrays): mean squared residual (R, M), samples used (R, M) and
     the face and nose depth scales (R, M)."""
     a_mat, kt, t_basis, tt, aa = _coarse_design(templ, nose, xy_mm)
-    ko = np.isfinite(obs_rel).astype(np.float32)
-    o = np.nan_to_num(obs_rel).astype(np.float32)
+    known = np.isfinite(obs_rel)
+    ko = known.astype(np.float32)
+    if obs_rel.dtype == np.float32 and not np.isinf(obs_rel).any():
+        o = np.where(known, obs_rel, np.float32(0.0))   # NaN only: nan_to_num's values
+    else:
+        o = np.nan_to_num(obs_rel).astype(np.float32)
     r_, m_ = len(o), len(t_basis[0])
     # Unknowns (k, k_n, a, b, c); basis columns tf, tn, 1, x, y.
     g = np.empty((r_, m_, 5, 5), np.float32)
@@ -192,15 +202,29 @@ def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, nose: np.ndarray, xy_mm:
         h[:, :, i + 2] = (o * ai) @ kt.T
     yy = (o * o) @ kt.T
     g += _RIDGE5_F32
-    p = np.linalg.solve(g, h[..., None])[..., 0]
+    p = _solve(g, h[..., None])[..., 0]
     n_used = g[:, :, 2, 2]
     ssr = np.maximum(yy - np.einsum("rmi,rmi->rm", p, h), 0.0)
     return ssr / np.maximum(n_used, 1.0), n_used, p[..., 0], p[..., 1]
 
 
+def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """np.linalg.solve(a, b) for float32 or float64 (..., n, n) a and (..., n) or (..., n, k)
+    b of a's own type: the same gufunc, in float64, the same errors and the same values,
+    without the argument checks that cost more than a 5 x 5 solve itself."""
+    if _ul is None:   # pragma: no cover
+        return np.linalg.solve(a, b)
+    with np.errstate(call=_raise_linalgerror_singular, invalid="call", over="ignore",
+                     divide="ignore", under="ignore"):
+        r = (_ul.solve1 if b.ndim == 1 else _ul.solve)(a, b, signature="dd->d")
+    if a.dtype == np.float32 and b.dtype == np.float32:
+        return r.astype(np.float32)
+    return r
+
+
 def _lsq(y: np.ndarray, a_mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Least squares y = a_mat p: parameters and residuals (normal equations: tiny systems)."""
-    p = np.linalg.solve(a_mat.T @ a_mat + _ridge(a_mat.shape[1]), a_mat.T @ y)
+    p = _solve(a_mat.T @ a_mat + _ridge(a_mat.shape[1]), a_mat.T @ y)
     return p, y - a_mat @ p
 
 
