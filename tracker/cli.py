@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import importlib
 import logging
+import os
 import sys
 from typing import Callable, Sequence
 
@@ -73,6 +74,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         _print_overview()
         if not argv:
             return 2
+    # The perception service's matrices are tiny (6 x 6 to 12 x 121 a frame): OpenBLAS's
+    # worker threads only wake and spin for them (~2 % of the process's CPU, on a core that
+    # other work could use). Set before numpy loads; a user's own setting wins. Every value
+    # stays the same bit for bit (compared in full precision on ten scene kinds).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     return command_main("tracker", "tracker.service", argv)
 
 
