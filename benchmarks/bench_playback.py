@@ -13,8 +13,9 @@ On a 640x480 uncompressed recording of FRAMES frames (a 4 s supine scene repeate
 - start-up to the first frame processed (`--max-frames 1`), wall and CPU, as this
   environment runs Python and with cached bytecode (what an installed package has), beside
   `python -c "import numpy"`;
-- in one process: CPU and wall ms a frame of reading (CRC included), tracking and the
-  reading -> CSV path, and the tracking's p50 / p99 (target p50 <= 0.5 ms);
+- in one process (OpenBLAS on one thread, as the service runs): CPU and wall ms a frame of
+  reading (CRC included), tracking and the reading -> CSV path, and the tracking's p50 / p99
+  (target p50 <= 0.5 ms);
 - the whole-frame acquisition (the face search, `detect_faces`) on the first frames of
   several scene kinds: CPU and wall ms, median and max (target <= 20 ms).
 
@@ -38,6 +39,10 @@ from pathlib import Path
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
+# The in-process stages run as `tracker --source` runs them (tracker/cli.py): OpenBLAS on one
+# thread, set before numpy loads. The processes timed get the caller's own environment.
+_CALLER_OPENBLAS = os.environ.get("OPENBLAS_NUM_THREADS")
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
 TARGET_FPS = 1000.0
 TARGET_ACQ_MS = 20.0
@@ -61,6 +66,8 @@ def make_recording(path: Path, n_frames: int, kind: str = "supine") -> None:
 
 def child_env(repo: Path, bytecode: bool = False) -> dict:
     env = dict(os.environ, PYTHONPATH=str(repo))
+    if _CALLER_OPENBLAS is None:
+        env.pop("OPENBLAS_NUM_THREADS", None)   # each checkout's own choice
     if bytecode:
         env.pop("PYTHONDONTWRITEBYTECODE", None)
     return env
