@@ -3,9 +3,12 @@
 from __future__ import annotations
 
 import argparse
+import atexit
 import importlib
 import logging
+import os
 import sys
+import threading
 from typing import Callable, Sequence
 
 from .errors import InputError, TrackerError
@@ -73,7 +76,40 @@ def main(argv: Sequence[str] | None = None) -> int:
         _print_overview()
         if not argv:
             return 2
+    # The perception service's matrices are tiny (6 x 6 to 12 x 121 a frame): OpenBLAS's
+    # worker threads only wake and spin for them (~2 % of the process's CPU, on a core that
+    # other work could use). Set before numpy loads; a user's own setting wins. Every value
+    # stays the same bit for bit (compared in full precision on ten scene kinds).
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     return command_main("tracker", "tracker.service", argv)
+
+
+def entry() -> None:
+    """The `tracker` program (`python -m tracker` and the console script): `main`, then,
+    after the perception service, an exit that does not tear the interpreter down."""
+    argv = sys.argv[1:]
+    rc = main(argv)
+    if not (argv and argv[0] in SUBCOMMANDS):
+        _quick_exit(rc)
+    raise SystemExit(rc)
+
+
+def _quick_exit(rc: int) -> None:
+    """Exit at once with `rc` once the service has closed every output.
+
+    Freeing numpy's, OpenCV's and every module's objects one by one at exit costs ~30 ms of
+    CPU and ~50 ms of wall clock and changes nothing a user can see. The exit handlers still
+    run (logging's flush, a viewer's) and stdout and stderr are flushed; when any other
+    thread is still alive, the normal exit (which waits for it) is left to run instead."""
+    if threading.active_count() > 1:
+        return
+    atexit._run_exitfuncs()
+    for stream in (sys.stdout, sys.stderr):
+        try:
+            stream.flush()
+        except (OSError, ValueError):
+            pass   # a closed pipe: nothing more can reach it
+    os._exit(rc)
 
 
 def _print_overview() -> None:
@@ -84,4 +120,4 @@ def _print_overview() -> None:
 
 
 if __name__ == "__main__":
-    raise SystemExit(main())
+    entry()
