@@ -1,5 +1,5 @@
 """`python -m tracker` is the `tracker` command."""
 
-from .cli import entry
+from .cli import main
 
-entry()
+raise SystemExit(main())

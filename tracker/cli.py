@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import atexit
 import importlib
 import logging
 import os
 import sys
-import threading
 from typing import Callable, Sequence
 
 from .errors import InputError, TrackerError
@@ -84,34 +82,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     return command_main("tracker", "tracker.service", argv)
 
 
-def entry() -> None:
-    """The `tracker` program (`python -m tracker` and the console script): `main`, then,
-    after the perception service, an exit that does not tear the interpreter down."""
-    argv = sys.argv[1:]
-    rc = main(argv)
-    if not (argv and argv[0] in SUBCOMMANDS):
-        _quick_exit(rc)
-    raise SystemExit(rc)
-
-
-def _quick_exit(rc: int) -> None:
-    """Exit at once with `rc` once the service has closed every output.
-
-    Freeing numpy's, OpenCV's and every module's objects one by one at exit costs ~30 ms of
-    CPU and ~50 ms of wall clock and changes nothing a user can see. The exit handlers still
-    run (logging's flush, a viewer's) and stdout and stderr are flushed; when any other
-    thread is still alive, the normal exit (which waits for it) is left to run instead."""
-    if threading.active_count() > 1:
-        return
-    atexit._run_exitfuncs()
-    for stream in (sys.stdout, sys.stderr):
-        try:
-            stream.flush()
-        except (OSError, ValueError):
-            pass   # a closed pipe: nothing more can reach it
-    os._exit(rc)
-
-
 def _print_overview() -> None:
     lines = ["usage: tracker --source SRC [options]    (tracker --source x --help for options)",
              "       tracker COMMAND [options]", "", "commands:"]
@@ -120,4 +90,4 @@ def _print_overview() -> None:
 
 
 if __name__ == "__main__":
-    entry()
+    raise SystemExit(main())

@@ -18,7 +18,7 @@ from .sources.base import Source
 from . import viz
 from .transport import zenoh_io
 from .transport.fanout import LIVE_MAILBOX, FanOut
-from .transport.messages import Reading, _round as _round_mm
+from .transport.messages import Reading
 from .vision.face import FaceConfig, Roi
 from .vision.pipeline import HeightTracker, Measurement, TrackerConfig
 
@@ -172,17 +172,9 @@ def paced(frames: Iterator[Frame], live: bool, fast: bool, *, clock=time.monoton
         yield f
 
 
-def _cell(c) -> str:
-    return "" if c is None else repr(c) if isinstance(c, float) else str(c)
-
-
 def _cells(cells: list) -> str:
-    return ",".join(map(_cell, cells)) + "\n"
-
-
-def _mm_cell(v) -> str:
-    """A message's millimetres as `_cells` writes them: rounded as messages._round rounds."""
-    return _cell(_round_mm(v))
+    return ",".join("" if c is None else repr(c) if isinstance(c, float) else str(c)
+                    for c in cells) + "\n"
 
 
 def _open_out(option: str, path: str, line_buffered: bool):
@@ -204,13 +196,9 @@ class CsvSink:
         self._fp.write(self.HEADER + "\n")
 
     def publish(self, r: Reading) -> None:
-        # The cells of Reading.to_dict(), without building the message (once a frame).
-        if r.status == "lost":
-            h = z = g = ""
-        else:
-            h, z, g = _mm_cell(r.height_mm), _mm_cell(r.z_mm), _mm_cell(r.region_height_mm)
-        t = r.t_s
-        self._fp.write(f"{_cell(r.seq)},{_cell(t)},{h},{r.status},{z},{g}\n")
+        d = r.to_dict()
+        self._fp.write(_cells([d["seq"], d["t"], d["height_mm"], d["status"], d["z_mm"],
+                               d["region_height_mm"]]))
 
     def close(self) -> None:
         self._fp.close()

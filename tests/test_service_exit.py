@@ -1,4 +1,4 @@
-"""The perception service's quick exit (no interpreter teardown) loses no output and keeps the exit statuses."""
+"""The perception service's exit loses no output and keeps the exit statuses."""
 
 from __future__ import annotations
 
