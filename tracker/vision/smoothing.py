@@ -5,8 +5,6 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-import numpy as np
-
 
 @dataclass(frozen=True)
 class SmoothingConfig:
@@ -43,18 +41,21 @@ class KalmanChannel:
     def __init__(self, cfg: SmoothingConfig):
         self.cfg = cfg
         n = cfg.order
-        f = np.eye(n)
+        f = [[1.0 if i == j else 0.0 for j in range(n)] for i in range(n)]
         for i in range(n):
             for j in range(i + 1, n):
-                f[i, j] = 1.0 / math.factorial(j - i)
-        self._f = f
-        g = np.array([1.0 / math.factorial(n - 1 - i) for i in range(n)])
-        self._gg = np.outer(g, g)   # process noise shape: white noise in the highest derivative
+                f[i][j] = 1.0 / math.factorial(j - i)
+        self._f = tuple(tuple(row) for row in f)
+        g = [1.0 / math.factorial(n - 1 - i) for i in range(n)]
+        # process noise shape: white noise in the highest derivative
+        self._gg = tuple(tuple(a * b for b in g) for a in g)
         self.reset()
 
     def reset(self) -> None:
-        self.x: np.ndarray | None = None   # state: value (mm), its per-frame derivatives
-        self.p: np.ndarray | None = None
+        # (Plain floats, not numpy: at 3 x 3 numpy's per-call cost is most of the time. The
+        # products and sums are numpy's, term by term left to right: the same values.)
+        self.x: list[float] | None = None   # state: value (mm), its per-frame derivatives
+        self.p: list[list[float]] | None = None   # its covariance (n x n rows)
         self._last: list[float] = []        # the last two raw values, for the noise
         self._var = self.cfg.noise_prior_mm ** 2
         self._n_var = self.cfg.noise_prior_frames
@@ -63,10 +64,10 @@ class KalmanChannel:
 
     def _start(self, value: float) -> float:
         n = self.cfg.order
-        self.x = np.zeros(n)
-        self.x[0] = value
+        self.x = [float(value)] + [0.0] * (n - 1)
         # The derivatives are unknown: wide, so that the first frames pass almost unfiltered.
-        self.p = np.diag([self._var] + [(self.cfg.jump_min_mm) ** 2] * (n - 1))
+        d = [self._var] + [(self.cfg.jump_min_mm) ** 2] * (n - 1)
+        self.p = [[d[i] if i == j else 0.0 for j in range(n)] for i in range(n)]
         return value
 
     def _learn_noise(self, value: float) -> None:
@@ -90,21 +91,44 @@ class KalmanChannel:
         if self.x is None:
             return self._start(value)
         r_var = self._var
-        x = self._f @ self.x
-        p = self._f @ self.p @ self._f.T + self._gg * (c.tracking_index ** 2 * r_var)
+        f, gg = self._f, self._gg
+        x = _matvec(f, self.x)
+        q = c.tracking_index ** 2 * r_var
+        # F P F^T + G G^T q: (F P) F^T, row by row.
+        p = [[a + g * q for a, g in zip(_matvec(f, row), gr)]
+             for row, gr in zip(_matmul(f, self.p), gg)]
         innov = value - x[0]
-        s = p[0, 0] + r_var
+        s = p[0][0] + r_var
         if abs(innov) > max(c.jump_min_mm, c.jump_sigmas * math.sqrt(s)):
             self.jumps += 1
             return self._start(value)
         if innov * innov > c.manoeuvre_sigmas ** 2 * s:
             self.manoeuvres += 1
-            p = p + self._gg * (c.manoeuvre_index ** 2 * r_var)
-            s = p[0, 0] + r_var
-        k = p[:, 0] / s
-        self.x = x + k * innov
-        self.p = p - np.outer(k, p[0])
-        return float(self.x[0])
+            q = c.manoeuvre_index ** 2 * r_var
+            p = [[a + g * q for a, g in zip(row, gr)] for row, gr in zip(p, gg)]
+            s = p[0][0] + r_var
+        k = [row[0] / s for row in p]
+        self.x = [a + b * innov for a, b in zip(x, k)]
+        p0 = p[0]
+        self.p = [[a - ki * b for a, b in zip(row, p0)] for row, ki in zip(p, k)]
+        return self.x[0]
+
+
+def _dot(a, b) -> float:
+    """sum a_i b_i, left to right (as numpy's matmul sums at this size)."""
+    s = a[0] * b[0]
+    for i in range(1, len(a)):
+        s += a[i] * b[i]
+    return s
+
+
+def _matvec(m, x) -> list[float]:
+    return [_dot(row, x) for row in m]
+
+
+def _matmul(a, b) -> list[list[float]]:
+    cols = list(zip(*b))
+    return [[_dot(row, col) for col in cols] for row in a]
 
 
 class DisplacementFilter:
