@@ -675,22 +675,20 @@ class TipHeight:
         uv += c
         uu, vv = uv
         H, W = depth_mm.shape
-        if uv.min() >= 0.0 and uu.max() < W - 1 and vv.max() < H - 1:
-            ok = np.ones(uu.size, bool)   # the usual case: every point lands inside
-        else:
-            ok = (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
+        hi_u, hi_v = uv.max(1).tolist()
+        inside = uv.min() >= 0.0 and hi_u < W - 1 and hi_v < H - 1   # the usual case
         fl = np.floor(uv)   # (a point outside the image reads some pixel, and is not `ok`)
         ax, ay = uv - fl
         i = fl[1] * W
         i += fl[0]
-        i = i.astype(np.intp)
-        # The four neighbours (4, P) z00, z10, z01, z11: lookups into the frame shifted by
-        # 0, W, 1 and W + 1 pixels ("clip": outside the image reads some pixel).
+        # The four neighbours (4, P) z00, z10, z01, z11: one lookup of the pixels 0, W, 1 and
+        # W + 1 on ("clip": outside the image reads some pixel; inside, every one is there).
         flat = depth_mm.reshape(-1)
-        z4 = np.empty((4, i.size), flat.dtype)
-        for row, shift in enumerate((0, W, 1, W + 1)):
-            flat[shift:].take(i, out=z4[row], mode="clip")
-        ok &= z4.min(0) > 0
+        i4 = np.add(_shifts(W), i, out=np.empty((4, i.size), np.intp), casting="unsafe")
+        z4 = flat.take(i4, mode="clip")
+        ok = z4.min(0) > 0
+        if not inside:
+            ok &= (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
         z4 = z4.astype(np.float64)
         z01 = z4[2:] - z4[:2]
         z01 *= ax
@@ -915,7 +913,15 @@ class TipHeight:
 
 def _rotation(w) -> np.ndarray:
     """The rotation matrix (3, 3) of the rotation vector w, rad (Rodrigues)."""
-    return np.array(_rotation_rows(*(float(c) for c in w)))
+    return np.array(_rotation_rows(*w.tolist()))
+
+
+@lru_cache(maxsize=4)
+def _shifts(width: int) -> np.ndarray:
+    """(4, 1) float64 flat offsets 0, W, 1, W + 1 of a pixel's bilinear neighbours (read-only)."""
+    out = np.array([[0.0], [width], [1.0], [width + 1.0]])
+    out.flags.writeable = False
+    return out
 
 
 def _rotation_rows(wx: float, wy: float, wz: float) -> tuple[tuple[float, float, float], ...]:

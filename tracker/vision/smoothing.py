@@ -91,12 +91,16 @@ class KalmanChannel:
         if self.x is None:
             return self._start(value)
         r_var = self._var
-        f, gg = self._f, self._gg
-        x = _matvec(f, self.x)
+        gg = self._gg
         q = c.tracking_index ** 2 * r_var
-        # F P F^T + G G^T q: (F P) F^T, row by row.
-        p = [[a + g * q for a, g in zip(_matvec(f, row), gr)]
-             for row, gr in zip(_matmul(f, self.p), gg)]
+        if len(self.x) == 3:
+            x, p = _predict3(self._f, self.x, self.p, gg, q)
+        else:
+            f = self._f
+            x = _matvec(f, self.x)
+            # F P F^T + G G^T q: (F P) F^T, row by row.
+            p = [[a + g * q for a, g in zip(_matvec(f, row), gr)]
+                 for row, gr in zip(_matmul(f, self.p), gg)]
         innov = value - x[0]
         s = p[0][0] + r_var
         if abs(innov) > max(c.jump_min_mm, c.jump_sigmas * math.sqrt(s)):
@@ -109,9 +113,35 @@ class KalmanChannel:
             s = p[0][0] + r_var
         k = [row[0] / s for row in p]
         self.x = [a + b * innov for a, b in zip(x, k)]
-        p0 = p[0]
-        self.p = [[a - ki * b for a, b in zip(row, p0)] for row, ki in zip(p, k)]
+        if len(k) == 3:
+            b0, b1, b2 = p[0]
+            self.p = [[a0 - ki * b0, a1 - ki * b1, a2 - ki * b2]
+                      for (a0, a1, a2), ki in zip(p, k)]
+        else:
+            p0 = p[0]
+            self.p = [[a - ki * b for a, b in zip(row, p0)] for row, ki in zip(p, k)]
         return self.x[0]
+
+
+def _predict3(f, x, p, gg, q):
+    """F x and (F P) F^T + gg q at 3 x 3, unrolled (every term, left to right, as `_dot`)."""
+    (f00, f01, f02), (f10, f11, f12), (f20, f21, f22) = f
+    x0, x1, x2 = x
+    fx = [f00 * x0 + f01 * x1 + f02 * x2, f10 * x0 + f11 * x1 + f12 * x2,
+          f20 * x0 + f21 * x1 + f22 * x2]
+    (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = p
+    fp = ((f00 * p00 + f01 * p10 + f02 * p20, f00 * p01 + f01 * p11 + f02 * p21,
+           f00 * p02 + f01 * p12 + f02 * p22),
+          (f10 * p00 + f11 * p10 + f12 * p20, f10 * p01 + f11 * p11 + f12 * p21,
+           f10 * p02 + f11 * p12 + f12 * p22),
+          (f20 * p00 + f21 * p10 + f22 * p20, f20 * p01 + f21 * p11 + f22 * p21,
+           f20 * p02 + f21 * p12 + f22 * p22))
+    out = []
+    for (a0, a1, a2), (g0, g1, g2) in zip(fp, gg):
+        out.append([(a0 * f00 + a1 * f01 + a2 * f02) + g0 * q,
+                    (a0 * f10 + a1 * f11 + a2 * f12) + g1 * q,
+                    (a0 * f20 + a1 * f21 + a2 * f22) + g2 * q])
+    return fx, out
 
 
 def _dot(a, b) -> float:
