@@ -301,18 +301,13 @@ def ring_peak_of(centre_mm: float, ring_mm: list[float], max_drop_mm: float = 60
     if len(pts) >= 4:
         # The ring's own plane (least squares over the known points), as detrend_ring does:
         # its normal equations (3 x 3, ridge 1e-6) solved in closed form.
-        s1 = s2 = s11 = s12 = s22 = t0 = t1 = t2 = 0.0
+        t0 = t1 = t2 = 0.0
         for dz, cx, cy in pts:
-            s1 += cx
-            s2 += cy
-            s11 += cx * cx
-            s12 += cx * cy
-            s22 += cy * cy
             t0 += dz
             t1 += dz * cx
             t2 += dz * cy
-        m = ((len(pts) + 1e-6, s1, s2), (s1, s11 + 1e-6, s12), (s2, s12, s22 + 1e-6))
-        det = _det3(m)
+        # The matrix depends only on which directions are known: all 8 (the usual case) once.
+        m, det = _RING_FULL if len(pts) == 8 else _ring_matrix([(p[1], p[2]) for p in pts])
         b1 = _det3(((m[0][0], t0, m[0][2]), (m[1][0], t1, m[1][2]), (m[2][0], t2, m[2][2])))
         b2 = _det3(((m[0][0], m[0][1], t0), (m[1][0], m[1][1], t1), (m[2][0], m[2][1], t2)))
         b1, b2 = b1 / det, b2 / det
@@ -321,7 +316,24 @@ def ring_peak_of(centre_mm: float, ring_mm: list[float], max_drop_mm: float = 60
     return float(rest[2]), n
 
 
+def _ring_matrix(dirs) -> tuple[tuple[tuple[float, ...], ...], float]:
+    """The ring plane's normal matrix (3 x 3, ridge 1e-6) over the known directions, and its
+    determinant."""
+    s1 = s2 = s11 = s12 = s22 = 0.0
+    for cx, cy in dirs:
+        s1 += cx
+        s2 += cy
+        s11 += cx * cx
+        s12 += cx * cy
+        s22 += cy * cy
+    m = ((len(dirs) + 1e-6, s1, s2), (s1, s11 + 1e-6, s12), (s2, s12, s22 + 1e-6))
+    return m, _det3(m)
+
+
 def _det3(m) -> float:
     return (m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
             - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
             + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]))
+
+
+_RING_FULL = _ring_matrix(_DIRS_F)
