@@ -745,7 +745,8 @@ class TipHeight:
                 return None
             aw = cols * use
             ata = aw @ cols.T
-            ata.flat[::7] += 1e-9 * ata.trace()
+            diag = ata.reshape(-1)[::7]   # a view: no flat iterator
+            diag += 1e-9 * ata.trace()
             step = _solve_spd(ata, aw @ res)
             motion += step
             s0, s1, s2, s3, s4, s5 = step.tolist()
