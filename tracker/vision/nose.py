@@ -164,7 +164,8 @@ def _cap_window(win: np.ndarray, fu: float, fv: float, a: float
     wt = 1.0 - r2[m]
     wt *= wt
     aw = am * wt
-    c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m]).tolist()
+    # (The window's readings cast once: a mixed-type product casts them through buffers.)
+    c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m].astype(np.float64)).tolist()
     h00, h01, h11 = 2 * c[3], c[4], 2 * c[5]
     det = h00 * h11 - h01 * h01
     if not (h00 > 0 and det > 0):
@@ -327,7 +328,7 @@ def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, ra
             a32, b32, c32 = _float32s(*w_coef)
             w = np.add((at[wx0:iu + ri + 1] * a32)[None, :], (at[wy0:iv + ri + 1] * b32)[:, None])
             w += c32
-            w *= raw
+            w *= raw.astype(np.float32)   # exact; unbuffered, unlike a mixed-type product
         else:
             w = raw.astype(np.float32)
         z = np.where(raw == 0, _NAN32, w)
@@ -372,7 +373,13 @@ def _box_means(depth_mm: np.ndarray, pts: list[tuple[int, int]], b: int) -> list
     if min(rows) - h >= 0 and min(cols) - h >= 0 and max(rows) + h < H and \
             max(cols) + h < W and depth_mm.flags.c_contiguous:
         centres = np.array([r * W + c for r, c in pts], dtype=np.intp)[:, None]
-        vals = depth_mm.reshape(-1).take(centres + _box_flat_offsets(b, W))
+        # Nine small boxes: their integer sums and counts on Python ints (exact, as the
+        # float64 sums of integers below are), without numpy's reduction machinery.
+        out = []
+        for box in depth_mm.reshape(-1).take(centres + _box_flat_offsets(b, W)).tolist():
+            n = len(box) - box.count(0)
+            out.append(float(sum(box)) / n if n else float("nan"))
+        return out
     else:   # outside the image is no reading
         oy, ox = _box_offsets(b)
         p = np.array(pts)
@@ -684,7 +691,7 @@ class TipHeight:
         # The four neighbours (4, P) z00, z10, z01, z11: one lookup of the pixels 0, W, 1 and
         # W + 1 on ("clip": outside the image reads some pixel; inside, every one is there).
         flat = depth_mm.reshape(-1)
-        i4 = np.add(_shifts(W), i, out=np.empty((4, i.size), np.intp), casting="unsafe")
+        i4 = _shifts(W) + i.astype(np.intp)
         z4 = flat.take(i4, mode="clip")
         ok = z4.min(0) > 0
         if not inside:
@@ -743,7 +750,7 @@ class TipHeight:
             use = inl[mirror] & inl
             if np.count_nonzero(use) < 50:
                 return None
-            aw = cols * use
+            aw = cols * use.astype(np.float64)   # 1 or 0: cast once, not per row
             ata = aw @ cols.T
             diag = ata.reshape(-1)[::7]   # a view: no flat iterator
             diag += 1e-9 * ata.trace()
@@ -827,11 +834,17 @@ class TipHeight:
                             r[0][2] * px + r[1][2] * py + r[2][2] * pz + cz)
                     self._tip_count = min(self._tip_count + 1, c.reference_frames)
                     f = 1.0 / self._tip_count
-                    self._tip_ref = tuple(a + (b - a) * f for a, b in zip(self._tip_ref, back))
-                qx, qy, qz = (a - b for a, b in zip(self._tip_ref, (cx, cy, cz)))
-                now = tuple(ri[0] * qx + ri[1] * qy + ri[2] * qz + ci + ti
-                            for ri, ci, ti in zip(r, (cx, cy, cz), (tx, ty, tz)))
-                dx, dy, dz = (a - b for a, b in zip(now, self._tip_ref))
+                    a0, a1, a2 = self._tip_ref
+                    self._tip_ref = (a0 + (back[0] - a0) * f, a1 + (back[1] - a1) * f,
+                                     a2 + (back[2] - a2) * f)
+                # (Unrolled: generator expressions cost more than this arithmetic.)
+                ref0, ref1, ref2 = self._tip_ref
+                qx, qy, qz = ref0 - cx, ref1 - cy, ref2 - cz
+                (r00, r01, r02), (r10, r11, r12), (r20, r21, r22) = r
+                now = (r00 * qx + r01 * qy + r02 * qz + cx + tx,
+                       r10 * qx + r11 * qy + r12 * qz + cy + ty,
+                       r20 * qx + r21 * qy + r22 * qz + cz + tz)
+                dx, dy, dz = now[0] - ref0, now[1] - ref1, now[2] - ref2
                 d_h = nx * dx + ny * dy + nz * dz
                 d_z = dz
                 tu = k.fx * now[0] / now[2] + k.cx
@@ -919,8 +932,8 @@ def _rotation(w) -> np.ndarray:
 
 @lru_cache(maxsize=4)
 def _shifts(width: int) -> np.ndarray:
-    """(4, 1) float64 flat offsets 0, W, 1, W + 1 of a pixel's bilinear neighbours (read-only)."""
-    out = np.array([[0.0], [width], [1.0], [width + 1.0]])
+    """(4, 1) flat offsets 0, W, 1, W + 1 of a pixel's bilinear neighbours (read-only)."""
+    out = np.array([[0], [width], [1], [width + 1]], dtype=np.intp)
     out.flags.writeable = False
     return out
 
