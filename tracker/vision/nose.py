@@ -76,6 +76,11 @@ class _Cap:
 _EYE6 = 1e-9 * np.eye(6)
 
 
+try:   # np.count_nonzero's C function (the wrapper costs as much as the count on ~900 points)
+    from numpy._core.multiarray import count_nonzero as _count
+except ImportError:   # pragma: no cover - another numpy
+    _count = np.count_nonzero
+
 try:   # numpy's own solver without np.linalg.solve's checks: a fifth of its time at 6 x 6
     from numpy.linalg import _umath_linalg as _ul
     _solve1 = _ul.solve1
@@ -83,16 +88,19 @@ except (ImportError, AttributeError):   # pragma: no cover - another numpy
     _solve1 = None
 
 
-def _solve_spd(a: np.ndarray, b: np.ndarray) -> np.ndarray:
-    """x with a x = b for a small well-conditioned (ridged, positive definite) a (6 x 6), float64.
+def _solve_spd(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, list[float]]:
+    """x with a x = b for a small well-conditioned (ridged, positive definite) a (6 x 6), float64,
+    as an array and as a list.
 
     At this size np.linalg.solve's argument checks cost four times the solve; the checks
     are not needed here, and a non-finite answer falls back to it."""
     if _solve1 is not None:
         x = _solve1(a, b, signature="dd->d")
-        if np.isfinite(x).all():
-            return x
-    return np.linalg.solve(a, b)
+        xs = x.tolist()
+        if all(map(math.isfinite, xs)):
+            return x, xs
+    x = np.linalg.solve(a, b)
+    return x, x.tolist()
 
 
 @lru_cache(maxsize=8)
@@ -157,7 +165,7 @@ def _cap_window(win: np.ndarray, fu: float, fv: float, a: float
     r2 = full[3] + full[5]
     m = r2 < 1.0
     m &= win == win
-    n = np.count_nonzero(m)
+    n = _count(m)
     if n < 12:
         return None
     am = np.compress(m, full, axis=1)   # C-ordered, as the products below expect
@@ -165,7 +173,7 @@ def _cap_window(win: np.ndarray, fu: float, fv: float, a: float
     wt *= wt
     aw = am * wt
     # (The window's readings cast once: a mixed-type product casts them through buffers.)
-    c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m].astype(np.float64)).tolist()
+    c = _solve_spd(aw @ am.T + _EYE6, aw @ win[m].astype(np.float64))[1]
     h00, h01, h11 = 2 * c[3], c[4], 2 * c[5]
     det = h00 * h11 - h01 * h01
     if not (h00 > 0 and det > 0):
@@ -323,12 +331,8 @@ def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, ra
         wy0, wx0 = iv - ri, iu - ri
         raw = depth_mm[wy0:iv + ri + 1, wx0:iu + ri + 1]
         if w_coef is not None:
-            # w = (A x + B y) + C in float32, as on a whole crop.
-            at = _aranges32(max(H, W))
-            a32, b32, c32 = _float32s(*w_coef)
-            w = np.add((at[wx0:iu + ri + 1] * a32)[None, :], (at[wy0:iv + ri + 1] * b32)[:, None])
-            w += c32
-            w *= raw.astype(np.float32)   # exact; unbuffered, unlike a mixed-type product
+            # (The cast is exact; unbuffered, unlike a mixed-type product.)
+            w = _w_window(w_coef, wx0, wy0, 2 * ri + 1) * raw.astype(np.float32)
         else:
             w = raw.astype(np.float32)
         z = np.where(raw == 0, _NAN32, w)
@@ -349,6 +353,18 @@ def _follow_tip(depth_mm: np.ndarray, u0: float, v0: float, px_per_mm: float, ra
     b = _box_px(px_per_mm)
     means = _box_means(depth_mm, pts, b)
     return _tip_fix(fit, w_coef, ring_peak_of(means[0], means[1:]))
+
+
+@lru_cache(maxsize=16)
+def _w_window(w_coef: tuple[float, float, float], x0: int, y0: int, n: int) -> np.ndarray:
+    """w = (A x + B y) + C in float32 on the n x n window from pixel (x0, y0), as on a whole
+    crop (read-only; a still head's tip keeps its window from frame to frame)."""
+    a32, b32, c32 = _float32s(*w_coef)
+    w = np.add((np.arange(x0, x0 + n, dtype=np.float32) * a32)[None, :],
+               (np.arange(y0, y0 + n, dtype=np.float32) * b32)[:, None])
+    w += c32
+    w.flags.writeable = False
+    return w
 
 
 @lru_cache(maxsize=8)
@@ -427,10 +443,10 @@ def region_mean(depth_mm: np.ndarray, field: HeightField, u: float, v: float,
     disc = np.add(dy[:, None], dx[None, :]) <= r * r
     # The part of the disc outside the image counts as missing, not as absent.
     n_total = int(np.pi * r * r) if (y1 - y0, x1 - x0) != (2 * ri + 1, 2 * ri + 1) \
-        else np.count_nonzero(disc)
+        else _count(disc)
     valid = z > 0
     valid &= disc
-    n_valid = np.count_nonzero(valid)
+    n_valid = _count(valid)
     if n_total == 0 or n_valid < cfg.min_valid_fraction * n_total:
         return None
     zf = z[valid].astype(np.float64)
@@ -731,8 +747,8 @@ class TipHeight:
             inl = a <= gate
             inl &= m
             if it == 0:
-                n_m = np.count_nonzero(m)
-                if np.count_nonzero(inl) < 0.5 * n_m and n_m:
+                n_m = _count(m)
+                if _count(inl) < 0.5 * n_m and n_m:
                     # A jump since the last frame (a step, a held gap): judged around the median.
                     med = float(np.median(res[m]))
                     motion[:3] += med * np.asarray(field.normal)
@@ -741,22 +757,22 @@ class TipHeight:
                     a = np.abs(res)
                     inl = m & (a <= gate)
             seen = m & has_mirror
-            n_seen = np.count_nonzero(seen[mirror] & seen)
+            n_seen = _count(seen[mirror] & seen)
             if n_seen < n_min:
                 return None   # too little of the region seen (symmetric through the tip)
             # inner_m and has_mirror are symmetric through the tip: a point and its mirror
             # are both fitted, or neither.
             inl &= inner_m
             use = inl[mirror] & inl
-            if np.count_nonzero(use) < 50:
+            if _count(use) < 50:
                 return None
             aw = cols * use.astype(np.float64)   # 1 or 0: cast once, not per row
             ata = aw @ cols.T
             diag = ata.reshape(-1)[::7]   # a view: no flat iterator
-            diag += 1e-9 * ata.trace()
-            step = _solve_spd(ata, aw @ res)
+            d0, d1, d2, d3, d4, d5 = diag.tolist()
+            diag += 1e-9 * (d0 + d1 + d2 + d3 + d4 + d5)   # the trace, summed as numpy's
+            step, (s0, s1, s2, s3, s4, s5) = _solve_spd(ata, aw @ res)
             motion += step
-            s0, s1, s2, s3, s4, s5 = step.tolist()
             if max(abs(s0), abs(s1), abs(s2)) < 1.0 and max(abs(s3), abs(s4), abs(s5)) < 0.01:
                 break
         # The residuals after the last step, to first order.
