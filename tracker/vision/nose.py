@@ -757,8 +757,9 @@ class TipHeight:
                     a = np.abs(res)
                     inl = m & (a <= gate)
             seen = m & has_mirror
-            n_seen = _count(seen[mirror] & seen)
-            if n_seen < n_min:
+            # Each unseen point takes at most itself and its mirror from the pairs seen: when
+            # even that bound is enough, the pairs need no count.
+            if 2 * _count(seen) - n_mirror < n_min and _count(seen[mirror] & seen) < n_min:
                 return None   # too little of the region seen (symmetric through the tip)
             # inner_m and has_mirror are symmetric through the tip: a point and its mirror
             # are both fitted, or neither.
