@@ -611,6 +611,7 @@ class TipHeight:
         # The rotations are about the tip's point in the reference pose.
         self._tip_ref = (tip_z_mm * (u - k.cx) / k.fx, tip_z_mm * (v - k.cy) / k.fy, tip_z_mm)
         self._centre = np.array(self._tip_ref)
+        self._tip_ref0 = tuple(self._centre.tolist())   # the centre as floats
         self._tip_count = 1
         # The reference's known points (only these are fitted), and each one's mirror through
         # the tip among them (-1: not known).
@@ -709,7 +710,7 @@ class TipHeight:
         flat = depth_mm.reshape(-1)
         i4 = _shifts(W) + i.astype(np.intp)
         z4 = flat.take(i4, mode="clip")
-        ok = z4.min(0) > 0
+        ok = z4.all(0)   # every neighbour has a reading (depth is unsigned: > 0)
         if not inside:
             ok &= (uu >= 0.0) & (uu < W - 1) & (vv >= 0.0) & (vv < H - 1)
         z4 = z4.astype(np.float64)
@@ -837,7 +838,7 @@ class TipHeight:
             if c.rigid:
                 tx, ty, tz, wx, wy, wz = self._motion.tolist()
                 r = _rotation_rows(wx, wy, wz)
-                cx, cy, cz = self._centre.tolist()
+                cx, cy, cz = self._tip_ref0
                 k = field.k
                 if fix is not None:
                     # The track's tip in the reference's pose: the average of the frames' tip
