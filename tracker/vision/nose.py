@@ -530,6 +530,11 @@ class TipHeightConfig:
     # Gauss-Newton steps per frame, from the motion predicted from the last frames: one, and
     # more (up to this many) while a step is large (a jump, a dropped frame).
     fit_iterations: int = 3
+    # A step is small, and the fit done, below these. The rotation's bound moves the region's
+    # rim (25-50 mm from the tip) by about 1 mm, as the translation's: a step of 0.01 rad
+    # (0.6 deg) was the frames' noise, and 40 % of them took a second step for nothing.
+    step_done_mm: float = 1.0
+    step_done_rad: float = 0.03
     columns_every: int = 8            # frames between re-derivations of the fit from the reference
     # A causal Kalman filter on the region's displacement D (`smoothing.py`): a still head's
     # height quieter, a step followed within a frame or two, a jump passed on at once. Off:
@@ -775,7 +780,8 @@ class TipHeight:
             diag += 1e-9 * (d0 + d1 + d2 + d3 + d4 + d5)   # the trace, summed as numpy's
             step, (s0, s1, s2, s3, s4, s5) = _solve_spd(ata, aw @ res)
             motion += step
-            if max(abs(s0), abs(s1), abs(s2)) < 1.0 and max(abs(s3), abs(s4), abs(s5)) < 0.01:
+            if (max(abs(s0), abs(s1), abs(s2)) < c.step_done_mm
+                    and max(abs(s3), abs(s4), abs(s5)) < c.step_done_rad):
                 break
         # The residuals after the last step, to first order.
         res = res - step @ cols
