@@ -1,11 +1,12 @@
 """Perception benchmark: accuracy over many synthetic scenes, per-frame time, playback rate, memory.
 
-    python benchmarks/bench_perception.py [--seconds 10] [--quick]
+    python benchmarks/bench_perception.py [--seconds 10] [--quick] [--seeds N] [--kinds A,B]
 
 Prints one row per scene kind of `tracker.synth.scenes` (bias, sigma, max |error - bias|
 against the nose tip's true height, ok share, whether the first frame was ok, p50/p99 ms per
 frame (wall), the CPU p50 of the frames that followed a face, the whole-frame acquisition's
-time) against issue 8's targets, then whole-process
+time) against issue 8's targets (with `--seeds N`, N renderings of each kind with different
+noise, hair and dropouts, a row each and the share of them that meet each target), then whole-process
 `--fast` playback frames/s and the reader's peak memory on a short and a long recording.
 """
 
@@ -57,6 +58,9 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each scene (default 10)")
     ap.add_argument("--quick", action="store_true", help=f"{len(QUICK)} face scenes of 4 s")
     ap.add_argument("--kinds", help="comma-separated scene kinds (default: every kind)")
+    ap.add_argument("--seeds", type=int, default=1,
+                    help="renderings of each face kind (noise, hair, dropouts; default 1)")
+    ap.add_argument("--no-playback", action="store_true", help="leave out the playback rate and memory")
     a = ap.parse_args()
     kinds = list(FACE_KINDS) if not a.kinds else [k for k in a.kinds.split(",") if k in FACE_KINDS]
     others = [k for k in (COVERED_KINDS + NO_FACE_KINDS) if not a.kinds or k in a.kinds.split(",")]
@@ -71,11 +75,16 @@ def main() -> int:
     worst = {"sigma_mm": 0.0, "max_dev_mm": 0.0, "abs_bias_mm": 0.0, "ok_share": 1.0, "p50_ms": 0.0,
              "track_cpu_p50_ms": 0.0}
     first_path = None
-    for name in kinds:
+    # Per target, how many of the renderings meet it (the accuracy ones from 1 s on too).
+    met = {k: 0 for k in ("sigma", "maxdev", "bias", "ok", "first", "cpu", "sigma>1s", "maxdev>1s")}
+    runs = [(name, j) for name in kinds for j in range(max(1, a.seeds))]
+    for name, j in runs:
         opts = scene_kind(name)
         motion = opts.pop("motion", "step")
-        path = tmp / f"{name}.npz"
-        synthesize(path, seconds, motion, seed=zlib.crc32(name.encode()) % 1000, rgb=False, **opts)
+        path = tmp / f"{name}-{j}.npz"
+        # Seed 0 is the one this benchmark has always rendered; the others are new draws.
+        seed = zlib.crc32(name.encode()) % 1000 + 1000 * j
+        synthesize(path, seconds, motion, seed=seed, rgb=False, **opts)
         ev, series = evaluate(str(path), eval_args())
         first_ok = ev.first_status
         acq = float("nan") if ev.acquire_max_ms is None else ev.acquire_max_ms
@@ -87,9 +96,18 @@ def main() -> int:
         e = (series["measured_mm"] - series["truth_mm"])[sel]
         sd1 = float(e.std(ddof=1)) if e.size > 1 else float("nan")
         md1 = float(np.max(np.abs(e - e.mean()))) if e.size else float("nan")
-        print(f"{name:20} {motion:8} {ev.bias_mm:+8.3f} {ev.sigma_mm:7.3f} {ev.max_dev_mm:7.3f} "
+        label = name if a.seeds <= 1 else f"{name}#{j}"
+        print(f"{label:20} {motion:8} {ev.bias_mm:+8.3f} {ev.sigma_mm:7.3f} {ev.max_dev_mm:7.3f} "
               f"{100 * ev.ok_share:7.2f} {first_ok:>4} {ev.process_p50_ms:7.3f} "
               f"{ev.process_p99_ms:7.3f} {cpu50:7.3f}  {acq:6.1f}  {sd1:8.3f} {md1:9.3f}", flush=True)
+        for key, good in (("sigma", ev.sigma_mm <= TARGETS["sigma_mm"]),
+                          ("maxdev", ev.max_dev_mm <= TARGETS["max_dev_mm"]),
+                          ("bias", abs(ev.bias_mm) <= TARGETS["abs_bias_mm"]),
+                          ("ok", ev.ok_share >= TARGETS["ok_share"]), ("first", first_ok == "ok"),
+                          ("cpu", cpu50 <= TARGETS["track_cpu_p50_ms"]),
+                          ("sigma>1s", sd1 <= TARGETS["sigma_mm"]),
+                          ("maxdev>1s", md1 <= TARGETS["max_dev_mm"])):
+            met[key] += bool(good)
         worst["sigma_mm"] = max(worst["sigma_mm"], ev.sigma_mm)
         worst["max_dev_mm"] = max(worst["max_dev_mm"], ev.max_dev_mm)
         worst["abs_bias_mm"] = max(worst["abs_bias_mm"], abs(ev.bias_mm))
@@ -103,6 +121,8 @@ def main() -> int:
     print("worst over scenes: " + ", ".join(
         f"{k} {v:.3f} (target {'>=' if k == 'ok_share' else '<='} {TARGETS[k]})"
         for k, v in worst.items()))
+    print(f"renderings meeting each target, of {len(runs)}: "
+          + ", ".join(f"{k} {v}" for k, v in met.items()))
 
     # No face (or a hand over it): no height may come from anything else.
     for name in others:
@@ -123,6 +143,11 @@ def main() -> int:
                   f"worst |error| of those {worst_err:.2f} mm", flush=True)
         path.unlink()
 
+    if a.no_playback or first_path is None:
+        for p in tmp.iterdir():
+            p.unlink()
+        tmp.rmdir()
+        return 0
     # Whole-process playback of an uncompressed recording, --fast, start-up included.
     first = first_path
     long = tmp / "long.npz"
