@@ -4,7 +4,8 @@
 
 Prints one row per scene kind of `tracker.synth.scenes` (bias, sigma, max |error - bias|
 against the nose tip's true height, ok share, whether the first frame was ok, p50/p99 ms per
-frame (wall), the CPU p50 of the frames that followed a face, the whole-frame acquisition's
+frame (wall), the CPU p50 of the frames that followed a face (each frame's least thread CPU
+time over `--cpu-plays` plays), the whole-frame acquisition's
 time) against issue 8's targets (with `--seeds N`, N renderings of each kind with different
 noise, hair and dropouts, a row each and the share of them that meet each target), then whole-process
 `--fast` playback frames/s and the reader's peak memory on a short and a long recording.
@@ -43,6 +44,20 @@ def eval_args() -> SimpleNamespace:
     return SimpleNamespace(calib=None, roi=None, lost_after_s=1.0, min_nose_mm=FaceConfig.min_peak_mm)
 
 
+def replay_cpu_ms(path: Path) -> np.ndarray:
+    """Thread CPU ms of `process` for each frame of one more play of the recording."""
+    from tracker.service import open_tracker
+    from tracker.sources.npz import NpzSource
+    out = []
+    with NpzSource(str(path)) as source:
+        tracker, frames = open_tracker(eval_args(), source, iter(source.frames()), None)
+        for frame in frames:
+            c0 = time.thread_time()
+            tracker.process(frame)
+            out.append(1e3 * (time.thread_time() - c0))
+    return np.array(out)
+
+
 def peak_rss_mb(cmd: list[str]) -> float:
     """Peak resident memory of a child process, MB."""
     code = ("import resource, subprocess, sys; subprocess.run(sys.argv[1:], check=True, "
@@ -60,6 +75,9 @@ def main() -> int:
     ap.add_argument("--kinds", help="comma-separated scene kinds (default: every kind)")
     ap.add_argument("--seeds", type=int, default=1,
                     help="renderings of each face kind (noise, hair, dropouts; default 1)")
+    ap.add_argument("--cpu-plays", type=int, default=5,
+                    help="plays of each recording for the CPU column: each frame's least CPU "
+                         "time over them (another process's load only adds; default 5)")
     ap.add_argument("--no-playback", action="store_true", help="leave out the playback rate and memory")
     a = ap.parse_args()
     kinds = list(FACE_KINDS) if not a.kinds else [k for k in a.kinds.split(",") if k in FACE_KINDS]
@@ -88,7 +106,13 @@ def main() -> int:
         ev, series = evaluate(str(path), eval_args())
         first_ok = ev.first_status
         acq = float("nan") if ev.acquire_max_ms is None else ev.acquire_max_ms
-        cpu50 = float("nan") if ev.track_cpu_p50_ms is None else ev.track_cpu_p50_ms
+        # The same frames give the same work each play: each frame's least CPU time over the
+        # plays is its cost without the interruptions of a shared machine.
+        cpu_ms = series["cpu_ms"]
+        for _ in range(max(0, a.cpu_plays - 1)):
+            cpu_ms = np.minimum(cpu_ms, replay_cpu_ms(path))
+        tracked = series["tracked"]
+        cpu50 = float(np.percentile(cpu_ms[tracked], 50)) if tracked.any() else float("nan")
         # The same figures from one second into the recording on: the tip's place in the
         # region is a track average, so the first frames carry one frame's tip noise.
         t = series["t_s"] - series["t_s"][0]

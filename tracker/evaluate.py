@@ -126,7 +126,8 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
                     float(np.percentile(cpu_a[tracked], 50)) if tracked.any() else None,
                     float(np.percentile(cpu_a, 99)))
     series = {"t_s": t_a, "measured_mm": m_a, "truth_mm": tr_a, "status": st, "acquired": acq,
-              "process_ms": dt_a, "pose": poses.figures() if poses is not None else None}
+              "process_ms": dt_a, "cpu_ms": cpu_a,
+              "tracked": tracked, "pose": poses.figures() if poses is not None else None}
     return ev, series
 
 
