@@ -267,3 +267,33 @@ def test_a_face_turned_30_deg_about_every_axis_is_followed_through_its_step(tmp_
     err = [float(r.split(",")[2]) - truth[int(r.split(",")[0])] for r in rows[-30:]
            if r.split(",")[3] == "ok"]
     assert len(err) >= 25 and abs(float(np.mean(err))) < 0.8, np.round(err, 2)
+
+
+@pytest.mark.timeout(120)
+def test_the_region_fit_takes_a_second_step_only_for_a_real_move():
+    """A still head's noise moves the region's first Gauss-Newton step by well under 1 mm and
+    0.03 rad, so the fit stops there (with a bound of 0.01 rad, 35-43 % of a still head's
+    frames took a second step for nothing); a 4 deg turn within one frame takes more."""
+    from tracker.calibration import Calibration
+    from tracker.recording import Frame
+    from tracker.synth import HeadPose, KinectRig
+    from tracker.vision.pipeline import HeightTracker
+    rig = KinectRig(face="scan", camera_height_mm=800.0, seed=5)
+    tr = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "test"))
+    th = tr._tip_height
+    steps = []
+    fit = th._residual
+
+    def counted(*a):
+        steps[-1] += 1
+        return fit(*a)
+
+    th._residual = counted
+    poses = [HeadPose()] * 25 + [HeadPose(yaw_deg=4.0)]
+    for i, pose in enumerate(poses):
+        depth, _, _ = rig.render(pose, colour=False)
+        steps.append(0)
+        assert tr.process(Frame(i, i / 30, depth)).status == "ok"
+    still = steps[2:25]   # frame 0 anchors the reference (no fit); frame 1 may settle
+    assert np.mean(still) <= 1.2, steps   # 1.83 with the 0.01 rad bound
+    assert steps[25] >= 2, steps
