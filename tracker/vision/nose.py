@@ -2,8 +2,9 @@
 
 from __future__ import annotations
 
-import math
 import dataclasses
+import math
+from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
 
@@ -408,7 +409,6 @@ def _box_means(depth_mm: np.ndarray, pts: list[tuple[int, int]], b: int) -> list
     return [float(t / c) if c else float("nan") for t, c in zip(tot.tolist(), cnt.tolist())]
 
 
-
 @dataclass
 class NoseRegion:
     z_mm: float          # mean depth of the valid pixels in the region
@@ -463,14 +463,6 @@ def region_mean(depth_mm: np.ndarray, field: HeightField, u: float, v: float,
 def _aranges(n: int) -> np.ndarray:
     """0, 1, ..., n - 1 as float64 (read-only, shared)."""
     out = np.arange(n, dtype=np.float64)
-    out.flags.writeable = False
-    return out
-
-
-@lru_cache(maxsize=4)
-def _aranges32(n: int) -> np.ndarray:
-    """0, 1, ..., n - 1 as float32 (read-only, shared)."""
-    out = np.arange(n, dtype=np.float32)
     out.flags.writeable = False
     return out
 
@@ -579,7 +571,8 @@ class TipHeight:
         self.tip_h = self.tip_z = 0.0
         self._last_d: float | None = None
         self._fails = 0              # fits in a row that saw too little of the reference
-        self._dis: list[tuple[float, float]] = []   # the last frames' (tip fit - height, depth)
+        # The last frames' (tip fit - height, tip fit - depth).
+        self._dis: deque[tuple[float, float]] = deque(maxlen=self.cfg.drift_frames)
         self.drift_corrections = 0
         # A new reference: the filter starts again with it.
         self.smoother = DisplacementFilter(self.cfg.smoothing) if self.cfg.smooth else None
@@ -645,9 +638,10 @@ class TipHeight:
 
     def _columns(self, field: HeightField
                  ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-        """The reference's known points Q (3, P) relative to the rotation centre, mm; the fit's columns (6, P): how the height read at a point's
-        image position changes with each motion parameter; which points have them (P,) bool;
-        and which of those have a mirror point too.
+        """The reference's known points Q (3, P) relative to the rotation centre, mm; the
+        fit's columns (6, P): how the height read at a point's image position changes with
+        each motion parameter; which points have them (P,) bool; and which of those have a
+        mirror point too.
 
         Linearised in the camera's perspective: a reference point P (depth Z, normalised image
         coordinates xn, yn) moved by dP = w x (P - P_tip) + t changes its height by n . dP
@@ -684,7 +678,8 @@ class TipHeight:
         cols = np.stack((kx, ky, kz, qy * kz - qz * ky, qz * kx - qx * kz, qx * ky - qy * kx))
         i = self._idx
         inner = inner.ravel()[i]
-        return np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i], inner, inner & self._has_mirror
+        return (np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i], inner,
+                inner & self._has_mirror)
 
     def _residual(self, depth_mm: np.ndarray, field: HeightField, q: np.ndarray,
                   motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -725,7 +720,6 @@ class TipHeight:
         z = z01[0] + ay * (z01[1] - z01[0])
         # The height read there is z n . ray = z (n . p) / Z', the point's own n . p + d.
         return _row(*field.normal) @ p * (z * inv_z - 1.0), ok
-
 
     def _fit(self, depth_mm: np.ndarray, field: HeightField) -> np.ndarray | None:
         """The face's motion since the reference (t mm, w rad), or None when too little of
@@ -907,8 +901,6 @@ class TipHeight:
         2.5 mm short for the rest of the track while the tip fits stayed within 0.3 mm."""
         c = self.cfg
         self._dis.append((dis_h, dis_z))
-        if len(self._dis) > c.drift_frames:
-            self._dis.pop(0)
         if len(self._dis) < c.drift_frames:
             return out
         m_h = sum(d[0] for d in self._dis) / len(self._dis)
