@@ -174,3 +174,20 @@ def test_coarse_fit_of_nan_holes_is_the_nan_to_num_one():
                                     coarse.xy_mm)
         for g, w in zip(got, want):
             assert g.dtype == w.dtype and g.tobytes() == w.tobytes()
+
+
+def test_the_per_frame_solve_is_numpys_bit_for_bit():
+    """`nose._solve_spd` (numpy's own gufunc without np.linalg.solve's checks) gives what
+    np.linalg.solve gives, as an array and as its list; a system numpy refuses is refused."""
+    from tracker.vision import nose
+    rng = np.random.default_rng(11)
+    for _ in range(50):
+        a = rng.normal(size=(6, 6))
+        a = a @ a.T + 1e-3 * np.eye(6)
+        b = rng.normal(size=6)
+        x, xs = nose._solve_spd(a, b)
+        want = np.linalg.solve(a, b)
+        assert x.tobytes() == want.tobytes() and xs == want.tolist()
+    # (The check-free gufunc warns of the NaNs it returns before the fallback refuses them.)
+    with pytest.raises(np.linalg.LinAlgError), np.errstate(invalid="ignore"):
+        nose._solve_spd(np.zeros((6, 6)), np.ones(6))
