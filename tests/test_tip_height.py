@@ -131,11 +131,12 @@ def test_the_tip_is_followed_where_the_faces_motion_carries_it():
 
 def test_the_tips_place_in_the_region_is_kept_after_its_first_frames():
     """(tip fit - D) is averaged over the first `tip_frames` frames of a track, then kept: a
-    later frame's tip fit no longer moves the height."""
+    later frame's tip fit no longer moves the height. (With `offset_band_mm=0` the average
+    is what is published, from the first frame on.)"""
     from tracker.synth import HeadPose, KinectRig
     rig = KinectRig(seed=4)
     field = HeightField(rig.intrinsics, rig.table_plane)
-    th = TipHeight(TipHeightConfig(tip_frames=4))
+    th = TipHeight(TipHeightConfig(tip_frames=4, offset_band_mm=0.0))
     depth, _, _ = rig.render(HeadPose(), colour=False)
     u, v, z = rig.nose_tip_pixel(HeadPose())
     ppm = rig.intrinsics.fx / z
@@ -144,6 +145,30 @@ def test_the_tips_place_in_the_region_is_kept_after_its_first_frames():
     assert abs(heights[3] - 245.2) < 0.1
     # The same frame again with another tip fit: the height stays (D is 0 on the same frame).
     assert np.ptp(heights[4:]) < 1e-6 and abs(heights[-1] - heights[3]) < 1e-6
+
+
+def test_the_published_place_is_the_first_frames_within_the_band_of_the_average():
+    """A still head whose first tip fit reads 0.6 mm high, then 1.8 mm high, of the later
+    frames' average: within the 1 mm band the height stays where the first frame put it (it
+    does not move while the average settles); beyond, it moves by the excess only, to 1 mm
+    from the average."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(seed=4)
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    ppm = rig.intrinsics.fx / z
+    for first in (245.6, 246.8):
+        average = 245.0 + (first - 245.0) / 30   # over the first 30 frames, the first included
+        expect = min(first, average + 1.0)
+        th = TipHeight(TipHeightConfig(tip_frames=30, offset_band_mm=1.0, smooth=False))
+        heights = [th.update(depth, field, u, v, ppm, first if i == 0 else 245.0, z)[0]
+                   for i in range(60)]
+        assert abs(heights[0] - first) < 1e-6
+        assert abs(th.tip_h + th._last_d - average) < 0.02
+        assert abs(heights[-1] - expect) < 0.02, (first, np.round(heights[::10], 3))
+        # ... and it never went beyond: no move of the height but what the band forces.
+        assert max(heights) <= first + 1e-6 and min(heights) >= expect - 0.02
 
 
 def test_following_the_tip_finds_what_the_search_finds():
@@ -186,7 +211,7 @@ def test_the_supine_near_scene_keeps_the_raised_nose_readable():
 @pytest.mark.parametrize("size", ["640x480", "320x240"])
 def test_the_mannequins_tip_height_from_the_cli(tmp_path, size):
     """`tracker synth` + `tracker evaluate` on the default scene (the mannequin, camera 710 mm,
-    the paper's step) at both of the Kinect's sizes: the height is the tip's within 0.25 mm,
+    the paper's step) at both of the Kinect's sizes: the height is the tip's within 0.5 mm,
     and quiet (the closed loop's set-point means this height: issue 11)."""
     proc = run_cli("synth", "--kind", "supine", "--seconds", "3", "--no-rgb", "--quiet",
                    "--size", size, "--seed", "5", "--out", "s.npz",
@@ -196,8 +221,10 @@ def test_the_mannequins_tip_height_from_the_cli(tmp_path, size):
     assert proc.returncode == 0, proc.stderr
     ev = json.loads((tmp_path / "e.json").read_text())
     assert ev["ok_share"] == 1.0 and ev["first_status"] == "ok"
-    assert abs(ev["bias_mm"]) < 0.25, ev
-    assert ev["sigma_mm"] < 0.1 and ev["max_dev_mm"] < 0.45, ev
+    # (The first frame's tip place is kept within `offset_band_mm` of the track's average:
+    # its noise at this distance, 0.2-0.4 mm, is an offset of the whole track.)
+    assert abs(ev["bias_mm"]) < 0.5, ev
+    assert ev["sigma_mm"] < 0.1 and ev["max_dev_mm"] < 0.3, ev
 
 
 def test_a_drifted_region_is_corrected_by_the_frames_tip_fits():

@@ -514,6 +514,15 @@ class TipHeightConfig:
     # of a track, then kept. Averaging on would mix in the Kinect's depth rounding at the
     # tip, which changes with the tip's depth (+-0.3 mm as the head rises 8 mm).
     tip_frames: int = 30
+    # ... but the published place is the track's first frame's, moved only by what the
+    # average comes to beyond this band around it: a move of the place is a move of the
+    # published height with no move of the head, and the first frame's tip fit is off by
+    # 0.2-0.4 mm rms on a supine head at 0.7 m and ~1 mm on a seated one at 0.85 m (the
+    # Kinect's depth noise and step at the tip). Following the average moved a still head's
+    # height by that much over its first second (max |e - bias| 0.5-2.2 mm on 50 of 78 of
+    # the benchmark's renderings); kept within the band, the place's error is a fixed
+    # offset within the issue's 1.5 mm budget. 0: the average, followed from the first frame.
+    offset_band_mm: float = 1.0
     # The displacement at the tip from a small rigid motion of the reference shape, not the
     # region's mean: a face is not symmetric above and below its nose, so a pitch of the head
     # moves the region's mean by ~0.2 mm per degree while the tip stays.
@@ -550,7 +559,8 @@ class TipHeight:
     motion, so the reference gets quieter without drifting). The tip's height is `D` plus
     the tip's height in the reference, the average over the track's first `tip_frames`
     frames of (tip fit - D): averaging many pixels makes it quiet, the tip fit makes it the
-    tip's.
+    tip's. The place published is the first frame's, moved only by what the average comes to
+    beyond `offset_band_mm` from it, so that the height does not move while the average settles.
     """
 
     def __init__(self, cfg: TipHeightConfig | None = None):
@@ -568,7 +578,10 @@ class TipHeight:
         self._cols = None            # the fit's columns, from the reference's shape
         self._since_cols = 0
         self.n_tip = 0
-        self.tip_h = self.tip_z = 0.0
+        self.tip_h = self.tip_z = 0.0           # the tip's place: the track's average ...
+        self.pub_h = self.pub_z = math.nan      # ... and the one published (`offset_band_mm`)
+        # After a restart within a track: the published place's offset from the average, kept.
+        self._kept_offset: tuple[float, float] | None = None
         self._last_d: float | None = None
         self._fails = 0              # fits in a row that saw too little of the reference
         # The last frames' (tip fit - height, tip fit - depth).
@@ -810,8 +823,17 @@ class TipHeight:
                     if self._fails < c.restart_after:
                         return None
                     # The face is still followed (its tip and face checks hold) but its
-                    # region no longer fits: a new reference here, as at a track's start.
+                    # region no longer fits: a new reference here, as at a track's start,
+                    # but its published place follows its average at the offset the last
+                    # reference's had. (A restart comes as the face moves: on the 30
+                    # deg-turned face, which restarts through its step, a place kept within
+                    # the band of a moving frame's tip fit, or of the height given last, was
+                    # up to 1 mm off the last reference's for the rest of the track: sigma
+                    # 0.8 mm against 0.3.)
+                    kept = (self.pub_h - self.tip_h, self.pub_z - self.tip_z)
                     self.reset()
+                    if all(map(math.isfinite, kept)):
+                        self._kept_offset = kept
                     return self.update(depth_mm, field, u, v, px_per_mm, tip_height_mm,
                                        tip_z_mm, fix)
                 self._fails = 0
@@ -884,15 +906,26 @@ class TipHeight:
             self.tip_z += (a_z - self.tip_z) / self.n_tip
         self._last_d = d_h
         f_h, f_z = (d_h, d_z) if self.smoother is None else self.smoother.update(d_h, d_z)
-        out = f_h + self.tip_h, f_z + self.tip_z
+        if self._kept_offset is not None:
+            self.pub_h, self.pub_z = self.tip_h + self._kept_offset[0], self.tip_z + self._kept_offset[1]
+        else:
+            if math.isnan(self.pub_h):
+                self.pub_h, self.pub_z = self.tip_h, self.tip_z
+            band = c.offset_band_mm
+            self.pub_h = self.tip_h - min(band, max(-band, self.tip_h - self.pub_h))
+            self.pub_z = self.tip_z - min(band, max(-band, self.tip_z - self.pub_z))
+        out = f_h + self.pub_h, f_z + self.pub_z
         if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip >= c.tip_frames:
-            out = self._drift_guard(tip_height_mm - out[0], tip_z_mm - out[1], out)
+            # Judged against the average place (the published one may sit within the band).
+            out = self._drift_guard(tip_height_mm - (f_h + self.tip_h),
+                                    tip_z_mm - (f_z + self.tip_z), out)
         return out
 
     def _drift_guard(self, dis_h: float, dis_z: float, out: tuple[float, float]
                      ) -> tuple[float, float]:
-        """`out` corrected when the frames' own tip fits disagree with it, on average over
-        the last `drift_frames`, by more than `max_drift_mm`: the region's motion has drifted.
+        """`out` corrected when the frames' own tip fits disagree with the height at the
+        average place (`dis_h`), on average over the last `drift_frames`, by more than
+        `max_drift_mm`: the region's motion has drifted.
         The tip's place in the region is then averaged again over the next `tip_frames`.
 
         A one-frame tip fit is noisy (0.2-0.8 mm) but has no memory; the region's motion is
@@ -909,12 +942,17 @@ class TipHeight:
         m_z = sum(d[1] for d in self._dis) / len(self._dis)
         self.tip_h += m_h
         self.tip_z += m_z
+        # A drift is an error of the height, not the first frame's noise: the published place
+        # follows the average from here on (the band's offset goes with the correction).
+        shift_h, shift_z = self.tip_h - self.pub_h, self.tip_z - self.pub_z
+        self.pub_h, self.pub_z = self.tip_h, self.tip_z
+        self._kept_offset = (0.0, 0.0)
         # ... and learnt again from the next frames, as at a track's start (the window's
         # mean may hold frames from before the drift).
         self.n_tip = 0
         self._dis.clear()
         self.drift_corrections += 1
-        return out[0] + m_h, out[1] + m_z
+        return out[0] + shift_h, out[1] + shift_z
 
     def _plain(self, depth_mm: np.ndarray, field: HeightField):
         """Without the motion model: the mean height change at the reference's own pixels."""
