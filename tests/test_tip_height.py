@@ -324,3 +324,18 @@ def test_the_region_fit_takes_a_second_step_only_for_a_real_move():
     still = steps[2:25]   # frame 0 anchors the reference (no fit); frame 1 may settle
     assert np.mean(still) <= 1.2, steps   # 1.83 with the 0.01 rad bound
     assert steps[25] >= 2, steps
+
+
+def test_no_height_before_a_finite_tip_fit_and_none_from_a_placeless_anchor():
+    """A reference whose first tip fit is not finite gives no height (not D + 0), and the
+    next frame's finite fit is the place, not 1 mm from wherever an empty anchor was."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(seed=4)
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    ppm = rig.intrinsics.fx / z
+    th = TipHeight(TipHeightConfig(smooth=False))
+    assert th.update(depth, field, u, v, ppm, float("nan"), z) is None
+    got = th.update(depth, field, u, v, ppm, 245.0, z)
+    assert got is not None and abs(got[0] - 245.0) < 1e-6

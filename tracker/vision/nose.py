@@ -803,7 +803,8 @@ class TipHeight:
     def update(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
                px_per_mm: float, tip_height_mm: float, tip_z_mm: float,
                fix: TipFix | None = None) -> tuple[float, float] | None:
-        """(tip height, tip depth) mm for this frame, or None when the region is too empty.
+        """(tip height, tip depth) mm for this frame, or None when the region is too empty
+        (or no tip fit of this reference has been finite yet).
 
         (u, v) is the followed tip and `tip_height_mm`, `tip_z_mm` this frame's tip fit
         there. With `fix` (this frame's tip fit) the tip is instead placed where the face's
@@ -906,15 +907,19 @@ class TipHeight:
             self.tip_z += (a_z - self.tip_z) / self.n_tip
         self._last_d = d_h
         f_h, f_z = (d_h, d_z) if self.smoother is None else self.smoother.update(d_h, d_z)
-        if self._kept_offset is not None:
+        if not self.n_tip:
+            pass   # no tip fit on this reference yet: the place stays as it was (NaN: none)
+        elif self._kept_offset is not None:
             self.pub_h, self.pub_z = self.tip_h + self._kept_offset[0], self.tip_z + self._kept_offset[1]
+        elif math.isnan(self.pub_h):
+            self.pub_h, self.pub_z = self.tip_h, self.tip_z
         else:
-            if math.isnan(self.pub_h):
-                self.pub_h, self.pub_z = self.tip_h, self.tip_z
             band = c.offset_band_mm
             self.pub_h = self.tip_h - min(band, max(-band, self.tip_h - self.pub_h))
             self.pub_z = self.tip_z - min(band, max(-band, self.tip_z - self.pub_z))
         out = f_h + self.pub_h, f_z + self.pub_z
+        if math.isnan(out[0]):
+            return None
         if math.isfinite(a_h) and math.isfinite(a_z) and self.n_tip >= c.tip_frames:
             # Judged against the average place (the published one may sit within the band).
             out = self._drift_guard(tip_height_mm - (f_h + self.tip_h),
