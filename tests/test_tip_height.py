@@ -339,3 +339,25 @@ def test_no_height_before_a_finite_tip_fit_and_none_from_a_placeless_anchor():
     assert th.update(depth, field, u, v, ppm, float("nan"), z) is None
     got = th.update(depth, field, u, v, ppm, 245.0, z)
     assert got is not None and abs(got[0] - 245.0) < 1e-6
+
+
+def test_a_restart_within_a_track_keeps_the_tracks_offset():
+    """A first tip fit 0.6 mm high of the later ones is the track's offset (within the band);
+    when the region's fit fails and the reference starts again, the new reference follows
+    its own average at that offset: the height does not jump at the restart."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(seed=4)
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    ppm = rig.intrinsics.fx / z
+    th = TipHeight(TipHeightConfig(smooth=False))
+    before = [th.update(depth, field, u, v, ppm, 245.6 if i == 0 else 245.0, z)[0]
+              for i in range(40)]
+    assert np.ptp(before) < 1e-6 and abs(before[-1] - 245.6) < 1e-6
+    # Nothing of the region seen: the fit fails, and the new reference cannot start here.
+    assert th.update(np.zeros_like(depth), field, u, v, ppm, 245.0, z) is None
+    after = [th.update(depth, field, u, v, ppm, 245.0, z)[0] for _ in range(40)]
+    # (The old average held the first frame's 0.6 mm / 30: the offset is 0.58, not 0.6.
+    # A band started again at the restart would have read 245.0.)
+    assert np.ptp(after) < 1e-6 and abs(after[0] - before[-1]) < 0.05, (before[-1], after[:3])
