@@ -480,9 +480,11 @@ class TipHeightConfig:
     """The wide region whose displacement carries the tip's height from frame to frame."""
 
     min_radius_mm: float = 25.0
-    max_radius_mm: float = 50.0
     # Kinect v1 noise grows with Z^2 and the region shrinks in pixels as 1/Z, so the mean's
-    # noise grows as Z^3 / radius: the radius follows Z^3 (25 mm at 600 mm holds ~0.05 mm).
+    # noise grows as Z^3 / radius: the radius follows Z^3 (25 mm at 600 mm holds ~0.05 mm),
+    # up to 60 mm, reached at 0.8 m (four seated kinds 0.85-0.9 m away: sigma 0.087-0.109 mm
+    # at 50 mm, 0.063-0.099 at 60; at 70 mm seated-param's doubled, 0.14 -> 0.28 mm).
+    max_radius_mm: float = 60.0
     radius_at_ref_mm: float = 25.0
     ref_depth_mm: float = 600.0
     outlier_mm: float = 8.0           # a pixel this far from the face's own shape is not the face
@@ -532,7 +534,7 @@ class TipHeightConfig:
     # more (up to this many) while a step is large (a jump, a dropped frame).
     fit_iterations: int = 3
     # A step is small, and the fit done, below these. The rotation's bound moves the region's
-    # rim (25-50 mm from the tip) by about 1 mm, as the translation's: a step of 0.01 rad
+    # rim (25-60 mm from the tip) by about 1 mm, as the translation's: a step of 0.01 rad
     # (0.6 deg) was the frames' noise, and 40 % of them took a second step for nothing.
     step_done_mm: float = 1.0
     step_done_rad: float = 0.03
