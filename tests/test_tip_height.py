@@ -129,17 +129,22 @@ def test_the_tip_is_followed_where_the_faces_motion_carries_it():
     assert np.abs(offsets - offsets[6:].mean(0)).max() < 0.8, np.round(offsets, 2)
 
 
+def _still_head(**rig_kw):
+    """A still mannequin (seed 4) seen once: (height field, depth, tip u, v px, tip depth mm,
+    px per mm at the tip), to feed `TipHeight.update` the same frame with chosen tip fits."""
+    from tracker.synth import HeadPose, KinectRig
+    rig = KinectRig(seed=4, **rig_kw)
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    return HeightField(rig.intrinsics, rig.table_plane), depth, u, v, z, rig.intrinsics.fx / z
+
+
 def test_the_tips_place_in_the_region_is_kept_after_its_first_frames():
     """(tip fit - D) is averaged over the first `tip_frames` frames of a track, then kept: a
     later frame's tip fit no longer moves the height. (With `offset_band_mm=0` the average
     is what is published, from the first frame on.)"""
-    from tracker.synth import HeadPose, KinectRig
-    rig = KinectRig(seed=4)
-    field = HeightField(rig.intrinsics, rig.table_plane)
+    field, depth, u, v, z, ppm = _still_head()
     th = TipHeight(TipHeightConfig(tip_frames=4, offset_band_mm=0.0))
-    depth, _, _ = rig.render(HeadPose(), colour=False)
-    u, v, z = rig.nose_tip_pixel(HeadPose())
-    ppm = rig.intrinsics.fx / z
     heights = [th.update(depth, field, u, v, ppm, 245.0 + 0.4 * (i % 2), z)[0] for i in range(8)]
     assert th.n_tip == 4
     assert abs(heights[3] - 245.2) < 0.1
@@ -152,12 +157,7 @@ def test_the_published_place_is_the_first_frames_within_the_band_of_the_average(
     frames' average: within the 1 mm band the height stays where the first frame put it (it
     does not move while the average settles); beyond, it moves by the excess only, to 1 mm
     from the average."""
-    from tracker.synth import HeadPose, KinectRig
-    rig = KinectRig(seed=4)
-    field = HeightField(rig.intrinsics, rig.table_plane)
-    depth, _, _ = rig.render(HeadPose(), colour=False)
-    u, v, z = rig.nose_tip_pixel(HeadPose())
-    ppm = rig.intrinsics.fx / z
+    field, depth, u, v, z, ppm = _still_head()
     for first in (245.6, 246.8):
         average = 245.0 + (first - 245.0) / 30   # over the first 30 frames, the first included
         expect = min(first, average + 1.0)
@@ -231,13 +231,8 @@ def test_a_drifted_region_is_corrected_by_the_frames_tip_fits():
     """Once the tip's place is kept, frames whose own tip fits all read 2 mm above the height
     (the region's motion has drifted: a 30 deg-turned face read its step 2.5 mm short) move it
     there after `drift_frames` frames; tip fits within `max_drift_mm` of it do not."""
-    from tracker.synth import HeadPose, KinectRig
-    rig = KinectRig(seed=4)
-    field = HeightField(rig.intrinsics, rig.table_plane)
+    field, depth, u, v, z, ppm = _still_head()
     th = TipHeight(TipHeightConfig(tip_frames=4, drift_frames=5))
-    depth, _, _ = rig.render(HeadPose(), colour=False)
-    u, v, z = rig.nose_tip_pixel(HeadPose())
-    ppm = rig.intrinsics.fx / z
     kept = [th.update(depth, field, u, v, ppm, 245.0, z)[0] for _ in range(4)][-1]
     near = [th.update(depth, field, u, v, ppm, 245.0 + 0.8 * (-1) ** i, z)[0] for i in range(12)]
     assert np.ptp(near + [kept]) < 1e-6 and th.drift_corrections == 0
@@ -250,14 +245,9 @@ def test_the_drift_limit_grows_with_the_depth_step():
     """At 0.85 m a Kinect's depth step is ~2 mm and the frames' own tip fits are off by up to
     ~1 mm with the pose: tip fits 1.5 mm off the height are no drift there (a flat 1 mm limit
     mis-corrected the seated kinds), 3 mm off still are."""
-    from tracker.synth import HeadPose, KinectRig
-    rig = KinectRig(seed=4, camera_height_mm=1100.0)
-    field = HeightField(rig.intrinsics, rig.table_plane)
-    th = TipHeight(TipHeightConfig(tip_frames=4, drift_frames=5))
-    depth, _, _ = rig.render(HeadPose(), colour=False)
-    u, v, z = rig.nose_tip_pixel(HeadPose())
+    field, depth, u, v, z, ppm = _still_head(camera_height_mm=1100.0)
     assert 820.0 < z < 880.0
-    ppm = rig.intrinsics.fx / z
+    th = TipHeight(TipHeightConfig(tip_frames=4, drift_frames=5))
     kept = [th.update(depth, field, u, v, ppm, 245.0, z)[0] for _ in range(4)][-1]
     near = [th.update(depth, field, u, v, ppm, 246.5, z)[0] for _ in range(12)]
     assert np.ptp(near + [kept]) < 1e-6 and th.drift_corrections == 0
@@ -329,12 +319,7 @@ def test_the_region_fit_takes_a_second_step_only_for_a_real_move():
 def test_no_height_before_a_finite_tip_fit_and_none_from_a_placeless_anchor():
     """A reference whose first tip fit is not finite gives no height (not D + 0), and the
     next frame's finite fit is the place, not 1 mm from wherever an empty anchor was."""
-    from tracker.synth import HeadPose, KinectRig
-    rig = KinectRig(seed=4)
-    field = HeightField(rig.intrinsics, rig.table_plane)
-    depth, _, _ = rig.render(HeadPose(), colour=False)
-    u, v, z = rig.nose_tip_pixel(HeadPose())
-    ppm = rig.intrinsics.fx / z
+    field, depth, u, v, z, ppm = _still_head()
     th = TipHeight(TipHeightConfig(smooth=False))
     assert th.update(depth, field, u, v, ppm, float("nan"), z) is None
     got = th.update(depth, field, u, v, ppm, 245.0, z)
@@ -345,12 +330,7 @@ def test_a_restart_within_a_track_keeps_the_tracks_offset():
     """A first tip fit 0.6 mm high of the later ones is the track's offset (within the band);
     when the region's fit fails and the reference starts again, the new reference follows
     its own average at that offset: the height does not jump at the restart."""
-    from tracker.synth import HeadPose, KinectRig
-    rig = KinectRig(seed=4)
-    field = HeightField(rig.intrinsics, rig.table_plane)
-    depth, _, _ = rig.render(HeadPose(), colour=False)
-    u, v, z = rig.nose_tip_pixel(HeadPose())
-    ppm = rig.intrinsics.fx / z
+    field, depth, u, v, z, ppm = _still_head()
     th = TipHeight(TipHeightConfig(smooth=False))
     before = [th.update(depth, field, u, v, ppm, 245.6 if i == 0 else 245.0, z)[0]
               for i in range(40)]
