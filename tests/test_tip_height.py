@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 
 import numpy as np
 import pytest
@@ -87,6 +88,23 @@ def test_the_region_fit_measures_the_tips_height_change(scan_rig, pose_kw):
     d = _region_d(scan_rig, [rest, moved])[-1]
     truth = scan_rig.truth_height_mm(moved) - scan_rig.truth_height_mm(rest)
     assert abs(d - truth) < 0.04, (pose_kw, d, truth)
+
+
+@pytest.mark.timeout(120)
+def test_a_turned_faces_region_is_the_face_alone_and_fitted_whole():
+    """The parametric face turned 30 deg about every axis, noise-free, through the paper's
+    8.1 mm lift at its 0.5 s pace: past the turned face's silhouette the region held the
+    pillow (a third of it, still while the head rose), and only 50 of its 284 points had a
+    mirror through the tip. With both in the fit it read the lift 2.2 mm short of 4.5."""
+    from tracker.synth import HeadPose, KinectRig
+    from tracker.synth.scenes import scene_kind
+    kw = scene_kind("param-turned")
+    rig = KinectRig(disparity_noise_px=0.0, dropout_rate=0.0, seed=3, **kw)
+    lifts = [8.1 * (0.5 - 0.5 * math.cos(math.pi * i / 15)) for i in range(16)]
+    poses = [HeadPose(lift_mm=x) for x in lifts]
+    d = np.array(_region_d(rig, poses))
+    truth = np.array([rig.truth_height_mm(p) for p in poses]) - rig.truth_height_mm(poses[0])
+    assert np.max(np.abs(d - truth)) < 0.1, np.round(d - truth, 2)
 
 
 @pytest.mark.slow

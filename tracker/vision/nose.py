@@ -8,6 +8,7 @@ from collections import deque
 from dataclasses import dataclass
 from functools import lru_cache
 
+import cv2
 import numpy as np
 
 from .face import HeightField, nan_box_mean, peak_check, ring_peak_of, ring_points
@@ -102,6 +103,20 @@ def _solve_spd(a: np.ndarray, b: np.ndarray) -> tuple[np.ndarray, list[float]]:
             return x, xs
     x = np.linalg.solve(a, b)
     return x, x.tolist()
+
+
+def _joined(z_mm: np.ndarray, known: np.ndarray, centre: int, jump_mm: float) -> np.ndarray:
+    """The points of `known` (a square grid, bool) joined to the grid's centre through
+    4-neighbours whose depths `z_mm` differ by at most `jump_mm`; all of `known` when the
+    centre is not known."""
+    if not known[centre, centre]:
+        return known
+    img = np.where(known, z_mm, 1e7).astype(np.float32)   # an unknown point joins nothing
+    h, w = img.shape
+    mask = np.zeros((h + 2, w + 2), np.uint8)
+    cv2.floodFill(img, mask, (centre, centre), 0.0, jump_mm, jump_mm,
+                  4 | cv2.FLOODFILL_MASK_ONLY | (1 << 8))
+    return mask[1:-1, 1:-1].astype(bool) & known
 
 
 @lru_cache(maxsize=8)
@@ -487,6 +502,18 @@ class TipHeightConfig:
     max_radius_mm: float = 60.0
     radius_at_ref_mm: float = 25.0
     ref_depth_mm: float = 600.0
+    # The region is the surface joined to the tip: grid neighbours whose depths differ by
+    # more than this are not joined. Past a turned face's silhouette lies the pillow, which
+    # does not move with the head: on the 30 deg-turned face it was a third of the region,
+    # within the 8 mm outlier gate of an 8.1 mm step, and the fit read the step 2.3 mm of
+    # 4.5 short (noise-free frames). 0: every known point of the disc.
+    edge_jump_mm: float = 15.0
+    # The fit takes a point only with its mirror through the tip, while at least this share
+    # of the points are mirrored: asymmetric edges (a nose's shadowed side) then cannot pull
+    # the fitted motion sideways, which carries the followed tip. Below it (a face turned
+    # so far that its nose hides one side: 50 of the 30 deg-turned face's 284 points) every
+    # point is fitted; on the mirrored ones alone its 8.1 mm step read 2.2 mm short of 4.5.
+    min_mirrored_share: float = 0.5
     outlier_mm: float = 8.0           # a pixel this far from the face's own shape is not the face
     # ... nor one more than this many robust sigmas of the last frame's residuals (at least
     # `min_outlier_mm`): where the face hides itself as it moves (a nose's side over a cheek)
@@ -554,8 +581,9 @@ class TipHeight:
     points are moved by a small rigid motion of the face (three translations and three
     rotations about the tip, in the camera's perspective) and looked up in the frame, and
     the motion is fitted by least squares to the height differences (`_fit`, two
-    Gauss-Newton steps from the last frame's motion); points more than `outlier_mm` off the
-    moved shape (a hand or a blanket edge) are left out. The tip's height change under that
+    Gauss-Newton steps from the last frame's motion); the region is the surface joined to
+    the tip (`edge_jump_mm`), and points more than `outlier_mm` off the moved shape (a hand
+    or a blanket edge) are left out. The tip's height change under that
     motion is the region's displacement `D` since the reference. The reference is the
     running average of the frames moved back into its pose (their residuals: they carry no
     motion, so the reference gets quieter without drifting). The tip's height is `D` plus
@@ -613,6 +641,8 @@ class TipHeight:
         z = np.zeros(us.shape, np.float64)
         z[inside] = depth_mm[vs[inside].astype(np.intp), us[inside].astype(np.intp)]
         valid = _disc_grid(nk) & (z > 0)
+        if c.edge_jump_mm > 0:
+            valid &= _joined(z, valid, nk, c.edge_jump_mm)
         if valid.sum() < c.min_valid_fraction * _disc_grid_count(nk):
             self.r_px = None
             return False
@@ -652,11 +682,11 @@ class TipHeight:
             self._grid_stale = False
 
     def _columns(self, field: HeightField
-                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, bool]:
         """The reference's known points Q (3, P) relative to the rotation centre, mm; the
         fit's columns (6, P): how the height read at a point's image position changes with
-        each motion parameter; which points have them (P,) bool; and which of those have a
-        mirror point too.
+        each motion parameter; which points are fitted (P,) bool; and whether those are
+        fitted only in pairs mirrored through the tip (`min_mirrored_share`).
 
         Linearised in the camera's perspective: a reference point P (depth Z, normalised image
         coordinates xn, yn) moved by dP = w x (P - P_tip) + t changes its height by n . dP
@@ -693,8 +723,10 @@ class TipHeight:
         cols = np.stack((kx, ky, kz, qy * kz - qz * ky, qz * kx - qx * kz, qx * ky - qy * kx))
         i = self._idx
         inner = inner.ravel()[i]
-        return (np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i], inner,
-                inner & self._has_mirror)
+        inner_m = inner & self._has_mirror
+        paired = _count(inner_m) >= self.cfg.min_mirrored_share * _count(inner)
+        return (np.stack((qx, qy, qz)).reshape(3, -1)[:, i], cols.reshape(6, -1)[:, i],
+                inner_m if paired else inner, paired)
 
     def _residual(self, depth_mm: np.ndarray, field: HeightField, q: np.ndarray,
                   motion: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -746,7 +778,7 @@ class TipHeight:
             # The reference settles over its first frames: its gradients are taken again.
             self._cols = self._columns(field)
             self._since_cols = 0
-        q, cols, inner, inner_m = self._cols
+        q, cols, fitted, paired = self._cols
         mirror = self._mirror
         has_mirror = self._has_mirror
         n_mirror = self._n_mirror
@@ -776,10 +808,9 @@ class TipHeight:
             # even that bound is enough, the pairs need no count.
             if 2 * _count(seen) - n_mirror < n_min and _count(seen[mirror] & seen) < n_min:
                 return None   # too little of the region seen (symmetric through the tip)
-            # inner_m and has_mirror are symmetric through the tip: a point and its mirror
-            # are both fitted, or neither.
-            inl &= inner_m
-            use = inl[mirror] & inl
+            # A point and its mirror are both fitted, or neither (`min_mirrored_share`).
+            inl &= fitted
+            use = inl[mirror] & inl if paired else inl
             if _count(use) < 50:
                 return None
             aw = cols * use.astype(np.float64)   # 1 or 0: cast once, not per row
@@ -936,9 +967,11 @@ class TipHeight:
         The tip's place in the region is then averaged again over the next `tip_frames`.
 
         A one-frame tip fit is noisy (0.2-0.8 mm) but has no memory; the region's motion is
-        quiet but summed over the track. On a face turned 30 deg about every axis the
-        region lies nearly flat along part of the lift, and its fit read the 8.1 mm step
-        2.5 mm short for the rest of the track while the tip fits stayed within 0.3 mm."""
+        quiet but summed over the track. On the face turned 30 deg about every axis the
+        region's fit once read the 8.1 mm step 2.5 mm short for the rest of the track while
+        the tip fits stayed within 0.3 mm (the pillow past the silhouette was in the region,
+        and only mirrored pairs were fitted: `edge_jump_mm`, `min_mirrored_share`); the
+        guard stays for whatever else drifts."""
         c = self.cfg
         self._dis.append((dis_h, dis_z))
         if len(self._dis) < c.drift_frames:
