@@ -107,6 +107,34 @@ def test_a_turned_faces_region_is_the_face_alone_and_fitted_whole():
     assert np.max(np.abs(d - truth)) < 0.1, np.round(d - truth, 2)
 
 
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("seed", [0, 3])
+def test_a_turned_face_keeps_its_reference_through_the_lift(seed):
+    """The same turned face with the Kinect's noise and holes, still, lifted 8.1 mm, still:
+    its nose hides one side, so few points have a mirror through the tip, and while only the
+    mirrored ones counted as seen, a noisy frame saw too few of them and the reference
+    started again within the lift (1-3 times on these seeds), its place learnt again from
+    the frames of a moving face. Every point is fitted there, so every point counts."""
+    from tracker.synth import HeadPose, KinectRig
+    from tracker.synth.scenes import scene_kind
+    rig = KinectRig(seed=seed, **scene_kind("param-turned"))
+    field = HeightField(rig.intrinsics, rig.table_plane)
+    lifts = [0.0] * 5 + [8.1 * (0.5 - 0.5 * math.cos(math.pi * i / 15)) for i in range(16)]
+    lifts += [8.1] * 5
+    th = TipHeight()
+    d, truth = [], []
+    for lift in lifts:
+        pose = HeadPose(lift_mm=lift)
+        depth, _, _ = rig.render(pose, colour=False)
+        u, v, z = rig.nose_tip_pixel(pose)
+        assert th.update(depth, field, u, v, rig.intrinsics.fx / z, 0.0, z) is not None
+        d.append(th._last_d)
+        truth.append(rig.truth_height_mm(pose))
+    assert th.restarts == 0
+    err = np.array(d) - (np.array(truth) - truth[0])
+    assert np.abs(err).max() < 0.6, np.round(err, 2)
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(120)
 def test_the_region_does_not_drift_while_the_head_nods(scan_rig):

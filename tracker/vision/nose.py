@@ -522,7 +522,9 @@ class TipHeightConfig:
     min_outlier_mm: float = 1.5
     max_slope: float = 2.5            # points steeper than this (mm per mm) are left out of the fit
     min_valid_fraction: float = 0.4   # of the disc with readings, for a reference
-    min_seen_fraction: float = 0.6    # of the reference's points (symmetric), seen in a frame
+    # Of the reference's points seen in a frame: of its mirrored pairs while those are fitted
+    # (symmetric through the tip), else of all its points.
+    min_seen_fraction: float = 0.6
     # The frames' own tip fits, averaged over this many frames, may disagree with the height
     # by this much before the track's tip place is corrected by their mean (`_drift_guard`),
     # at `ref_depth_mm` and nearer; beyond, by more, as the Kinect's depth step grows with
@@ -595,6 +597,7 @@ class TipHeight:
 
     def __init__(self, cfg: TipHeightConfig | None = None):
         self.cfg = cfg or TipHeightConfig()
+        self.restarts = 0   # references started again within a track (`restart_after`)
         self.reset()
 
     def reset(self) -> None:
@@ -803,11 +806,19 @@ class TipHeight:
                     gate = c.outlier_mm
                     a = np.abs(res)
                     inl = m & (a <= gate)
-            seen = m & has_mirror
-            # Each unseen point takes at most itself and its mirror from the pairs seen: when
-            # even that bound is enough, the pairs need no count.
-            if 2 * _count(seen) - n_mirror < n_min and _count(seen[mirror] & seen) < n_min:
-                return None   # too little of the region seen (symmetric through the tip)
+            if not paired:
+                # Every point is fitted, so every point counts: on the 30 deg-turned face 90 %
+                # of them were seen where only 60 % of its few mirrored pairs were, and the
+                # reference restarted through the 8.1 mm step (the place learnt again from
+                # frames of a moving face: max |e - bias| 1.3 mm, now 0.23).
+                if _count(m) < c.min_seen_fraction * m.size:
+                    return None
+            else:
+                seen = m & has_mirror
+                # Each unseen point takes at most itself and its mirror from the pairs seen:
+                # when even that bound is enough, the pairs need no count.
+                if 2 * _count(seen) - n_mirror < n_min and _count(seen[mirror] & seen) < n_min:
+                    return None   # too little of the region seen (symmetric through the tip)
             # A point and its mirror are both fitted, or neither (`min_mirrored_share`).
             inl &= fitted
             use = inl[mirror] & inl if paired else inl
@@ -860,12 +871,14 @@ class TipHeight:
                     # region no longer fits: a new reference here, as at a track's start,
                     # but its published place follows its average at the offset the last
                     # reference's had. (A restart comes as the face moves: on the 30
-                    # deg-turned face, which restarts through its step, a place kept within
+                    # deg-turned face, which restarted through its step while only its few
+                    # mirrored pairs counted as seen (`min_seen_fraction`), a place kept within
                     # the band of a moving frame's tip fit, or of the height given last, was
                     # up to 1 mm off the last reference's for the rest of the track: sigma
                     # 0.8 mm against 0.3.)
                     kept = (self.pub_h - self.tip_h, self.pub_z - self.tip_z)
                     self.reset()
+                    self.restarts += 1
                     if all(map(math.isfinite, kept)):
                         self._kept_offset = kept
                     return self.update(depth_mm, field, u, v, px_per_mm, tip_height_mm,
