@@ -67,3 +67,20 @@ def test_scene_kind_from_the_cli(tmp_path, kind):
         assert status[np.flatnonzero(~empty)[0]] == "ok", (kind, status[:5])
         assert share == 1.0, (kind, status)
         assert abs(np.mean(err)) < 1.5, (kind, np.mean(err))
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("seed", [1, 14, 15])
+def test_a_headless_torso_is_never_a_face(tmp_path, seed):
+    """A seated torso with no head: its rounded front at the lower image edge passed the face
+    fit's limits on these seeds (scale 0.51-0.81, score 0.59-0.72) and was then followed as
+    a face. A new face must explain the surface better than a smooth blob does, and its
+    relief be at least 0.7 of the templates'."""
+    proc = run_cli("synth", "--kind", "shoulders-alone", "--seed", str(seed), "--seconds", "0.5",
+                   "--no-rgb", "--quiet", "--out", "k.npz", cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
+                   cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    status = [line.split(",")[3] for line in (tmp_path / "h.csv").read_text().splitlines()[1:]]
+    assert status and set(status) == {"lost"}, status

@@ -30,6 +30,9 @@ class FaceConfig:
     min_depth_mm: float = 350.0        # a Kinect v1 sees 0.4-3.5 m
     max_depth_mm: float = 3500.0
     max_candidates: int = 6            # the strongest few are verified by the face fit
+    max_alternates: int = 3            # ... and of each, its strongest suppressed neighbours,
+    max_alternate_fits: int = 4        # ... of which this many are fitted when no face is found
+    min_over_quadric: float = -0.3     # a new face explains about as much as a smooth blob, or more
     depth_noise_at_1m_mm: float = 1.6  # Kinect v1: one depth reading's sigma at 1 m (grows as Z^2)
     noise_sigmas: float = 3.0          # a nose stands out of its ring by this many of them
     head_radius_mm: float = 90.0       # half the face box shown in the view, and a face's reach
@@ -114,6 +117,9 @@ class Candidate:
     peak_mm: float      # how far it stands out toward the camera of its ring (`ring_peak`)
     n_known: int        # ring samples that were known (unknown ones are no evidence)
     fit: FaceFit | None = None   # the face-template fit, when verified
+    # Weaker points that stand out as well, within this one's nose length (suppressed by it),
+    # strongest first: tried in its place when its face fit is refused (`detect_faces`).
+    alternates: list["Candidate"] = field(default_factory=list)
 
     @property
     def face_score(self) -> float:
@@ -199,9 +205,13 @@ def find_candidates(z: np.ndarray, step: int, origin: tuple[int, int], k: Intrin
         v = origin[1] + iy[i] * step
         # One candidate per nose: suppress weaker ones within a nose's length of a kept one.
         sep = cfg.peak_radius_mm * k.fx / zc[i]
-        if any((c.u - u) ** 2 + (c.v - v) ** 2 < sep * sep for c in out):
+        cand = Candidate(float(u), float(v), float(zc[i]), float(peak[i]), int(n_known[i]))
+        keeper = next((c for c in out if (c.u - u) ** 2 + (c.v - v) ** 2 < sep * sep), None)
+        if keeper is not None:
+            if len(keeper.alternates) < cfg.max_alternates:
+                keeper.alternates.append(cand)
             continue
-        out.append(Candidate(float(u), float(v), float(zc[i]), float(peak[i]), int(n_known[i])))
+        out.append(cand)
         if len(out) >= cfg.max_candidates:
             break
     return out
@@ -217,10 +227,50 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
     origin = (cols.start, rows.start)
     cands = find_candidates(z, s, origin, k, cfg)
     for c in cands:
-        c.fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, cfg.verify, origin=origin)
+        c.fit = _new_face_fit(z, s, c, k, cfg, origin)
+    if cands and not any(c.fit.accepted for c in cands):
+        # On a face turned 30 deg the strongest point near the nose may be a brow, a cheek
+        # or the nose's side, and the tip a few mm away was suppressed by it: with no face
+        # found, the suppressed points are tried in their keepers' places, the best-scored
+        # keepers' first, up to `max_alternate_fits` fits.
+        # Only around a refused keeper whose surroundings fit a face's shape (a hand, a ball
+        # or a pillow fit none, and cost nothing more).
+        faces = [i for i in range(len(cands))
+                 if cands[i].fit.explained >= cfg.verify.min_explained]
+        tries = [(i, alt) for i in sorted(faces, key=lambda i: -cands[i].fit.score)
+                 for alt in cands[i].alternates][:cfg.max_alternate_fits]
+        for i, alt in tries:
+            # The same face's roll, about: the rolls near its keeper's only (a third of a
+            # search's fits).
+            roll = cands[i].fit.roll_deg
+            step = cfg.verify.roll_step_deg
+            alt.fit = _new_face_fit(z, s, alt, k, cfg, origin,
+                                    np.array([roll - step, roll, roll + step]))
+            if alt.fit.accepted:
+                cands[i] = alt
+                break
     _not_behind(cands, k, cfg)
     cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
     return cands
+
+
+def _new_face_fit(z: np.ndarray, s: int, c: Candidate, k: Intrinsics, cfg: FaceConfig,
+                  origin: tuple[int, int], rolls_deg: np.ndarray | None = None) -> FaceFit:
+    """The face fit at a candidate for a new track: refused, too, where a smooth blob (a
+    quadric) explains the surface clearly better than the face does (`min_over_quadric`).
+
+    A face's nose, eye sockets and mouth are what no quadric has: a face's fit explains most
+    of the quadric's residual (1 - SSR(face) / SSR(quadric) is 0.4-0.9 on nearly every fit of
+    every face kind; the worst seen, -0.16, a small-nosed face's first frame), while a
+    seated torso's rounded front at the lower image edge, which passed the face's own limits
+    in 5 of 64 frames of 16 renderings, fitted at -0.02 to -0.76 (those above -0.3 have a
+    relief under 0.7 of the templates': `VerifyConfig.min_scale`). A track already followed
+    is re-checked without this (a 30 deg-turned face's re-checks come near 0)."""
+    fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, cfg.verify, rolls_deg=rolls_deg,
+                      origin=origin)
+    if fit.accepted and not fit.explained_quadric >= cfg.min_over_quadric:
+        fit.accepted = False
+    return fit
 
 
 def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:

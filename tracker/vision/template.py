@@ -43,7 +43,11 @@ class VerifyConfig:
     good_score: float = 0.8           # ... and one that needs no second opinion
     trim_mm: float = 6.0              # residuals beyond max(this, 3 robust sigmas) are outliers
     roll_step_deg: float = 30.0       # coarse roll steps (the robust fit tries +-half a step)
-    min_scale: float = 0.5            # the template's relief may be scaled between these
+    # The template's relief may be scaled between these. Every face kind's accepted fits
+    # scale 0.89-1.72 (faces 130-165 mm wide, supine and seated, still and moving); a seated
+    # torso's rounded front at the lower image edge (no head) fitted a face at 0.5-0.8, and
+    # once accepted at 0.51 was followed as a face for 3 s (see also `min_over_quadric`).
+    min_scale: float = 0.7
     max_scale: float = 2.0
     # ... and its nose's: the templates' noses stand ~20 mm out, a real one 12-30 mm; a brow
     # or a lip taken for a nose fits one of well under half that.
@@ -127,6 +131,7 @@ class FaceFit:
     # the template's pose, the roll and the fitted tilt: the nose tip is the face's most
     # anterior point along it.
     anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
+    explained_quadric: float = float("nan")   # 1 - SSR(face) / SSR(a quadric: a smooth blob)
 
 
 def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
@@ -374,6 +379,9 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
     # The null model: a tilted plane through the same samples, nothing of a face.
     _, res0 = _lsq(y_use, a_use[:, 2:])
     explained = 1.0 - float(ssr) / max(float(np.add.reduce(res0 ** 2)), 1e-6)
+    xq, yq = a_use[:, 3], a_use[:, 4]
+    _, resq = _lsq(y_use, np.column_stack([a_use[:, 2], xq, yq, xq * xq, xq * yq, yq * yq]))
+    explained_quadric = 1.0 - float(ssr) / max(float(np.add.reduce(resq ** 2)), 1e-6)
     scale, nose = float(p[0]), float(p[1])
     # Where the fitted face puts its nose tip, relative to the candidate (template origin).
     offset = float(a_all[i0] @ p)
@@ -385,7 +393,8 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
                 and cfg.min_offset_mm <= offset <= cfg.max_offset_mm)
     return FaceFit(score, accepted, coverage, rms, explained, float(np.degrees(roll)),
                    full.names[m], offset, scale, nose,
-                   _anterior(full.names[m], roll, float(p[3]) / 50.0, float(p[4]) / 50.0))
+                   _anterior(full.names[m], roll, float(p[3]) / 50.0, float(p[4]) / 50.0),
+                   explained_quadric)
 
 
 def _anterior(name: str, roll: float, slope_x: float, slope_y: float) -> tuple[float, float, float]:
