@@ -84,3 +84,24 @@ def test_a_headless_torso_is_never_a_face(tmp_path, seed):
     assert proc.returncode == 0, proc.stderr
     status = [line.split(",")[3] for line in (tmp_path / "h.csv").read_text().splitlines()[1:]]
     assert status and set(status) == {"lost"}, status
+
+
+@pytest.mark.timeout(240)
+def test_a_face_turned_30_deg_about_every_axis_is_found_at_once(tmp_path):
+    """On this rendering the strongest point near the turned face's nose is a brow or the
+    nose's side, which fits no face there, and the tip a few mm away was suppressed by it:
+    the first 4 frames were lost to searches. Its suppressed neighbours are fitted in its
+    place when no face is found."""
+    proc = run_cli("synth", "--kind", "param-turned", "--seed", "4", "--seconds", "0.6",
+                   "--no-rgb", "--quiet", "--out", "k.npz", cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
+                   cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    with RecordingReader(tmp_path / "k.npz") as r:
+        truth = r.header.truth_height_mm
+    rows = [line.split(",") for line in (tmp_path / "h.csv").read_text().splitlines()[1:]]
+    status = [row[3] for row in rows]
+    assert set(status) == {"ok"}, status
+    err = np.array([float(row[2]) for row in rows]) - truth
+    assert np.all(np.abs(err) < 4.0), np.round(err, 2)
