@@ -237,8 +237,10 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
         # or a pillow fit none, and cost nothing more).
         faces = [i for i in range(len(cands))
                  if cands[i].fit.explained >= cfg.verify.min_explained]
-        tries = [(i, alt) for i in sorted(faces, key=lambda i: -cands[i].fit.score)
-                 for alt in cands[i].alternates][:cfg.max_alternate_fits]
+        order = sorted(faces, key=lambda i: -cands[i].fit.score)
+        # Round robin: each face-shaped keeper's strongest alternate, then the next ones.
+        tries = [(i, cands[i].alternates[j]) for j in range(cfg.max_alternates) for i in order
+                 if j < len(cands[i].alternates)][:cfg.max_alternate_fits]
         for i, alt in tries:
             # The same face's roll, about: the rolls near its keeper's only (a third of a
             # search's fits).

@@ -623,6 +623,11 @@ class TipHeight:
         # A new reference: the filter starts again with it.
         self.smoother = DisplacementFilter(self.cfg.smoothing) if self.cfg.smooth else None
 
+    def resume(self) -> None:
+        """Take the track up again after frames it did not see (a dropped track's face found
+        again): the next fit starts from the last motion, not moved on at its last rate."""
+        self._rate = np.zeros(6)
+
     def radius_mm(self, z_mm: float) -> float:
         c = self.cfg
         r = c.radius_at_ref_mm * (z_mm / c.ref_depth_mm) ** 3

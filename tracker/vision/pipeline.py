@@ -24,6 +24,11 @@ class TrackerConfig:
     tip_smoothing: float = 0.5         # weight of the new tip position (the head moves slowly)
     verify_every: int = 15             # while tracking, re-fit the face every N frames
     reacquire_jump_mm: float = 6.0     # a face found again while held must be this near it
+    # A face found again while held within this of where the dropped track's tip was takes
+    # up that track's region, its reference and the tip's place, when the region still fits
+    # it (`_acquire`): a new track's place is its first frame's own tip fit, and the height
+    # would step by that fit's noise (0.2-1 mm). 0: every search starts a new track.
+    resume_mm: float = 20.0
     tip: TipHeightConfig = field(default_factory=TipHeightConfig)
 
 
@@ -84,6 +89,7 @@ class HeightTracker:
         self._anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
         self._track_ok = False
         self._tip_height = TipHeight(self.cfg.tip)
+        self._resume_uv: tuple[float, float] | None = None   # a dropped track's tip, while held
         self._held: tuple[float, float, float] | None = None   # height, z, region height
         self._last_ok_t: float | None = None
         self.debug = FrameDebug()
@@ -114,7 +120,7 @@ class HeightTracker:
                 self.counts["ok"] += 1
                 return Measurement(seq, frame.t_s, "ok", height, z, region.height_mm,
                                    tip_z_mm=fix.z_mm, **extra)
-            self._drop_track()   # jumped: whatever we follow is not the nose we had
+            self._drop_track(resumable=False)   # jumped: whatever we follow is not the nose we had
         if (self._held is not None and self._last_ok_t is not None
                 and frame.t_s - self._last_ok_t <= self.cfg.lost_after_s):
             self.counts["held"] += 1
@@ -122,6 +128,9 @@ class HeightTracker:
         self.counts["lost"] += 1
         # Lost: a head that comes back is followed wherever it is, not compared with the past.
         self._held = None
+        if self._resume_uv is not None:
+            self._resume_uv = None
+            self._tip_height.reset()
         return Measurement(seq, frame.t_s, "lost", None, None, None, **extra)
 
     def _plausible(self, height_mm: float) -> bool:
@@ -137,11 +146,17 @@ class HeightTracker:
         limit = self.cfg.nose.max_jump_mm if self._track_ok else self.cfg.reacquire_jump_mm
         return abs(height_mm - self._held[0]) <= limit
 
-    def _drop_track(self) -> None:
+    def _drop_track(self, resumable: bool = True) -> None:
+        """Search the whole frame again; the track's region is kept for a face found again
+        where it was (`resume_mm`) unless it is not `resumable` (its height jumped)."""
         self._tip = None
         self._face_score = None
         self._track_ok = False
-        self._tip_height.reset()
+        if resumable and self.cfg.resume_mm > 0 and self._tip_height.ref_h is not None:
+            self._resume_uv = self._tip_height.tip_uv
+        else:
+            self._resume_uv = None
+            self._tip_height.reset()
 
     def _acquire(self, depth: np.ndarray, dbg: FrameDebug) -> bool:
         dbg.acquired = True
@@ -157,7 +172,14 @@ class HeightTracker:
         self._misses = self._since_verify = self._failed_verify = 0
         self._smooth = False
         self._track_ok = False   # no good frame on this new track yet
-        self._tip_height.reset()
+        resume, self._resume_uv = self._resume_uv, None
+        if resume is not None and math.hypot(best.u - resume[0], best.v - resume[1]) <= (
+                self.cfg.resume_mm * self._px_per_mm(best.z_mm)):
+            # The face the dropped track followed, found again where it was: its region takes
+            # it up if it still fits (else it starts again at this frame, as a restart does).
+            self._tip_height.resume()
+        else:
+            self._tip_height.reset()
         return True
 
     def _verify(self, depth: np.ndarray, u: float, v: float, z: float) -> bool:
