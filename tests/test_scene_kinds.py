@@ -20,9 +20,10 @@ from .util import run_cli
 
 QUICK = {"supine", "seated"}
 # Kinds the tracker does not yet follow on every frame (see the README): a head turned
-# 30 deg about all three axes at once is found only on some frames. It must still never give
-# a wrong height.
-PARTIAL = {"param-turned": 0.3}
+# 30 deg about all three axes at once, beyond the face templates' poses, loses a frame here
+# and there (98.6-100 % ok on the benchmark's renderings). It must still never give a wrong
+# height.
+PARTIAL = {"param-turned": 0.9}
 
 
 def _kinds():
