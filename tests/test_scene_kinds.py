@@ -34,20 +34,26 @@ def _kinds():
         yield pytest.param(name, marks=marks, id=name)
 
 
-@pytest.mark.parametrize("kind", list(_kinds()))
-def test_scene_kind_from_the_cli(tmp_path, kind):
-    proc = run_cli("synth", "--kind", kind, "--seconds", "0.6", "--no-rgb", "--quiet",
-                   "--out", "k.npz", cwd=tmp_path, timeout=200)
+def _render_and_track(tmp_path, kind: str, *synth_args: str) -> tuple[str, list[list[str]]]:
+    """`tracker synth --kind KIND` rendered and played by `tracker --fast` from the command
+    line: the CSV's header and rows (split)."""
+    proc = run_cli("synth", "--kind", kind, *synth_args, "--no-rgb", "--quiet", "--out", "k.npz",
+                   cwd=tmp_path, timeout=200)
     assert proc.returncode == 0, proc.stderr
     proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
                    cwd=tmp_path, timeout=200)
     assert proc.returncode == 0, proc.stderr
+    lines = (tmp_path / "h.csv").read_text().splitlines()
+    return lines[0], [line.split(",") for line in lines[1:]]
+
+
+@pytest.mark.parametrize("kind", list(_kinds()))
+def test_scene_kind_from_the_cli(tmp_path, kind):
+    header, rows = _render_and_track(tmp_path, kind, "--seconds", "0.6")
     with RecordingReader(tmp_path / "k.npz") as r:
         truth = r.header.truth_height_mm
         empty = np.array([not f.depth_mm.any() for f in r.frames()])
-    lines = (tmp_path / "h.csv").read_text().splitlines()
-    assert lines[0] == "seq,t,height_mm,status,z_mm,region_height_mm"
-    rows = [line.split(",") for line in lines[1:]]
+    assert header == "seq,t,height_mm,status,z_mm,region_height_mm"
     assert len(rows) == len(empty)
     status = np.array([row[3] for row in rows])
     if kind in NO_FACE_KINDS:
@@ -77,13 +83,9 @@ def test_a_headless_torso_is_never_a_face(tmp_path, seed):
     fit's limits on these seeds (scale 0.51-0.81, score 0.59-0.72) and was then followed as
     a face. A new face must explain the surface better than a smooth blob does, and its
     relief be at least 0.7 of the templates'."""
-    proc = run_cli("synth", "--kind", "shoulders-alone", "--seed", str(seed), "--seconds", "0.5",
-                   "--no-rgb", "--quiet", "--out", "k.npz", cwd=tmp_path, timeout=200)
-    assert proc.returncode == 0, proc.stderr
-    proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
-                   cwd=tmp_path, timeout=200)
-    assert proc.returncode == 0, proc.stderr
-    status = [line.split(",")[3] for line in (tmp_path / "h.csv").read_text().splitlines()[1:]]
+    _, rows = _render_and_track(tmp_path, "shoulders-alone", "--seed", str(seed),
+                                "--seconds", "0.5")
+    status = [row[3] for row in rows]
     assert status and set(status) == {"lost"}, status
 
 
@@ -93,15 +95,9 @@ def test_a_face_turned_30_deg_about_every_axis_is_found_at_once(tmp_path):
     nose's side, which fits no face there, and the tip a few mm away was suppressed by it:
     the first 4 frames were lost to searches. Its suppressed neighbours are fitted in its
     place when no face is found."""
-    proc = run_cli("synth", "--kind", "param-turned", "--seed", "4", "--seconds", "0.6",
-                   "--no-rgb", "--quiet", "--out", "k.npz", cwd=tmp_path, timeout=200)
-    assert proc.returncode == 0, proc.stderr
-    proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
-                   cwd=tmp_path, timeout=200)
-    assert proc.returncode == 0, proc.stderr
+    _, rows = _render_and_track(tmp_path, "param-turned", "--seed", "4", "--seconds", "0.6")
     with RecordingReader(tmp_path / "k.npz") as r:
         truth = r.header.truth_height_mm
-    rows = [line.split(",") for line in (tmp_path / "h.csv").read_text().splitlines()[1:]]
     status = [row[3] for row in rows]
     assert set(status) == {"ok"}, status
     err = np.array([float(row[2]) for row in rows]) - truth

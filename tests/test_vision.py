@@ -178,4 +178,5 @@ def test_a_face_found_again_while_held_goes_on_at_the_same_height(seed):
     assert status[:30] == ["ok"] * 30 and status[30:35] == ["held"] * 5, status
     assert status[35:] == ["ok"] * 5, status
     before = np.mean(heights[20:30])
-    assert np.abs(np.array(heights[35:]) - before).max() < 0.25, np.round(np.array(heights[35:]) - before, 3)
+    step = np.array(heights[35:]) - before
+    assert np.abs(step).max() < 0.25, np.round(step, 3)
