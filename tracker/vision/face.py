@@ -231,14 +231,14 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
     if cands and not any(c.fit.accepted for c in cands):
         # On a face turned 30 deg the strongest point near the nose may be a brow, a cheek
         # or the nose's side, and the tip a few mm away was suppressed by it: with no face
-        # found, the suppressed points are tried in their keepers' places, the best-scored
-        # keepers' first, up to `max_alternate_fits` fits.
-        # Only around a refused keeper whose surroundings fit a face's shape (a hand, a ball
-        # or a pillow fit none, and cost nothing more).
+        # found, the suppressed points are tried in their keepers' places, up to
+        # `max_alternate_fits` fits, and only around keepers whose surroundings fit a face's
+        # shape (a hand, a ball or a pillow fit none, and cost nothing more). Round robin:
+        # each such keeper's strongest alternate, the best-scored keeper's first, then the
+        # next ones.
         faces = [i for i in range(len(cands))
                  if cands[i].fit.explained >= cfg.verify.min_explained]
         order = sorted(faces, key=lambda i: -cands[i].fit.score)
-        # Round robin: each face-shaped keeper's strongest alternate, then the next ones.
         tries = [(i, cands[i].alternates[j]) for j in range(cfg.max_alternates) for i in order
                  if j < len(cands[i].alternates)][:cfg.max_alternate_fits]
         for i, alt in tries:

@@ -120,7 +120,8 @@ class HeightTracker:
                 self.counts["ok"] += 1
                 return Measurement(seq, frame.t_s, "ok", height, z, region.height_mm,
                                    tip_z_mm=fix.z_mm, **extra)
-            self._drop_track(resumable=False)   # jumped: whatever we follow is not the nose we had
+            # Jumped: whatever we follow is not the nose we had (nor is its region).
+            self._drop_track(resumable=False)
         if (self._held is not None and self._last_ok_t is not None
                 and frame.t_s - self._last_ok_t <= self.cfg.lost_after_s):
             self.counts["held"] += 1
