@@ -157,24 +157,24 @@ def test_tip_height_follows_a_nod_of_a_real_head():
     assert worst[False] > 0.8, worst   # the scene does show what the fit is for
 
 
-@pytest.mark.timeout(120)
-@pytest.mark.parametrize("seed", [3, 6])
-def test_a_face_found_again_while_held_goes_on_at_the_same_height(seed):
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("seed", [4, 8])
+def test_a_face_found_again_while_held_goes_on_at_the_same_height(tmp_path, seed):
     """A still seated head (0.85 m), 5 empty frames (the track is dropped after 3), then the
-    head again: the search finds it where it was, and its region's reference and the tip's
-    place, averaged over the first second, are taken up again. A new track's place would be
-    its first frame's own tip fit: 0.7-0.8 mm off on these seeds."""
-    from tracker.synth import HeadPose, KinectRig
-    rig = KinectRig(face="scan", scene="seated", camera_distance_mm=850.0, clip_mm=1100.0,
-                    seed=seed)
-    tr = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "test"))
-    zero = np.zeros((480, 640), np.uint16)
-    heights, status = [], []
-    for i in range(40):
-        depth = zero if 30 <= i < 35 else rig.render(HeadPose(), colour=False)[0]
-        m = tr.process(Frame(i, i / 30, depth))
-        heights.append(m.height_mm)
-        status.append(m.status)
+    head again, played from the command line: the search finds it where it was, and its
+    region's reference and the tip's place, averaged over the first second, are taken up
+    again. A new track's place would be its first frame's own tip fit: 1.4-1.8 mm off on
+    these seeds."""
+    from .util import run_cli, write_rig_recording
+    write_rig_recording(tmp_path / "k.npz", 40, zero_frames=range(30, 35), rgb=False,
+                        face="scan", scene="seated", camera_distance_mm=850.0, clip_mm=1100.0,
+                        seed=seed)
+    proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
+                   cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    rows = [line.split(",") for line in (tmp_path / "h.csv").read_text().splitlines()[1:]]
+    status = [row[3] for row in rows]
+    heights = [float(row[2]) for row in rows]
     assert status[:30] == ["ok"] * 30 and status[30:35] == ["held"] * 5, status
     assert status[35:] == ["ok"] * 5, status
     before = np.mean(heights[20:30])

@@ -27,7 +27,8 @@ class TrackerConfig:
     # A face found again while held within this of where the dropped track's tip was takes
     # up that track's region, its reference and the tip's place, when the region still fits
     # it (`_acquire`): a new track's place is its first frame's own tip fit, and the height
-    # would step by that fit's noise (0.2-1 mm). 0: every search starts a new track.
+    # would step by that fit's noise (up to 1.8 mm on a seated head at 0.85 m). 0: every
+    # search starts a new track.
     resume_mm: float = 20.0
     tip: TipHeightConfig = field(default_factory=TipHeightConfig)
 
@@ -89,7 +90,8 @@ class HeightTracker:
         self._anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
         self._track_ok = False
         self._tip_height = TipHeight(self.cfg.tip)
-        self._resume_uv: tuple[float, float] | None = None   # a dropped track's tip, while held
+        # A dropped track's region, kept while held for its face found again (`resume_mm`).
+        self._resumable = False
         self._held: tuple[float, float, float] | None = None   # height, z, region height
         self._last_ok_t: float | None = None
         self.debug = FrameDebug()
@@ -129,8 +131,8 @@ class HeightTracker:
         self.counts["lost"] += 1
         # Lost: a head that comes back is followed wherever it is, not compared with the past.
         self._held = None
-        if self._resume_uv is not None:
-            self._resume_uv = None
+        if self._resumable:
+            self._resumable = False
             self._tip_height.reset()
         return Measurement(seq, frame.t_s, "lost", None, None, None, **extra)
 
@@ -153,10 +155,9 @@ class HeightTracker:
         self._tip = None
         self._face_score = None
         self._track_ok = False
-        if resumable and self.cfg.resume_mm > 0 and self._tip_height.ref_h is not None:
-            self._resume_uv = self._tip_height.tip_uv
-        else:
-            self._resume_uv = None
+        self._resumable = (resumable and self.cfg.resume_mm > 0
+                           and self._tip_height.ref_h is not None)
+        if not self._resumable:
             self._tip_height.reset()
 
     def _acquire(self, depth: np.ndarray, dbg: FrameDebug) -> bool:
@@ -173,8 +174,10 @@ class HeightTracker:
         self._misses = self._since_verify = self._failed_verify = 0
         self._smooth = False
         self._track_ok = False   # no good frame on this new track yet
-        resume, self._resume_uv = self._resume_uv, None
-        if resume is not None and math.hypot(best.u - resume[0], best.v - resume[1]) <= (
+        resumable, self._resumable = self._resumable, False
+        # (The dropped track's tip is where its region last put it: it is not updated since.)
+        last = self._tip_height.tip_uv
+        if resumable and math.hypot(best.u - last[0], best.v - last[1]) <= (
                 self.cfg.resume_mm * self._px_per_mm(best.z_mm)):
             # The face the dropped track followed, found again where it was: its region takes
             # it up if it still fits (else it starts again at this frame, as a restart does).
