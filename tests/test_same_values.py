@@ -161,6 +161,22 @@ def test_solve_is_numpys_bit_for_bit_and_refuses_a_singular_system():
         template._solve(np.zeros((5, 5)), np.ones(5))
 
 
+def test_the_coarse_passs_cholesky_solves_what_numpy_solves():
+    """`template._solve_spd5` (every (roll, size, template) system of the coarse pass at once,
+    elementwise) gives np.linalg.solve's answer to float64 rounding, and y = L^-1 h with
+    |y|^2 = p'h (what the residual is taken from)."""
+    rng = np.random.default_rng(12)
+    x = rng.normal(size=(40, 30, 200, 5))
+    x[rng.random(x.shape[:-1]) < 0.4] = 0.0          # unknown samples: rows of zeros
+    g = np.einsum("...ni,...nj->...ij", x, x)
+    h = rng.normal(size=(40, 30, 5)) * 50.0
+    p, y = template._solve_spd5([[g[..., i, j] for j in range(5)] for i in range(5)],
+                                [h[..., i] for i in range(5)], 1e-3)
+    want = np.linalg.solve(g + 1e-3 * np.eye(5), h[..., None])[..., 0]
+    np.testing.assert_allclose(np.stack(p, -1), want, rtol=1e-9, atol=1e-9)
+    np.testing.assert_allclose(sum(yi * yi for yi in y), (want * h).sum(-1), rtol=1e-9)
+
+
 def test_coarse_fit_of_nan_holes_is_the_nan_to_num_one():
     """The NaN-only fast path of `_coarse_fit` gives what np.nan_to_num gives (the path a
     float64 or infinite observation takes), bit for bit."""

@@ -102,3 +102,38 @@ def test_a_face_turned_30_deg_about_every_axis_is_found_at_once(tmp_path):
     assert set(status) == {"ok"}, status
     err = np.array([float(row[2]) for row in rows]) - truth
     assert np.all(np.abs(err) < 4.0), np.round(err, 2)
+
+
+# Random faces on which the templates at one size and 30 deg roll steps found no face in any
+# frame (a fresh-start sweep of 100 scenes lost 27 of 200 frames): smaller heads than the
+# templates', pitched up 19-23 deg and rolled 7-15 deg, seated; a small head under a blanket.
+OTHER_SIZES = {
+    "seated-134mm-pitch23-roll-7-tilt4": ["--scene", "seated", "--face", "scan", "--face-width-mm", "134.8",
+                                          "--camera-distance-mm", "833", "--clip-mm", "1143",
+                                          "--head-pitch-deg", "23.5", "--head-yaw-deg", "3",
+                                          "--head-roll-deg", "-6.8", "--tilt-deg", "4.1"],
+    "seated-141mm-pitch19-roll-15": ["--scene", "seated", "--face", "scan", "--face-width-mm", "141.4",
+                                     "--camera-distance-mm", "804", "--clip-mm", "1106",
+                                     "--head-pitch-deg", "19.2", "--head-yaw-deg", "2.1",
+                                     "--head-roll-deg", "-14.6", "--tilt-deg", "0.8"],
+    "supine-132mm-blanket-roll-8": ["--face", "scan", "--face-width-mm", "131.7", "--blanket",
+                                    "--camera-distance-mm", "674", "--head-roll-deg", "-7.9",
+                                    "--tilt-deg", "1.8"],
+}
+
+
+@pytest.mark.timeout(240)
+@pytest.mark.parametrize("name", list(OTHER_SIZES))
+def test_faces_of_other_sizes_pitched_and_rolled_are_found_at_once(tmp_path, name):
+    """The templates are fitted at three sizes and every 15 deg of roll: each of these
+    faces is found on its first frame and followed on every frame, at the tip's height."""
+    _, rows = _render_and_track(tmp_path, "supine", *OTHER_SIZES[name], "--motion", "still",
+                                "--seconds", "0.6")
+    with RecordingReader(tmp_path / "k.npz") as r:
+        truth = r.header.truth_height_mm
+        empty = np.array([not f.depth_mm.any() for f in r.frames()])
+    status = np.array([row[3] for row in rows])
+    assert np.all(status[~empty] == "ok"), status
+    ok = status == "ok"
+    err = np.array([float(row[2]) for row in np.array(rows, dtype=object)[ok]]) - truth[ok]
+    assert np.all(np.abs(err) < 2.5), np.round(err, 2)

@@ -43,10 +43,11 @@ class VerifyConfig:
     good_score: float = 0.8           # ... and one that needs no second opinion
     trim_mm: float = 6.0              # residuals beyond max(this, 3 robust sigmas) are outliers
     roll_step_deg: float = 30.0       # coarse roll steps (the robust fit tries +-half a step)
-    # The template's relief may be scaled between these. Every face kind's accepted fits
+    # The template's relief may be scaled between these (against its relief at the fitted
+    # size: `FaceFit.scale / FaceFit.size`). Every face kind's accepted fits
     # scale 0.89-1.72 (faces 130-165 mm wide, supine and seated, still and moving); a seated
     # torso's rounded front at the lower image edge (no head) fitted a face at 0.5-0.8, and
-    # once accepted at 0.51 was followed as a face for 3 s (see also `min_over_quadric`).
+    # once accepted at 0.51 was followed as a face for 3 s (see also `FaceConfig.min_new_evidence`).
     min_scale: float = 0.7
     max_scale: float = 2.0
     # ... and its nose's: the templates' noses stand ~20 mm out, a real one 12-30 mm; a brow
@@ -57,6 +58,8 @@ class VerifyConfig:
     # stand in front of the candidate has its nose elsewhere: the candidate is a cheek or chin.
     min_offset_mm: float = -5.0
     max_offset_mm: float = 10.0
+    # Every template is also fitted at these sizes in the image plane (`FaceConfig.wide`).
+    sizes: tuple[float, ...] = ()
 
 
 @dataclass
@@ -132,19 +135,21 @@ class FaceFit:
     # anterior point along it.
     anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
     explained_quadric: float = float("nan")   # 1 - SSR(face) / SSR(a quadric: a smooth blob)
+    size: float = 1.0        # the face's size in the image plane against the template's
 
 
 def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
             fy: float, xy_mm: np.ndarray, rolls_rad: np.ndarray,
-            origin: tuple[int, int] = (0, 0)) -> np.ndarray:
-    """Depth (R, N) at the template grid rotated by each roll, NaN where unknown or outside.
+            origin: tuple[int, int] = (0, 0), size: float = 1.0) -> np.ndarray:
+    """Depth (R, N) at the template grid rotated by each roll (and scaled by `size`), NaN
+    where unknown or outside.
 
     Image v points down while the template's y points to the crown, hence the minus sign.
     """
     c, s = np.cos(rolls_rad)[:, None], np.sin(rolls_rad)[:, None]
     x, y = xy_mm[None, :, 0], xy_mm[None, :, 1]
-    du = (c * x - s * y) * (fx / z_c)
-    dv = -(s * x + c * y) * (fy / z_c)
+    du = (c * x - s * y) * (fx * size / z_c)
+    dv = -(s * x + c * y) * (fy * size / z_c)
     iu = np.rint((u - origin[0] + du) / step).astype(np.int64)
     iv = np.rint((v - origin[1] + dv) / step).astype(np.int64)
     hh, ww = z_map.shape
@@ -173,7 +178,6 @@ def _coarse_design(templ: np.ndarray, nose: np.ndarray, xy_mm: np.ndarray) -> tu
 
 
 _COARSE: dict[tuple[int, int, int], tuple] = {}
-_RIDGE5_F32 = np.eye(5, dtype=np.float32) * np.float32(1e-3)
 
 
 def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, nose: np.ndarray, xy_mm: np.ndarray):
@@ -190,27 +194,61 @@ def _coarse_fit(obs_rel: np.ndarray, templ: np.ndarray, nose: np.ndarray, xy_mm:
         o = np.where(known, obs_rel, np.float32(0.0))   # NaN only: nan_to_num's values
     else:
         o = np.nan_to_num(obs_rel).astype(np.float32)
-    r_, m_ = len(o), len(t_basis[0])
-    # Unknowns (k, k_n, a, b, c); basis columns tf, tn, 1, x, y.
-    g = np.empty((r_, m_, 5, 5), np.float32)
-    h = np.empty((r_, m_, 5), np.float32)
+    # Unknowns (k, k_n, a, b, c); basis columns tf, tn, 1, x, y. The normal equations as
+    # 15 + 5 arrays (R, M), solved all at once (`_solve_spd5`).
+    g = [[None] * 5 for _ in range(5)]
+    h = [None] * 5
     for i in range(2):
         for j in range(i, 2):
-            g[:, :, i, j] = g[:, :, j, i] = ko @ tt[i, j]
-        h[:, :, i] = o @ t_basis[i].T
+            g[j][i] = ko @ tt[i, j]
+        h[i] = o @ t_basis[i].T
         for j in range(3):
-            g[:, :, i, j + 2] = g[:, :, j + 2, i] = (ko * a_mat[:, j]) @ t_basis[i].T
+            g[j + 2][i] = (ko * a_mat[:, j]) @ t_basis[i].T
     for i in range(3):
         ai = a_mat[:, i]
         for j in range(i, 3):
-            g[:, :, i + 2, j + 2] = g[:, :, j + 2, i + 2] = (ko * aa[i, j]) @ kt.T
-        h[:, :, i + 2] = (o * ai) @ kt.T
+            g[j + 2][i + 2] = (ko * aa[i, j]) @ kt.T
+        h[i + 2] = (o * ai) @ kt.T
     yy = (o * o) @ kt.T
-    g += _RIDGE5_F32
-    p = _solve(g, h[..., None])[..., 0]
-    n_used = g[:, :, 2, 2]
-    ssr = np.maximum(yy - np.einsum("rmi,rmi->rm", p, h), 0.0)
-    return ssr / np.maximum(n_used, 1.0), n_used, p[..., 0], p[..., 1]
+    n_used = g[2][2]
+    p, y = _solve_spd5(g, h, 1e-3)
+    # The residual of the least-squares fit: y'y - p'h, and p'h = |L^-1 h|^2.
+    ssr = np.maximum(yy - sum(yi * yi for yi in y), 0.0)
+    return ssr / np.maximum(n_used, 1.0), n_used, p[0], p[1]
+
+
+def _solve_spd5(g: list, h: list, ridge: float) -> tuple[list, list]:
+    """Solve (G + ridge I) p = h for many symmetric positive definite 5 x 5 G at once, G's
+    lower triangle given as arrays g[i][j] (i >= j) and h as 5 arrays of one shape, by
+    Cholesky G = L L' in float64: p, and y = L^-1 h. Elementwise on whole arrays, several
+    times faster than a batched np.linalg.solve on (..., 5, 5)."""
+    n = 5
+    lo = [[None] * n for _ in range(n)]
+    inv = [None] * n
+    for j in range(n):
+        d = g[j][j].astype(np.float64) + ridge
+        for k in range(j):
+            d = d - lo[j][k] * lo[j][k]
+        # A Gram matrix plus the ridge: positive, but for rounding on an all-unknown row.
+        inv[j] = 1.0 / np.sqrt(np.maximum(d, ridge))
+        for i in range(j + 1, n):
+            e = g[i][j].astype(np.float64)
+            for k in range(j):
+                e = e - lo[i][k] * lo[j][k]
+            lo[i][j] = e * inv[j]
+    y = [None] * n
+    for i in range(n):
+        e = h[i].astype(np.float64)
+        for k in range(i):
+            e = e - lo[i][k] * y[k]
+        y[i] = e * inv[i]
+    p = [None] * n
+    for i in reversed(range(n)):
+        e = y[i]
+        for k in range(i + 1, n):
+            e = e - lo[k][i] * p[k]
+        p[i] = e * inv[i]
+    return p, y
 
 
 def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
@@ -272,12 +310,18 @@ def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx
     if rolls_deg is None:
         rolls_deg = np.arange(0.0, 360.0, cfg.roll_step_deg)
     rolls = np.radians(rolls_deg)
-    obs = _sample(z_map, step, u, v, z_c, fx, fy, coarse.xy_mm, rolls, origin) - np.float32(z_c)
+    sizes = (1.0,) + tuple(cfg.sizes)
+    # Every roll at every size, as rows: row r is roll r % R at size r // R.
+    obs = np.concatenate([_sample(z_map, step, u, v, z_c, fx, fy, coarse.xy_mm, rolls, origin, sz)
+                          for sz in sizes]) - np.float32(z_c)
     obs[~(np.abs(obs) < 2.0 * MAX_TEMPLATE_DEPTH_MM)] = np.nan
     msr, n_used, scale, nose = _coarse_fit(obs, coarse.depth_mm, coarse.nose_mm, coarse.xy_mm)
     n_templ = np.isfinite(coarse.depth_mm).sum(-1)[None, :]
     cover = n_used / np.maximum(n_templ, 1)
-    good = (cover >= cfg.min_coverage) & (scale >= cfg.min_scale) & (scale <= cfg.max_scale)
+    # The relief against the template's at the row's size (a face smaller by s is shallower
+    # by s as well).
+    relief = scale / np.repeat(np.asarray(sizes, np.float32), len(rolls))[:, None]
+    good = (cover >= cfg.min_coverage) & (relief >= cfg.min_scale) & (relief <= cfg.max_scale)
     good &= (nose >= cfg.min_nose_scale) & (nose <= cfg.max_nose_scale)
     # Far from any face already without trimming: not worth a robust fit.
     good &= msr <= (2.5 * cfg.max_rms_mm) ** 2
@@ -289,21 +333,24 @@ def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx
     def better(fit: FaceFit) -> bool:
         return (fit.accepted, fit.score) > (best.accepted, best.score) or np.isnan(best.rms_mm)
 
-    # The coarse pass is not robust: the best three (roll, template) pairs are fitted robustly,
+    # The coarse pass is not robust: the best three (roll, size, template) are fitted robustly,
     # and the winner again half a roll step either side (the coarse roll steps are wide).
+    n_r = len(rolls)
     for flat in order:
         r, m = np.unravel_index(int(flat), rank.shape)
         if not np.isfinite(rank[r, m]):
             break
-        fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, int(m), float(rolls[r]), cfg, origin)
+        roll, size = float(rolls[r % n_r]), sizes[r // n_r]
+        fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, int(m), roll, cfg, origin, size)
         if better(fit):
-            best, best_rm = fit, (float(rolls[r]), int(m))
+            best, best_rm = fit, (roll, int(m), size)
         if best.accepted and best.score >= cfg.good_score:
             break   # a clear face: the other coarse picks cannot change the verdict
     if best_rm is not None and not (best.accepted and best.score >= cfg.good_score):
         half = np.radians(cfg.roll_step_deg) / 2
         for roll in (best_rm[0] - half, best_rm[0] + half):
-            fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, best_rm[1], roll, cfg, origin)
+            fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, best_rm[1], roll, cfg,
+                              origin, best_rm[2])
             if better(fit):
                 best = fit
     return best
@@ -341,10 +388,9 @@ def _design_of(full: FaceTemplates, m: int) -> tuple[np.ndarray, int, np.ndarray
 
 
 def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, roll: float,
-                cfg: VerifyConfig, origin) -> FaceFit:
-    templ = full.depth_mm[m]
+                cfg: VerifyConfig, origin, size: float = 1.0) -> FaceFit:
     obs = _sample(z_map, step, u, v, z_c, fx, fy, full.xy_mm, np.array([roll]),
-                  origin)[0] - np.float32(z_c)
+                  origin, size)[0] - np.float32(z_c)
     templ_known, n_templ, a_all, i0 = _design_of(full, m)
     known = templ_known & np.isfinite(obs)
     n_known = known.sum()
@@ -388,13 +434,13 @@ def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, rol
     score = max(0.0, explained) * min(1.0, coverage / 0.8) * float(np.exp(-(rms / 6.0) ** 2))
     accepted = (coverage >= cfg.min_coverage and rms <= cfg.max_rms_mm
                 and explained >= cfg.min_explained and score >= cfg.min_score
-                and cfg.min_scale <= scale <= cfg.max_scale
+                and cfg.min_scale <= scale / size <= cfg.max_scale
                 and cfg.min_nose_scale <= nose <= cfg.max_nose_scale
                 and cfg.min_offset_mm <= offset <= cfg.max_offset_mm)
     return FaceFit(score, accepted, coverage, rms, explained, float(np.degrees(roll)),
                    full.names[m], offset, scale, nose,
                    _anterior(full.names[m], roll, float(p[3]) / 50.0, float(p[4]) / 50.0),
-                   explained_quadric)
+                   explained_quadric, size)
 
 
 def _anterior(name: str, roll: float, slope_x: float, slope_y: float) -> tuple[float, float, float]:
