@@ -32,8 +32,9 @@ class FaceConfig:
     max_candidates: int = 6            # the strongest few are verified by the face fit
     max_alternates: int = 3            # ... and of each, its strongest suppressed neighbours,
     max_alternate_fits: int = 4        # ... of which this many are fitted when no face is found
-    # A new face's score plus how much more than a smooth blob it explains (`_new_face_fit`).
-    min_new_evidence: float = 0.95
+    min_over_quadric: float = -0.3     # a new face explains about as much as a smooth blob, or more
+    # ... and one found by the wide pass (below), its score plus that (`_new_face_fit`).
+    min_wide_evidence: float = 0.95
     depth_noise_at_1m_mm: float = 1.6  # Kinect v1: one depth reading's sigma at 1 m (grows as Z^2)
     noise_sigmas: float = 3.0          # a nose stands out of its ring by this many of them
     head_radius_mm: float = 90.0       # half the face box shown in the view, and a face's reach
@@ -45,6 +46,10 @@ class FaceConfig:
     # the templates' 145-150) and a face's features lie 20-45 mm behind its tip.
     wide: VerifyConfig = field(default_factory=lambda: VerifyConfig(roll_step_deg=15.0,
                                                                     sizes=(0.9, 1.1)))
+    # ... at candidates whose first fit explains this much beyond a plane: the true tips that
+    # only the wide pass found explained 0.54-0.9 at the first (one, 0.17, of 79); of a hand
+    # alone's, a fist's and a bare pillow's candidates 0-20 % reach 0.5.
+    wide_from: float = 0.5
 
 
 @dataclass(frozen=True)
@@ -260,9 +265,13 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
     if cands and not any(c.fit.accepted for c in cands):
         # Still none: a face of another size, or rolled between the coarse steps (a head
         # smaller than the templates', pitched up 20 deg and rolled 10, fits them at 4-6 mm
-        # RMS). The wide pass costs about 1.5 times the first.
+        # RMS). Only where the first fit found something of a face's shape (`wide_from`): a
+        # hand, a fist or a pillow mostly fit none, and the wide pass costs about 1.5 times
+        # the first.
         for c in cands:
-            fit = _new_face_fit(z, s, c, k, cfg, origin, verify=cfg.wide)
+            if not c.fit.explained >= cfg.wide_from:
+                continue
+            fit = _new_face_fit(z, s, c, k, cfg, origin, wide=True)
             if fit.accepted or fit.score > c.fit.score:
                 c.fit = fit
     _not_behind(cands, k, cfg)
@@ -272,21 +281,29 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
 
 def _new_face_fit(z: np.ndarray, s: int, c: Candidate, k: Intrinsics, cfg: FaceConfig,
                   origin: tuple[int, int], rolls_deg: np.ndarray | None = None,
-                  verify: VerifyConfig | None = None) -> FaceFit:
-    """The face fit at a candidate for a new track: refused, too, unless its score and its
-    `explained_quadric` (1 - SSR(face) / SSR(a quadric: a smooth blob)) add up to
-    `min_new_evidence`: a weak fit must at least be clearly more than a blob.
+                  wide: bool = False) -> FaceFit:
+    """The face fit at a candidate for a new track: refused, too, where a smooth blob (a
+    quadric) explains the surface clearly better than the face does (`min_over_quadric`);
+    in the `wide` pass, unless its score and its `explained_quadric` add up to
+    `min_wide_evidence`.
 
-    A face's nose, eye sockets and mouth are what no quadric has. Over 400 fresh-start frames
-    of random faces (scanned and parametric, 130-165 mm, noses 12-30 mm, pitch, yaw and roll
-    up to 30 deg, supine and seated, 600-1000 mm, hands and blankets) every fit at the true
-    tip in its true pose added up to 1.07 or more (0.73 once: an upside-down fit); a headless
-    seated torso's rounded front, which fits a sideways face at 0.55-0.72, to 0.83 or less,
-    and 93 % of the chins and brows that fit a face to under 0.95. A track already followed
-    is re-checked without this (a 30 deg-turned face's re-checks come near 0)."""
-    fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, verify or cfg.verify,
+    A face's nose, eye sockets and mouth are what no quadric has: a face's fit explains most
+    of the quadric's residual (1 - SSR(face) / SSR(quadric) is 0.4-0.9 on nearly every fit of
+    every face kind; the worst seen, -0.16, a small-nosed face's first frame), while a
+    seated torso's rounded front at the lower image edge, which passed the face's own limits
+    in 5 of 64 frames of 16 renderings, fitted at -0.02 to -0.76 (those above -0.3 have a
+    relief under 0.7 of the templates': `VerifyConfig.min_scale`). The wide pass's sizes and
+    rolls fit that torso as a sideways face at scores of 0.55-0.72 and q up to 0.25, so it
+    asks more: over 400 fresh-start frames of random faces (scanned and parametric, 130-165
+    mm, noses 12-30 mm, pitch, yaw and roll up to 30 deg, supine and seated, 600-1000 mm,
+    hands and blankets) every wide fit at the true tip in its true pose scored score + q of
+    1.07 or more (0.73 once: an upside-down fit), the torso's 0.83 or less, and 93 % of the
+    chins and brows that fitted a face under 0.95. A track already followed is re-checked
+    without either rule (a 30 deg-turned face's re-checks come near 0)."""
+    fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, cfg.wide if wide else cfg.verify,
                       rolls_deg=rolls_deg, origin=origin)
-    if fit.accepted and not fit.score + fit.explained_quadric >= cfg.min_new_evidence:
+    if fit.accepted and not (fit.score + fit.explained_quadric >= cfg.min_wide_evidence if wide
+                             else fit.explained_quadric >= cfg.min_over_quadric):
         fit.accepted = False
     return fit
 

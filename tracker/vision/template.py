@@ -47,7 +47,7 @@ class VerifyConfig:
     # size: `FaceFit.scale / FaceFit.size`). Every face kind's accepted fits
     # scale 0.89-1.72 (faces 130-165 mm wide, supine and seated, still and moving); a seated
     # torso's rounded front at the lower image edge (no head) fitted a face at 0.5-0.8, and
-    # once accepted at 0.51 was followed as a face for 3 s (see also `FaceConfig.min_new_evidence`).
+    # once accepted at 0.51 was followed as a face for 3 s (see also `FaceConfig.min_over_quadric`).
     min_scale: float = 0.7
     max_scale: float = 2.0
     # ... and its nose's: the templates' noses stand ~20 mm out, a real one 12-30 mm; a brow
