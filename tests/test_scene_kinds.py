@@ -137,3 +137,27 @@ def test_faces_of_other_sizes_pitched_and_rolled_are_found_at_once(tmp_path, nam
     ok = status == "ok"
     err = np.array([float(row[2]) for row in np.array(rows, dtype=object)[ok]]) - truth[ok]
     assert np.all(np.abs(err) < 2.5), np.round(err, 2)
+
+
+@pytest.mark.timeout(240)
+def test_a_torso_fitted_weakly_as_a_face_does_not_win_over_the_head(tmp_path):
+    """On this seated scene's first frame the torso's front, 225 mm below the nose, fitted a
+    sideways face at a score of 0.60, and the head's own tip only 0.50 at the templates' size:
+    the first height was 236 mm off. With no clear face the wide pass fits every candidate
+    again (the tip at 0.76), and the best fit of both passes wins."""
+    from .util import write_rig_recording
+    # (The scene of benchmarks/bench_acquisition.py's random_scene(404), exactly.)
+    write_rig_recording(tmp_path / "k.npz", 3, rgb=False, seed=404, scene="seated", face="scan",
+                        face_width_mm=133.23249662947399, camera_distance_mm=798.7770582148504,
+                        clip_mm=1074.558166127422, head_pitch_deg=17.93997668530075,
+                        head_yaw_deg=-12.754322545561514, head_roll_deg=14.559610519172931,
+                        tilt_deg=2.1289064696844404)
+    proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
+                   cwd=tmp_path, timeout=200)
+    assert proc.returncode == 0, proc.stderr
+    rows = [line.split(",") for line in (tmp_path / "h.csv").read_text().splitlines()[1:]]
+    with RecordingReader(tmp_path / "k.npz") as r:
+        truth = r.header.truth_height_mm
+    assert [row[3] for row in rows] == ["ok"] * 3, rows
+    err = np.array([float(row[2]) for row in rows]) - truth
+    assert np.all(np.abs(err) < 2.5), np.round(err, 2)

@@ -41,9 +41,10 @@ class FaceConfig:
     max_ahead_mm: float = 5.0          # no candidate of the same face stands further forward
     coarse_step: int = 2               # detection runs on every 2nd pixel
     verify: VerifyConfig = field(default_factory=VerifyConfig)
-    # When no candidate is a face at the templates' size in 30 deg roll steps, every candidate
-    # is fitted again at three sizes in 15 deg steps: head breadths differ (130-165 mm against
-    # the templates' 145-150) and a face's features lie 20-45 mm behind its tip.
+    # When no candidate is clearly a face (`VerifyConfig.good_score`) at the templates' size
+    # in 30 deg roll steps, every candidate is fitted again at three sizes in 15 deg steps:
+    # head breadths differ (130-165 mm against the templates' 145-150) and a face's features
+    # lie 20-45 mm behind its tip.
     wide: VerifyConfig = field(default_factory=lambda: VerifyConfig(roll_step_deg=15.0,
                                                                     sizes=(0.9, 1.1)))
     # ... at candidates whose first fit explains this much beyond a plane: the true tips that
@@ -262,17 +263,19 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
             if alt.fit.accepted:
                 cands[i] = alt
                 break
-    if cands and not any(c.fit.accepted for c in cands):
-        # Still none: a face of another size, or rolled between the coarse steps (a head
+    if cands and not any(c.fit.accepted and c.fit.score >= cfg.verify.good_score for c in cands):
+        # No clear face: a face of another size, or rolled between the coarse steps (a head
         # smaller than the templates', pitched up 20 deg and rolled 10, fits them at 4-6 mm
-        # RMS). Only where the first fit found something of a face's shape (`wide_from`): a
-        # hand, a fist or a pillow mostly fit none, and the wide pass costs about 1.5 times
-        # the first.
+        # RMS), so every candidate is fitted again wide and the best fit wins (a seated
+        # torso's front once fitted a sideways face at 0.60 in the first pass while that
+        # head's own tip, fitted at 0.50 there, fits at 0.74 and more). Only where the first
+        # fit found something of a face's shape (`wide_from`): a hand, a fist or a pillow
+        # mostly fit none, and the wide pass costs about 1.5 times the first.
         for c in cands:
             if not c.fit.explained >= cfg.wide_from:
                 continue
             fit = _new_face_fit(z, s, c, k, cfg, origin, wide=True)
-            if fit.accepted or fit.score > c.fit.score:
+            if (fit.accepted, fit.score) > (c.fit.accepted, c.fit.score):
                 c.fit = fit
     _not_behind(cands, k, cfg)
     cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
