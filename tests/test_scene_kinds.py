@@ -40,6 +40,12 @@ def _render_and_track(tmp_path, kind: str, *synth_args: str) -> tuple[str, list[
     proc = run_cli("synth", "--kind", kind, *synth_args, "--no-rgb", "--quiet", "--out", "k.npz",
                    cwd=tmp_path, timeout=200)
     assert proc.returncode == 0, proc.stderr
+    return _track(tmp_path)
+
+
+def _track(tmp_path) -> tuple[str, list[list[str]]]:
+    """`k.npz` in tmp_path played by `tracker --fast` from the command line: the CSV's header
+    and rows (split)."""
     proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
                    cwd=tmp_path, timeout=200)
     assert proc.returncode == 0, proc.stderr
@@ -152,10 +158,7 @@ def test_a_torso_fitted_weakly_as_a_face_does_not_win_over_the_head(tmp_path):
                         clip_mm=1074.558166127422, head_pitch_deg=17.93997668530075,
                         head_yaw_deg=-12.754322545561514, head_roll_deg=14.559610519172931,
                         tilt_deg=2.1289064696844404)
-    proc = run_cli("--source", "k.npz", "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
-                   cwd=tmp_path, timeout=200)
-    assert proc.returncode == 0, proc.stderr
-    rows = [line.split(",") for line in (tmp_path / "h.csv").read_text().splitlines()[1:]]
+    _, rows = _track(tmp_path)
     with RecordingReader(tmp_path / "k.npz") as r:
         truth = r.header.truth_height_mm
     assert [row[3] for row in rows] == ["ok"] * 3, rows
