@@ -13,29 +13,20 @@ def _bits(x: float) -> bytes:
 
 
 @pytest.mark.parametrize("n", [1, 2, 3, 10, 11, 288, 289])
-def test_median_is_numpys_bit_for_bit(n):
+def test_row_medians_are_numpys_bit_for_bit(n):
+    """Each row's median over its own samples (the robust fit's sigma), as np.median gives."""
     rng = np.random.default_rng(n)
-    for _ in range(50):
-        x = rng.normal(0.0, 3.0, n) * rng.choice([1e-3, 1.0, 1e3])
-        x[rng.random(n) < 0.2] = np.round(x[0], 1)   # ties
-        assert _bits(template._median(x)) == _bits(float(np.median(x)))
-    # and never touches its input
-    x = rng.normal(size=n)
+    x = rng.normal(0.0, 3.0, (50, n + 40)) * rng.choice([1e-3, 1.0, 1e3], (50, 1))
+    x[rng.random(x.shape) < 0.2] = np.round(x[0, 0], 1)   # ties
+    x[:, :3] = [-0.0, 0.0, -0.0]                          # signed zeros
+    w = np.zeros(x.shape, bool)
+    for row in w:
+        row[rng.choice(x.shape[1], n, replace=False)] = True
     before = x.copy()
-    template._median(x)
+    got = template._row_medians(x, w, w.sum(1))
+    for g, xi, wi in zip(got, x, w):
+        assert _bits(g) == _bits(float(np.median(xi[wi])))
     assert np.array_equal(x, before)
-
-
-def test_median_of_signed_zeros_infinities_nan_and_empty_is_numpys():
-    for x in ([-0.0], [-0.0, -0.0], [-0.0, 0.0, -0.0], [np.inf, 1.0], [-np.inf, np.inf],
-              [1e16, 1.0], [5.0, -np.inf, 2.0]):
-        x = np.array(x)
-        with np.errstate(invalid="ignore"):   # inf - inf
-            assert _bits(template._median(x)) == _bits(float(np.median(x))), x
-    x = np.array([1.0, np.nan, 3.0, 2.0])
-    assert np.isnan(template._median(x)) and np.isnan(np.median(x))
-    with pytest.warns(RuntimeWarning):
-        assert np.isnan(template._median(np.array([])))
 
 
 def test_ridge_is_read_only():
@@ -207,3 +198,92 @@ def test_the_per_frame_solve_is_numpys_bit_for_bit():
     # (The check-free gufunc warns of the NaNs it returns before the fallback refuses them.)
     with pytest.raises(np.linalg.LinAlgError), np.errstate(invalid="ignore"):
         nose._solve_spd(np.zeros((6, 6)), np.ones(6))
+
+
+def _robust_fit_before(z_map, step, u, v, z_c, fx, fy, full, m, roll, cfg, origin, size):
+    """template._robust_fit as it was (one fit at a time): the reference for the batch."""
+    def lsq(y, a):
+        p = np.linalg.solve(a.T @ a + 1e-6 * np.eye(a.shape[1]), a.T @ y)
+        return p, y - a @ p
+
+    obs = template._sample(z_map, step, u, v, z_c, fx, fy, full.xy_mm, np.array([roll]),
+                           origin, size)[0] - np.float32(z_c)
+    templ = full.depth_mm[m]
+    tn = np.nan_to_num(full.nose_mm[m]).astype(np.float64)
+    a_all = np.column_stack([np.nan_to_num(templ).astype(np.float64) - tn, tn,
+                             np.ones(len(templ)), full.xy_mm / 50.0])
+    known = np.isfinite(templ) & np.isfinite(obs)
+    n_templ = int(np.isfinite(templ).sum())
+    if known.sum() < 10:
+        return None
+    y_all = np.nan_to_num(obs).astype(np.float64)
+    p, res = lsq(y_all[known], a_all[known])
+    for _ in range(2):
+        sigma = 1.4826 * np.median(np.abs(res - np.median(res)))
+        r_all = np.where(known, y_all - a_all @ p, np.inf)
+        use = np.abs(r_all) <= max(cfg.trim_mm, 3.0 * sigma)
+        if use.sum() < 10:
+            return None
+        a_use, y_use = a_all[use], y_all[use]
+        p, res = lsq(y_use, a_use)
+    ssr = np.sum(res ** 2)
+    rms = float(np.sqrt(ssr / res.size))
+    explained = 1.0 - ssr / max(np.sum(lsq(y_use, a_use[:, 2:])[1] ** 2), 1e-6)
+    xq, yq = a_use[:, 3], a_use[:, 4]
+    quad = np.column_stack([a_use[:, 2], xq, yq, xq * xq, xq * yq, yq * yq])
+    explained_q = 1.0 - ssr / max(np.sum(lsq(y_use, quad)[1] ** 2), 1e-6)
+    i0 = int(np.argmin(np.hypot(full.xy_mm[:, 0], full.xy_mm[:, 1])))
+    return dict(coverage=use.sum() / n_templ, rms_mm=rms, explained=explained,
+                explained_quadric=explained_q, scale=p[0], nose_scale=p[1],
+                offset_mm=float(a_all[i0] @ p))
+
+
+def _scene_candidates():
+    """Candidates of whole-frame searches on rendered scenes (a face, a turned one, a hand
+    alone, a headless torso): the smoothed map and the candidates' tips."""
+    from tracker.synth import HeadPose, KinectRig
+    from tracker.synth.scenes import scene_kind
+    from tracker.vision import face
+    for kind in ("seated", "param-turned", "hand-alone", "shoulders-alone"):
+        kw = {k: v for k, v in scene_kind(kind).items() if k not in ("motion", "calib")}
+        rig = KinectRig(seed=3, **kw)
+        depth = rig.render(HeadPose(), colour=False)[0]
+        z = face.depth_map(depth, slice(0, depth.shape[0]), slice(0, depth.shape[1]), 2)
+        yield rig.intrinsics, z, face.find_candidates(z, 2, (0, 0), rig.intrinsics, face.FaceConfig())
+
+
+def test_the_batched_robust_fits_are_the_one_at_a_time_ones():
+    """`template._robust_fits` (every fit of a search pass at once) gives each fit's values
+    as the one-at-a-time fit did, to float64 rounding: at real candidates of rendered scenes,
+    every template, rolls between the coarse steps and three sizes."""
+    cfg = template.VerifyConfig()
+    _, fine = template._grids_of(template.default_templates())
+    rng = np.random.default_rng(5)
+    checked = 0
+    for k, z, cands in _scene_candidates():
+        jobs = [(c.u, c.v, c.z_mm, int(m), float(rng.uniform(0, 2 * np.pi)), size)
+                for c in cands for m in range(0, len(fine.names), 7) for size in (0.9, 1.0, 1.1)]
+        for job, got in zip(jobs, template._robust_fits(z, 2, k.fx, k.fy, fine, jobs, cfg, (0, 0))):
+            want = _robust_fit_before(z, 2, job[0], job[1], job[2], k.fx, k.fy, fine, job[3],
+                                      job[4], cfg, (0, 0), job[5])
+            if want is None:
+                assert not got.accepted and np.isnan(got.rms_mm)
+                continue
+            checked += 1
+            for name, value in want.items():
+                assert getattr(got, name) == pytest.approx(value, rel=1e-9, abs=1e-9), name
+    assert checked > 500
+
+
+def test_a_batch_of_tips_fits_as_each_tip_alone():
+    """`verify_faces` over a search's candidates, each with rolls of its own, gives what
+    `verify_face` gives at each one alone."""
+    cfg = template.VerifyConfig(sizes=(0.9, 1.1))
+    for k, z, cands in _scene_candidates():
+        tips = [(c.u, c.v, c.z_mm, None if i % 2 else np.array([20.0 * i, 20.0 * i + 30.0]))
+                for i, c in enumerate(cands)]
+        for tip, got in zip(tips, template.verify_faces(z, 2, tips, k.fx, k.fy, cfg)):
+            want = template.verify_face(z, 2, *tip[:3], k.fx, k.fy, cfg, rolls_deg=tip[3])
+            assert (got.accepted, got.template, got.roll_deg, got.size) == \
+                (want.accepted, want.template, want.roll_deg, want.size)
+            assert got.score == pytest.approx(want.score, rel=1e-9, abs=1e-12)

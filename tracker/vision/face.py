@@ -13,7 +13,7 @@ import cv2
 import numpy as np
 
 from ..recording import Intrinsics
-from .template import FaceFit, VerifyConfig, verify_face
+from .template import FaceFit, VerifyConfig, verify_faces
 
 # Eight unit directions for the ring tests.
 _DIRS = np.array([(np.cos(a), np.sin(a)) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
@@ -33,7 +33,7 @@ class FaceConfig:
     max_alternates: int = 3            # ... and of each, its strongest suppressed neighbours,
     max_alternate_fits: int = 4        # ... of which this many are fitted when no face is found
     min_over_quadric: float = -0.3     # a new face explains about as much as a smooth blob, or more
-    # ... and one found by the wide pass (below), its score plus that (`_new_face_fit`).
+    # ... and one found by the wide pass (below), its score plus that (`_new_face_fits`).
     min_wide_evidence: float = 0.95
     depth_noise_at_1m_mm: float = 1.6  # Kinect v1: one depth reading's sigma at 1 m (grows as Z^2)
     noise_sigmas: float = 3.0          # a nose stands out of its ring by this many of them
@@ -238,8 +238,8 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
     z = depth_map(depth_mm, rows, cols, s)
     origin = (cols.start, rows.start)
     cands = find_candidates(z, s, origin, k, cfg)
-    for c in cands:
-        c.fit = _new_face_fit(z, s, c, k, cfg, origin)
+    for c, fit in zip(cands, _new_face_fits(z, s, cands, k, cfg, origin)):
+        c.fit = fit
     if cands and not any(c.fit.accepted for c in cands):
         # On a face turned 30 deg the strongest point near the nose may be a brow, a cheek
         # or the nose's side, and the tip a few mm away was suppressed by it: with no face
@@ -253,13 +253,14 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
         order = sorted(faces, key=lambda i: -cands[i].fit.score)
         tries = [(i, cands[i].alternates[j]) for j in range(cfg.max_alternates) for i in order
                  if j < len(cands[i].alternates)][:cfg.max_alternate_fits]
-        for i, alt in tries:
-            # The same face's roll, about: the rolls near its keeper's only (a third of a
-            # search's fits).
-            roll = cands[i].fit.roll_deg
-            step = cfg.verify.roll_step_deg
-            alt.fit = _new_face_fit(z, s, alt, k, cfg, origin,
-                                    np.array([roll - step, roll, roll + step]))
+        # The same face's roll, about: the rolls near its keeper's only (a third of a
+        # search's fits).
+        step = cfg.verify.roll_step_deg
+        rolls = [np.array([r - step, r, r + step]) for r in (cands[i].fit.roll_deg for i, _ in tries)]
+        for (i, alt), fit in zip(tries, _new_face_fits(z, s, [a for _, a in tries], k, cfg,
+                                                       origin, rolls)):
+            alt.fit = fit
+        for i, alt in tries:   # the first accepted, in the round robin's order
             if alt.fit.accepted:
                 cands[i] = alt
                 break
@@ -271,10 +272,8 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
         # head's own tip, fitted at 0.50 there, fits at 0.74 and more). Only where the first
         # fit found something of a face's shape (`wide_from`): a hand, a fist or a pillow
         # mostly fit none, and the wide pass costs about 1.5 times the first.
-        for c in cands:
-            if not c.fit.explained >= cfg.wide_from:
-                continue
-            fit = _new_face_fit(z, s, c, k, cfg, origin, wide=True)
+        again = [c for c in cands if c.fit.explained >= cfg.wide_from]
+        for c, fit in zip(again, _new_face_fits(z, s, again, k, cfg, origin, wide=True)):
             if (fit.accepted, fit.score) > (c.fit.accepted, c.fit.score):
                 c.fit = fit
     _not_behind(cands, k, cfg)
@@ -282,10 +281,11 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
     return cands
 
 
-def _new_face_fit(z: np.ndarray, s: int, c: Candidate, k: Intrinsics, cfg: FaceConfig,
-                  origin: tuple[int, int], rolls_deg: np.ndarray | None = None,
-                  wide: bool = False) -> FaceFit:
-    """The face fit at a candidate for a new track: refused, too, where a smooth blob (a
+def _new_face_fits(z: np.ndarray, s: int, cands: list[Candidate], k: Intrinsics,
+                   cfg: FaceConfig, origin: tuple[int, int], rolls_deg: list | None = None,
+                   wide: bool = False) -> list[FaceFit]:
+    """The face fit at each candidate for a new track (at its own `rolls_deg`, or every
+    roll): refused, too, where a smooth blob (a
     quadric) explains the surface clearly better than the face does (`min_over_quadric`);
     in the `wide` pass, unless its score and its `explained_quadric` add up to
     `min_wide_evidence`.
@@ -303,12 +303,16 @@ def _new_face_fit(z: np.ndarray, s: int, c: Candidate, k: Intrinsics, cfg: FaceC
     1.07 or more (0.73 once: an upside-down fit), the torso's 0.83 or less, and 93 % of the
     chins and brows that fitted a face under 0.95. A track already followed is re-checked
     without either rule (a 30 deg-turned face's re-checks come near 0)."""
-    fit = verify_face(z, s, c.u, c.v, c.z_mm, k.fx, k.fy, cfg.wide if wide else cfg.verify,
-                      rolls_deg=rolls_deg, origin=origin)
-    if fit.accepted and not (fit.score + fit.explained_quadric >= cfg.min_wide_evidence if wide
-                             else fit.explained_quadric >= cfg.min_over_quadric):
-        fit.accepted = False
-    return fit
+    if not cands:
+        return []
+    rolls_deg = rolls_deg or [None] * len(cands)
+    fits = verify_faces(z, s, [(c.u, c.v, c.z_mm, r) for c, r in zip(cands, rolls_deg)],
+                        k.fx, k.fy, cfg.wide if wide else cfg.verify, origin=origin)
+    for fit in fits:
+        if fit.accepted and not (fit.score + fit.explained_quadric >= cfg.min_wide_evidence
+                                 if wide else fit.explained_quadric >= cfg.min_over_quadric):
+            fit.accepted = False
+    return fits
 
 
 def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:

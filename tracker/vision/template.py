@@ -159,6 +159,25 @@ def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: fl
     return out
 
 
+def _sample_each(z_map: np.ndarray, step: int, u: np.ndarray, v: np.ndarray, z_c: np.ndarray,
+                 fx: float, fy: float, xy_mm: np.ndarray, rolls_rad: np.ndarray,
+                 origin: tuple[int, int], size: np.ndarray) -> np.ndarray:
+    """`_sample` with a tip, a depth, a roll and a size of its own on every row (K,): (K, N)."""
+    c, s = np.cos(rolls_rad)[:, None], np.sin(rolls_rad)[:, None]
+    x, y = xy_mm[None, :, 0], xy_mm[None, :, 1]
+    px = (fx * size / z_c)[:, None]
+    py = (fy * size / z_c)[:, None]
+    du = (c * x - s * y) * px
+    dv = -(s * x + c * y) * py
+    iu = np.rint((u[:, None] - origin[0] + du) / step).astype(np.int64)
+    iv = np.rint((v[:, None] - origin[1] + dv) / step).astype(np.int64)
+    hh, ww = z_map.shape
+    inside = (iu >= 0) & (iu < ww) & (iv >= 0) & (iv < hh)
+    out = np.full(iu.shape, np.nan, np.float32)
+    out[inside] = z_map[iv[inside], iu[inside]]
+    return out
+
+
 def _coarse_design(templ: np.ndarray, nose: np.ndarray, xy_mm: np.ndarray) -> tuple:
     """What `_coarse_fit` needs of the templates alone (the basis, its known mask and the
     template-only products), made once per template set: the same arrays, the same values."""
@@ -265,34 +284,12 @@ def _solve(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     return r
 
 
-def _lsq(y: np.ndarray, a_mat: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Least squares y = a_mat p: parameters and residuals (normal equations: tiny systems)."""
-    p = _solve(a_mat.T @ a_mat + _ridge(a_mat.shape[1]), a_mat.T @ y)
-    return p, y - a_mat @ p
-
-
 @lru_cache(maxsize=8)
 def _ridge(n: int) -> np.ndarray:
     """1e-6 * np.eye(n), made once (read only)."""
     r = 1e-6 * np.eye(n)
     r.flags.writeable = False
     return r
-
-
-def _median(x: np.ndarray) -> float:
-    """np.median of a 1-D float64 array, the same value bit for bit (its middle order
-    statistics, averaged as np.mean averages two), without np.median's overhead."""
-    n = x.size
-    if n == 0:
-        return float(np.median(x))
-    h = n // 2
-    if n % 2:
-        part = np.partition(x, (h, n - 1))
-        m = 0.0 + float(part[h])   # np.add.reduce starts from 0.0 (-0.0 becomes 0.0)
-    else:
-        part = np.partition(x, (h - 1, h, n - 1))
-        m = (0.0 + float(part[h - 1]) + float(part[h])) / 2.0
-    return float("nan") if np.isnan(part[n - 1]) else m
 
 
 def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
@@ -305,54 +302,83 @@ def verify_face(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx
     (non-robust; what lies far behind any face, such as the pillow beside a cheek, counts as
     unknown there) picks the best few; a robust pass on the full grid scores them.
     """
+    return verify_faces(z_map, step, [(u, v, z_c, rolls_deg)], fx, fy, cfg, templates, origin)[0]
+
+
+def verify_faces(z_map: np.ndarray, step: int, tips: list, fx: float, fy: float,
+                 cfg: VerifyConfig, templates: FaceTemplates | None = None,
+                 origin: tuple[int, int] = (0, 0)) -> list[FaceFit]:
+    """`verify_face` at every candidate of `tips`, (u, v, z_c, rolls_deg or None) each: one
+    fit each, the same as one by one, with each pass's arithmetic done for all of them at
+    once (a whole-frame search fits 6-15 candidates; one by one, numpy's per-call overhead
+    was most of its time)."""
     full = templates or default_templates()
     coarse, fine = _grids_of(full)
-    if rolls_deg is None:
-        rolls_deg = np.arange(0.0, 360.0, cfg.roll_step_deg)
-    rolls = np.radians(rolls_deg)
     sizes = (1.0,) + tuple(cfg.sizes)
-    # Every roll at every size, as rows: row r is roll r % R at size r // R.
+    rolls_of = [np.radians(np.arange(0.0, 360.0, cfg.roll_step_deg) if r is None else r)
+                for _, _, _, r in tips]
+    # Every candidate's every roll at every size, as rows: candidate i's row r is roll
+    # r % R_i at size r // R_i.
     obs = np.concatenate([_sample(z_map, step, u, v, z_c, fx, fy, coarse.xy_mm, rolls, origin, sz)
-                          for sz in sizes]) - np.float32(z_c)
+                          - np.float32(z_c)
+                          for (u, v, z_c, _), rolls in zip(tips, rolls_of) for sz in sizes])
     obs[~(np.abs(obs) < 2.0 * MAX_TEMPLATE_DEPTH_MM)] = np.nan
     msr, n_used, scale, nose = _coarse_fit(obs, coarse.depth_mm, coarse.nose_mm, coarse.xy_mm)
     n_templ = np.isfinite(coarse.depth_mm).sum(-1)[None, :]
     cover = n_used / np.maximum(n_templ, 1)
     # The relief against the template's at the row's size (a face smaller by s is shallower
     # by s as well).
-    relief = scale / np.repeat(np.asarray(sizes, np.float32), len(rolls))[:, None]
+    relief = scale / np.concatenate([np.repeat(np.asarray(sizes, np.float32), len(r))
+                                     for r in rolls_of])[:, None]
     good = (cover >= cfg.min_coverage) & (relief >= cfg.min_scale) & (relief <= cfg.max_scale)
     good &= (nose >= cfg.min_nose_scale) & (nose <= cfg.max_nose_scale)
     # Far from any face already without trimming: not worth a robust fit.
     good &= msr <= (2.5 * cfg.max_rms_mm) ** 2
     rank = np.where(good, msr, np.inf)
-    order = np.argsort(rank, axis=None)[:3]
-    best = FaceFit(0.0, False, float(min(cover.max(), 1.0)), float("nan"), float("nan"), 0.0, "", 0.0)
-    best_rm = None
+    # The coarse pass is not robust: each candidate's best three (roll, size, template) are
+    # fitted robustly, ...
+    picks, row0 = [], 0
+    for i, ((u, v, z_c, _), rolls) in enumerate(zip(tips, rolls_of)):
+        n_r = len(rolls)
+        mine = rank[row0:row0 + n_r * len(sizes)]
+        for flat in np.argsort(mine, axis=None)[:3]:
+            r, m = np.unravel_index(int(flat), mine.shape)
+            if not np.isfinite(mine[r, m]):
+                break
+            picks.append((i, u, v, z_c, int(m), float(rolls[r % n_r]), sizes[r // n_r]))
+        row0 += n_r * len(sizes)
+    fits = _robust_fits(z_map, step, fx, fy, fine, [p[1:] for p in picks], cfg, origin)
+    best, row0 = [], 0
+    for rolls in rolls_of:
+        rows = len(rolls) * len(sizes)
+        best.append(FaceFit(0.0, False, float(min(cover[row0:row0 + rows].max(), 1.0)),
+                            float("nan"), float("nan"), 0.0, "", 0.0))
+        row0 += rows
+    best_rm: list = [None] * len(tips)
+    done = [False] * len(tips)
 
-    def better(fit: FaceFit) -> bool:
-        return (fit.accepted, fit.score) > (best.accepted, best.score) or np.isnan(best.rms_mm)
+    def better(i: int, fit: FaceFit) -> bool:
+        b = best[i]
+        return (fit.accepted, fit.score) > (b.accepted, b.score) or np.isnan(b.rms_mm)
 
-    # The coarse pass is not robust: the best three (roll, size, template) are fitted robustly,
-    # and the winner again half a roll step either side (the coarse roll steps are wide).
-    n_r = len(rolls)
-    for flat in order:
-        r, m = np.unravel_index(int(flat), rank.shape)
-        if not np.isfinite(rank[r, m]):
-            break
-        roll, size = float(rolls[r % n_r]), sizes[r // n_r]
-        fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, int(m), roll, cfg, origin, size)
-        if better(fit):
-            best, best_rm = fit, (roll, int(m), size)
-        if best.accepted and best.score >= cfg.good_score:
-            break   # a clear face: the other coarse picks cannot change the verdict
-    if best_rm is not None and not (best.accepted and best.score >= cfg.good_score):
-        half = np.radians(cfg.roll_step_deg) / 2
-        for roll in (best_rm[0] - half, best_rm[0] + half):
-            fit = _robust_fit(z_map, step, u, v, z_c, fx, fy, fine, best_rm[1], roll, cfg,
-                              origin, best_rm[2])
-            if better(fit):
-                best = fit
+    # ... in order, to the first clear face (the other coarse picks cannot change the verdict),
+    for pick, fit in zip(picks, fits):
+        i = pick[0]
+        if done[i]:
+            continue
+        if better(i, fit):
+            best[i], best_rm[i] = fit, pick
+        done[i] = best[i].accepted and best[i].score >= cfg.good_score
+    # ... and each winner that is not clear again half a roll step either side (the coarse
+    # roll steps are wide).
+    half = np.radians(cfg.roll_step_deg) / 2
+    again = [(i, u, v, z_c, m, roll + d, size) for i, u, v, z_c, m, roll, size
+             in (best_rm[i] for i in range(len(tips)) if best_rm[i] is not None and not done[i])
+             for d in (-half, half)]
+    for pick, fit in zip(again, _robust_fits(z_map, step, fx, fy, fine,
+                                             [p[1:] for p in again], cfg, origin)):
+        if better(pick[0], fit):
+            best[pick[0]] = fit
     return best
 
 
@@ -367,80 +393,113 @@ def _grids_of(full: FaceTemplates) -> tuple[FaceTemplates, FaceTemplates]:
     return got[1], got[2]
 
 
-_DESIGNS: dict[tuple[int, int], tuple] = {}
+_DESIGNS: dict[int, tuple] = {}
 
 
-def _design_of(full: FaceTemplates, m: int) -> tuple[np.ndarray, int, np.ndarray, int]:
-    """Template `m`'s known samples (N,) bool, their count, its robust-fit design (N, 5)
-    float64 (face less nose, nose, 1, x/50, y/50) and its grid point nearest the tip: they
-    depend on the template only, so each is made once (verification runs every few frames)."""
-    key = (id(full), m)
-    got = _DESIGNS.get(key)
+def _designs_of(full: FaceTemplates) -> tuple:
+    """What the robust fit needs of a template set, made once per set: every template's
+    known samples (M, N) bool and their counts (M,), its design (M, N, 5) float64 (face
+    less nose, nose, 1, x/50, y/50), the grid point nearest the tip, and the null models'
+    designs (N, 3) and (N, 6): a tilted plane and a quadric, the same for every template."""
+    got = _DESIGNS.get(id(full))
     if got is None or got[0] is not full:
-        templ = full.depth_mm[m]
-        tn = np.nan_to_num(full.nose_mm[m]).astype(np.float64)
-        tf = np.nan_to_num(templ).astype(np.float64) - tn
-        a_all = np.column_stack([tf, tn, np.ones(len(templ)), full.xy_mm / 50.0])
-        known = np.isfinite(templ)
+        tn = np.nan_to_num(full.nose_mm).astype(np.float64)
+        tf = np.nan_to_num(full.depth_mm).astype(np.float64) - tn
+        xy = (full.xy_mm / 50.0).astype(np.float64)   # the float32 quotient, as ever
+        ones = np.ones(len(full.xy_mm))
+        a_all = np.stack([tf, tn, np.broadcast_to(ones, tf.shape),
+                          np.broadcast_to(xy[:, 0], tf.shape), np.broadcast_to(xy[:, 1], tf.shape)], -1)
+        known = np.isfinite(full.depth_mm)
         i0 = int(np.argmin(np.hypot(full.xy_mm[:, 0], full.xy_mm[:, 1])))
-        got = _DESIGNS[key] = (full, known, int(known.sum()), a_all, i0)
-    return got[1], got[2], got[3], got[4]
+        plane = np.column_stack([ones, xy])
+        quad = np.column_stack([ones, xy, xy[:, 0] ** 2, xy[:, 0] * xy[:, 1], xy[:, 1] ** 2])
+        got = _DESIGNS[id(full)] = (full, known, known.sum(-1), a_all, i0, plane, quad)
+    return got[1:]
 
 
-def _robust_fit(z_map, step, u, v, z_c, fx, fy, full: FaceTemplates, m: int, roll: float,
-                cfg: VerifyConfig, origin, size: float = 1.0) -> FaceFit:
-    obs = _sample(z_map, step, u, v, z_c, fx, fy, full.xy_mm, np.array([roll]),
-                  origin, size)[0] - np.float32(z_c)
-    templ_known, n_templ, a_all, i0 = _design_of(full, m)
-    known = templ_known & np.isfinite(obs)
-    n_known = known.sum()
+def _wlsq(y: np.ndarray, a: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Least squares y = a p over the samples where w (K, N) holds, for K systems at once
+    (y (K, N), a (K, N, P) or (N, P)): parameters (K, P) and residuals (K, N) everywhere."""
+    wf = w.astype(np.float64)
+    at = np.swapaxes(a, -1, -2)
+    g = (at * wf[:, None, :]) @ a + _ridge(a.shape[-1])
+    b = ((at * wf[:, None, :]) @ (y * wf)[..., None])[..., 0]
+    p = _solve(g, b[..., None])
+    return p[..., 0], y - (a @ p)[..., 0]
 
-    def fail() -> FaceFit:   # made only when it is the answer
-        return FaceFit(0.0, False, n_known / max(n_templ, 1), float("nan"), float("nan"),
-                       float(np.degrees(roll)), full.names[m], 0.0)
 
-    if n_known < 10:
-        return fail()
-    if np.isinf(obs).any():
-        y_all = np.nan_to_num(obs).astype(np.float64)
-    else:   # NaN only: the same values as nan_to_num, without its overhead
-        y_all = obs.astype(np.float64)
-        y_all[~np.isfinite(obs)] = 0.0
+def _row_medians(x: np.ndarray, w: np.ndarray, n: np.ndarray) -> np.ndarray:
+    """np.median of each row's samples where w holds (n of them, n >= 1; finite), bit for
+    bit: the middle order statistics, averaged as np.mean averages two."""
+    srt = np.sort(np.where(w, x, np.inf), axis=1)
+    k = np.arange(len(x))
+    lo, hi = srt[k, (n - 1) // 2], srt[k, n // 2]
+    return np.where(n % 2 == 1, 0.0 + lo, (0.0 + lo + hi) / 2.0)
+
+
+def _robust_fits(z_map, step, fx, fy, full: FaceTemplates, jobs: list, cfg: VerifyConfig,
+                 origin) -> list[FaceFit]:
+    """The robust fit of template m at (u, v, z_c), rolled and sized, for every job of
+    `jobs`, (u, v, z_c, m, roll, size) each, at once: a least-squares fit of face, nose,
+    offset and tilt, twice trimmed of outliers beyond max(`trim_mm`, 3 robust sigmas), and
+    scored against a tilted plane's and a quadric's fits of the same samples."""
+    if not jobs:
+        return []
+    t_known, t_count, a_full, i0, plane, quad = _designs_of(full)
+    u, v, z_c, m, roll, size = (np.array(c) for c in zip(*jobs))
+    m = m.astype(np.int64)
+    obs = _sample_each(z_map, step, u, v, z_c, fx, fy, full.xy_mm, roll, origin, size) \
+        - z_c.astype(np.float32)[:, None]
+    known = t_known[m] & np.isfinite(obs)
+    n_known = known.sum(1)
+    n_templ = np.maximum(t_count[m], 1)
+    y_all = np.where(known, obs, np.float32(0.0)).astype(np.float64)
+    a_all = a_full[m]
+    alive = n_known >= 10
     use = known
-    p, res = _lsq(y_all[use], a_all[use])
+    p, res = _wlsq(y_all, a_all, use)
+    n = n_known
     for _ in range(2):
-        sigma = 1.4826 * _median(np.abs(res - _median(res)))
-        thr = max(cfg.trim_mm, 3.0 * sigma)
-        r_all = np.where(known, y_all - a_all @ p, np.inf)
-        use = np.abs(r_all) <= thr
-        n = int(np.count_nonzero(use))
-        if n < 10:
-            return fail()
-        a_use = a_all[use]
-        y_use = y_all[use]
-        p, res = _lsq(y_use, a_use)
-    coverage = n / max(n_templ, 1)
-    ssr = np.add.reduce(res ** 2)   # what np.sum and np.mean add up
-    rms = float(np.sqrt(ssr / res.size))
-    # The null model: a tilted plane through the same samples, nothing of a face.
-    _, res0 = _lsq(y_use, a_use[:, 2:])
-    explained = 1.0 - float(ssr) / max(float(np.add.reduce(res0 ** 2)), 1e-6)
-    xq, yq = a_use[:, 3], a_use[:, 4]
-    _, resq = _lsq(y_use, np.column_stack([a_use[:, 2], xq, yq, xq * xq, xq * yq, yq * yq]))
-    explained_quadric = 1.0 - float(ssr) / max(float(np.add.reduce(resq ** 2)), 1e-6)
-    scale, nose = float(p[0]), float(p[1])
-    # Where the fitted face puts its nose tip, relative to the candidate (template origin).
-    offset = float(a_all[i0] @ p)
-    score = max(0.0, explained) * min(1.0, coverage / 0.8) * float(np.exp(-(rms / 6.0) ** 2))
-    accepted = (coverage >= cfg.min_coverage and rms <= cfg.max_rms_mm
-                and explained >= cfg.min_explained and score >= cfg.min_score
-                and cfg.min_scale <= scale / size <= cfg.max_scale
-                and cfg.min_nose_scale <= nose <= cfg.max_nose_scale
-                and cfg.min_offset_mm <= offset <= cfg.max_offset_mm)
-    return FaceFit(score, accepted, coverage, rms, explained, float(np.degrees(roll)),
-                   full.names[m], offset, scale, nose,
-                   _anterior(full.names[m], roll, float(p[3]) / 50.0, float(p[4]) / 50.0),
-                   explained_quadric, size)
+        nn = np.maximum(n, 1)
+        med = _row_medians(res, use, nn)
+        sigma = 1.4826 * _row_medians(np.abs(res - med[:, None]), use, nn)
+        thr = np.maximum(cfg.trim_mm, 3.0 * sigma)
+        use = known & (np.abs(res) <= thr[:, None])
+        n = use.sum(1)
+        alive &= n >= 10
+        p, res = _wlsq(y_all, a_all, use)
+    ssr = np.add.reduce(np.where(use, res, 0.0) ** 2, axis=1)
+    rms = np.sqrt(ssr / np.maximum(n, 1))
+    # The null models: a tilted plane through the same samples, nothing of a face, and a
+    # quadric, a smooth blob.
+    ssr0 = np.add.reduce(np.where(use, _wlsq(y_all, plane, use)[1], 0.0) ** 2, axis=1)
+    ssrq = np.add.reduce(np.where(use, _wlsq(y_all, quad, use)[1], 0.0) ** 2, axis=1)
+    out = []
+    for j in range(len(jobs)):
+        mj, rj = int(m[j]), float(roll[j])
+        if not alive[j]:
+            out.append(FaceFit(0.0, False, float(n_known[j] / n_templ[j]), float("nan"), float("nan"),
+                               float(np.degrees(rj)), full.names[mj], 0.0))
+            continue
+        coverage = n[j] / n_templ[j]
+        explained = 1.0 - float(ssr[j]) / max(float(ssr0[j]), 1e-6)
+        explained_quadric = 1.0 - float(ssr[j]) / max(float(ssrq[j]), 1e-6)
+        pj = p[j]
+        scale, nose = float(pj[0]), float(pj[1])
+        # Where the fitted face puts its nose tip, relative to the candidate (template origin).
+        offset = float(a_full[mj, i0] @ pj)
+        r_mm = float(rms[j])
+        score = max(0.0, explained) * min(1.0, coverage / 0.8) * float(np.exp(-(r_mm / 6.0) ** 2))
+        accepted = bool(coverage >= cfg.min_coverage and r_mm <= cfg.max_rms_mm
+                        and explained >= cfg.min_explained and score >= cfg.min_score
+                        and cfg.min_scale <= scale / size[j] <= cfg.max_scale
+                        and cfg.min_nose_scale <= nose <= cfg.max_nose_scale
+                        and cfg.min_offset_mm <= offset <= cfg.max_offset_mm)
+        out.append(FaceFit(score, accepted, float(coverage), r_mm, explained,
+                           float(np.degrees(rj)), full.names[mj], offset, scale, nose,
+                           _anterior(full.names[mj], rj, float(pj[3]) / 50.0, float(pj[4]) / 50.0),
+                           explained_quadric, float(size[j])))
+    return out
 
 
 def _anterior(name: str, roll: float, slope_x: float, slope_y: float) -> tuple[float, float, float]:
