@@ -16,11 +16,16 @@ worst tip error, and the whole-frame search's time.
 from __future__ import annotations
 
 import argparse
+import os
 import sys
 import time
 from pathlib import Path
 
-import numpy as np
+# One OpenBLAS thread, as the service runs (`tracker/cli.py`): with two on a busy machine the
+# wide pass's coarse fit took 16-57 ms of the calling thread's CPU, with one 7-12 ms.
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 

@@ -164,3 +164,25 @@ def test_a_torso_fitted_weakly_as_a_face_does_not_win_over_the_head(tmp_path):
     assert [row[3] for row in rows] == ["ok"] * 3, rows
     err = np.array([float(row[2]) for row in rows]) - truth
     assert np.all(np.abs(err) < 2.5), np.round(err, 2)
+
+
+@pytest.mark.timeout(240)
+def test_a_face_whose_upside_down_twin_fits_better_is_found_by_the_wide_pass(tmp_path):
+    """A small head (130 mm) pitched 28 deg up and rolled 10 deg: at the templates' size its
+    best coarse fits are upside down (rolls 180 and 210 deg: a head pitched up fits one pitched
+    down, turned over), its own roll's neighbours (0 and 30 deg) come 3rd and 4th, and no fit
+    is accepted. The wide pass looks again around the first pass's 3 best rolls, at three sizes,
+    and finds the face (at 0.9 of the templates' size, rolled 7-15 deg) on the first frame."""
+    from .util import write_rig_recording
+    # (The scene of benchmarks/bench_acquisition.py's random_scene(418), exactly.)
+    write_rig_recording(tmp_path / "k.npz", 3, rgb=False, seed=418, scene="seated", face="scan",
+                        face_width_mm=130.24819404229632, camera_distance_mm=914.872903515492,
+                        clip_mm=1111.4005191254942, head_pitch_deg=28.498067510765843,
+                        head_yaw_deg=-0.6048554277655, head_roll_deg=9.81338178707109,
+                        tilt_deg=0.21273914068840716)
+    _, rows = _track(tmp_path)
+    with RecordingReader(tmp_path / "k.npz") as r:
+        truth = r.header.truth_height_mm
+    assert [row[3] for row in rows] == ["ok"] * 3, rows
+    err = np.array([float(row[2]) for row in rows]) - truth
+    assert np.all(np.abs(err) < 2.5), np.round(err, 2)

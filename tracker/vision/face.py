@@ -42,12 +42,17 @@ class FaceConfig:
     coarse_step: int = 2               # detection runs on every 2nd pixel
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     # When no candidate is clearly a face (`VerifyConfig.good_score`) at the templates' size
-    # in 30 deg roll steps, every candidate is fitted again at three sizes in 15 deg steps:
+    # in 30 deg roll steps, the candidates are fitted again at three sizes in 15 deg steps:
     # head breadths differ (130-165 mm against the templates' 145-150) and a face's features
     # lie 20-45 mm behind its tip.
     wide: VerifyConfig = field(default_factory=lambda: VerifyConfig(roll_step_deg=15.0,
                                                                     sizes=(0.9, 1.1)))
-    # ... at candidates whose first fit explains this much beyond a plane: the true tips that
+    # ... at the rolls of the first pass's best coarse fits, their upside-down twins and a
+    # step either side of each: a head pitched up fits one pitched down rolled 180 deg, and
+    # two faces of the fresh-start benchmark that the first pass missed ranked their twin's
+    # rolls first and their own roll's neighbours 3rd and 4th, ...
+    wide_rolls: int = 2
+    # ... and only at candidates whose first fit explains this much beyond a plane: the true tips that
     # only the wide pass found explained 0.54-0.9 at the first (one, 0.17, of 79); of a hand
     # alone's, a fist's and a bare pillow's candidates 0-20 % reach 0.5.
     wide_from: float = 0.5
@@ -271,9 +276,14 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
         # torso's front once fitted a sideways face at 0.60 in the first pass while that
         # head's own tip, fitted at 0.50 there, fits at 0.74 and more). Only where the first
         # fit found something of a face's shape (`wide_from`): a hand, a fist or a pillow
-        # mostly fit none, and the wide pass costs about 1.5 times the first.
+        # mostly fit none. Near the first pass's best rolls only (`wide_rolls`): 10-12 rolls
+        # where all 24 cost 3 times the first pass.
         again = [c for c in cands if c.fit.explained >= cfg.wide_from]
-        for c, fit in zip(again, _new_face_fits(z, s, again, k, cfg, origin, wide=True)):
+        step = cfg.wide.roll_step_deg
+        near = (-step, 0.0, step, 180.0 - step, 180.0, 180.0 + step)
+        rolls = [np.unique(np.round(np.add.outer(c.fit.coarse_rolls_deg[:cfg.wide_rolls], near),
+                                    6) % 360.0) for c in again]
+        for c, fit in zip(again, _new_face_fits(z, s, again, k, cfg, origin, rolls, wide=True)):
             if (fit.accepted, fit.score) > (c.fit.accepted, c.fit.score):
                 c.fit = fit
     _not_behind(cands, k, cfg)

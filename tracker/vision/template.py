@@ -136,6 +136,10 @@ class FaceFit:
     anterior: tuple[float, float, float] = (0.0, 0.0, -1.0)
     explained_quadric: float = float("nan")   # 1 - SSR(face) / SSR(a quadric: a smooth blob)
     size: float = 1.0        # the face's size in the image plane against the template's
+    # The coarse pass's rolls at this candidate (deg), ordered by their best fit (at the
+    # templates' size), the best first, up to 4: where a wider search looks again
+    # (`FaceConfig.wide_rolls`).
+    coarse_rolls_deg: tuple[float, ...] = ()
 
 
 def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
@@ -356,6 +360,14 @@ def verify_faces(z_map: np.ndarray, step: int, tips: list, fx: float, fy: float,
         row0 += rows
     best_rm: list = [None] * len(tips)
     done = [False] * len(tips)
+    # Each candidate's rolls ordered by their best coarse fit at size 1, the best first.
+    coarse_rolls, row0 = [], 0
+    for rolls in rolls_of:
+        by_roll = rank[row0:row0 + len(rolls)].min(axis=1)
+        coarse_rolls.append(tuple(float(np.degrees(rolls[r]))
+                                  for r in np.argsort(by_roll, kind="stable")[:4]
+                                  if np.isfinite(by_roll[r])))
+        row0 += len(rolls) * len(sizes)
 
     def better(i: int, fit: FaceFit) -> bool:
         b = best[i]
@@ -379,6 +391,8 @@ def verify_faces(z_map: np.ndarray, step: int, tips: list, fx: float, fy: float,
                                              [p[1:] for p in again], cfg, origin)):
         if better(pick[0], fit):
             best[pick[0]] = fit
+    for b, rolls in zip(best, coarse_rolls):
+        b.coarse_rolls_deg = rolls
     return best
 
 
@@ -413,19 +427,45 @@ def _designs_of(full: FaceTemplates) -> tuple:
         i0 = int(np.argmin(np.hypot(full.xy_mm[:, 0], full.xy_mm[:, 1])))
         plane = np.column_stack([ones, xy])
         quad = np.column_stack([ones, xy, xy[:, 0] ** 2, xy[:, 0] * xy[:, 1], xy[:, 1] ** 2])
-        got = _DESIGNS[id(full)] = (full, known, known.sum(-1), a_all, i0, plane, quad)
+        got = _DESIGNS[id(full)] = (full, known, known.sum(-1), a_all, _products(a_all), i0,
+                                    plane, _products(plane), quad, _products(quad))
     return got[1:]
 
 
-def _wlsq(y: np.ndarray, a: np.ndarray, w: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def _wlsq(y: np.ndarray, a: np.ndarray, aa: np.ndarray, w: np.ndarray
+          ) -> tuple[np.ndarray, np.ndarray]:
     """Least squares y = a p over the samples where w (K, N) holds, for K systems at once
-    (y (K, N), a (K, N, P) or (N, P)): parameters (K, P) and residuals (K, N) everywhere."""
+    (y (K, N), a (K, N, P) or (N, P), and `aa` its column products `_products(a)`):
+    parameters (K, P) and residuals (K, N) everywhere. The normal equations as stacked
+    vector-matrix products: 3 times as fast as a stacked (K, P, N) @ (K, N, P)."""
     wf = w.astype(np.float64)
-    at = np.swapaxes(a, -1, -2)
-    g = (at * wf[:, None, :]) @ a + _ridge(a.shape[-1])
-    b = ((at * wf[:, None, :]) @ (y * wf)[..., None])[..., 0]
-    p = _solve(g, b[..., None])
-    return p[..., 0], y - (a @ p)[..., 0]
+    n_p = a.shape[-1]
+    if a.ndim == 3:
+        gq = (wf[:, None, :] @ aa)[:, 0]
+        b = ((wf * y)[:, None, :] @ a)[:, 0]
+    else:
+        gq = wf @ aa
+        b = (wf * y) @ a
+    g = gq[:, _symmetric(n_p)] + _ridge(n_p)
+    p = _solve(g, b[..., None])[..., 0]
+    fitted = (a @ p[..., None])[..., 0] if a.ndim == 3 else p @ a.T
+    return p, y - fitted
+
+
+def _products(a: np.ndarray) -> np.ndarray:
+    """a's column products a_i a_j, i <= j, on the last axis (..., N, P (P + 1) / 2)."""
+    i, j = np.triu_indices(a.shape[-1])
+    return a[..., i] * a[..., j]
+
+
+@lru_cache(maxsize=8)
+def _symmetric(n: int) -> np.ndarray:
+    """The (n, n) index of each entry into `_products`' upper-triangle order (read only)."""
+    i, j = np.triu_indices(n)
+    at = np.zeros((n, n), np.int64)
+    at[i, j] = at[j, i] = np.arange(len(i))
+    at.flags.writeable = False
+    return at
 
 
 def _row_medians(x: np.ndarray, w: np.ndarray, n: np.ndarray) -> np.ndarray:
@@ -445,7 +485,7 @@ def _robust_fits(z_map, step, fx, fy, full: FaceTemplates, jobs: list, cfg: Veri
     scored against a tilted plane's and a quadric's fits of the same samples."""
     if not jobs:
         return []
-    t_known, t_count, a_full, i0, plane, quad = _designs_of(full)
+    t_known, t_count, a_full, aa_full, i0, plane, pp, quad, qq = _designs_of(full)
     u, v, z_c, m, roll, size = (np.array(c) for c in zip(*jobs))
     m = m.astype(np.int64)
     obs = _sample_each(z_map, step, u, v, z_c, fx, fy, full.xy_mm, roll, origin, size) \
@@ -454,10 +494,10 @@ def _robust_fits(z_map, step, fx, fy, full: FaceTemplates, jobs: list, cfg: Veri
     n_known = known.sum(1)
     n_templ = np.maximum(t_count[m], 1)
     y_all = np.where(known, obs, np.float32(0.0)).astype(np.float64)
-    a_all = a_full[m]
+    a_all, aa = a_full[m], aa_full[m]
     alive = n_known >= 10
     use = known
-    p, res = _wlsq(y_all, a_all, use)
+    p, res = _wlsq(y_all, a_all, aa, use)
     n = n_known
     for _ in range(2):
         nn = np.maximum(n, 1)
@@ -467,13 +507,13 @@ def _robust_fits(z_map, step, fx, fy, full: FaceTemplates, jobs: list, cfg: Veri
         use = known & (np.abs(res) <= thr[:, None])
         n = use.sum(1)
         alive &= n >= 10
-        p, res = _wlsq(y_all, a_all, use)
+        p, res = _wlsq(y_all, a_all, aa, use)
     ssr = np.add.reduce(np.where(use, res, 0.0) ** 2, axis=1)
     rms = np.sqrt(ssr / np.maximum(n, 1))
     # The null models: a tilted plane through the same samples, nothing of a face, and a
     # quadric, a smooth blob.
-    ssr0 = np.add.reduce(np.where(use, _wlsq(y_all, plane, use)[1], 0.0) ** 2, axis=1)
-    ssrq = np.add.reduce(np.where(use, _wlsq(y_all, quad, use)[1], 0.0) ** 2, axis=1)
+    ssr0 = np.add.reduce(np.where(use, _wlsq(y_all, plane, pp, use)[1], 0.0) ** 2, axis=1)
+    ssrq = np.add.reduce(np.where(use, _wlsq(y_all, quad, qq, use)[1], 0.0) ** 2, axis=1)
     out = []
     for j in range(len(jobs)):
         mj, rj = int(m[j]), float(roll[j])
