@@ -255,6 +255,8 @@ class PoseSender(threading.Thread):
 
 def _pose_scenario(beam, heights, poses, tol_mm, tol_deg):
     heights.height_mm = 250.0
+    beam.wait(lambda m: m["beam_hold"] is False and m["pose_ok"] is None, "beam-hold off, no pose heard")
+    # The first pose changes no flag (the hold is already off): its verdict goes out all the same.
     poses.values = (0.0,) * 6
     beam.wait(lambda m: m["beam_hold"] is False and m["pose_ok"] is True, "beam-hold off, pose in tolerance")
     for axis in range(6):

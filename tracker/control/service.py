@@ -214,11 +214,15 @@ class ControllerService:
     def on_pose(self, pose) -> None:
         values = None if pose.status == "lost" else pose.values()
         with self.lock:
-            if self.sup.pose_ok is None:
+            before = self.sup.pose_ok
+            if before is None:
                 log.info("poses heard: beam-hold also judges the head pose (+-%.2f mm, +-%.2f deg)",
                          self.sup.safety.beam_hold_tolerance_mm, self.sup.safety.beam_hold_tolerance_deg)
             changed = self.sup.on_pose(values, self.clock())
-            if changed is not None:
+            # The beam message carries the pose verdict: it goes out when that changes too (the
+            # first pose after the heights had already lifted the hold changed no flag, and
+            # the message said "no pose heard" until the next hold).
+            if changed is not None or self.sup.pose_ok != before:
                 self._publish_beam(self.last_seq)
 
     def on_setpoint(self, value) -> None:
