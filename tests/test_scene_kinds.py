@@ -145,25 +145,31 @@ def test_faces_of_other_sizes_pitched_and_rolled_are_found_at_once(tmp_path, nam
     assert np.all(np.abs(err) < 2.5), np.round(err, 2)
 
 
-@pytest.mark.timeout(240)
-def test_a_torso_fitted_weakly_as_a_face_does_not_win_over_the_head(tmp_path):
-    """On this seated scene's first frame the torso's front, 225 mm below the nose, fitted a
-    sideways face at a score of 0.60, and the head's own tip only 0.50 at the templates' size:
-    the first height was 236 mm off. With no clear face the wide pass fits every candidate
-    again (the tip at 0.76), and the best fit of both passes wins."""
+def _assert_followed_from_the_first_frame(tmp_path, **scene) -> None:
+    """A rig recording of 3 frames of `scene` (KinectRig keywords), played from the command
+    line: every frame `ok`, at the tip's true height within 2.5 mm."""
     from .util import write_rig_recording
-    # (The scene of benchmarks/bench_acquisition.py's random_scene(404), exactly.)
-    write_rig_recording(tmp_path / "k.npz", 3, rgb=False, seed=404, scene="seated", face="scan",
-                        face_width_mm=133.23249662947399, camera_distance_mm=798.7770582148504,
-                        clip_mm=1074.558166127422, head_pitch_deg=17.93997668530075,
-                        head_yaw_deg=-12.754322545561514, head_roll_deg=14.559610519172931,
-                        tilt_deg=2.1289064696844404)
+    write_rig_recording(tmp_path / "k.npz", 3, rgb=False, **scene)
     _, rows = _track(tmp_path)
     with RecordingReader(tmp_path / "k.npz") as r:
         truth = r.header.truth_height_mm
     assert [row[3] for row in rows] == ["ok"] * 3, rows
     err = np.array([float(row[2]) for row in rows]) - truth
     assert np.all(np.abs(err) < 2.5), np.round(err, 2)
+
+
+@pytest.mark.timeout(240)
+def test_a_torso_fitted_weakly_as_a_face_does_not_win_over_the_head(tmp_path):
+    """On this seated scene's first frame the torso's front, 225 mm below the nose, fitted a
+    sideways face at a score of 0.60, and the head's own tip only 0.50 at the templates' size:
+    the first height was 236 mm off. With no clear face the wide pass fits every candidate
+    again (the tip at 0.76), and the best fit of both passes wins."""
+    # (The scene of benchmarks/bench_acquisition.py's random_scene(404), exactly.)
+    _assert_followed_from_the_first_frame(
+        tmp_path, seed=404, scene="seated", face="scan", face_width_mm=133.23249662947399,
+        camera_distance_mm=798.7770582148504, clip_mm=1074.558166127422,
+        head_pitch_deg=17.93997668530075, head_yaw_deg=-12.754322545561514,
+        head_roll_deg=14.559610519172931, tilt_deg=2.1289064696844404)
 
 
 @pytest.mark.timeout(240)
@@ -171,18 +177,12 @@ def test_a_face_whose_upside_down_twin_fits_better_is_found_by_the_wide_pass(tmp
     """A small head (130 mm) pitched 28 deg up and rolled 10 deg: at the templates' size its
     best coarse fits are upside down (rolls 180 and 210 deg: a head pitched up fits one pitched
     down, turned over), its own roll's neighbours (0 and 30 deg) come 3rd and 4th, and no fit
-    is accepted. The wide pass looks again around the first pass's 3 best rolls, at three sizes,
-    and finds the face (at 0.9 of the templates' size, rolled 7-15 deg) on the first frame."""
-    from .util import write_rig_recording
+    is accepted. The wide pass looks again near the first pass's 2 best rolls and their
+    upside-down twins, at three sizes, and finds the face (at 0.9 of the templates' size,
+    rolled 7-15 deg) on the first frame."""
     # (The scene of benchmarks/bench_acquisition.py's random_scene(418), exactly.)
-    write_rig_recording(tmp_path / "k.npz", 3, rgb=False, seed=418, scene="seated", face="scan",
-                        face_width_mm=130.24819404229632, camera_distance_mm=914.872903515492,
-                        clip_mm=1111.4005191254942, head_pitch_deg=28.498067510765843,
-                        head_yaw_deg=-0.6048554277655, head_roll_deg=9.81338178707109,
-                        tilt_deg=0.21273914068840716)
-    _, rows = _track(tmp_path)
-    with RecordingReader(tmp_path / "k.npz") as r:
-        truth = r.header.truth_height_mm
-    assert [row[3] for row in rows] == ["ok"] * 3, rows
-    err = np.array([float(row[2]) for row in rows]) - truth
-    assert np.all(np.abs(err) < 2.5), np.round(err, 2)
+    _assert_followed_from_the_first_frame(
+        tmp_path, seed=418, scene="seated", face="scan", face_width_mm=130.24819404229632,
+        camera_distance_mm=914.872903515492, clip_mm=1111.4005191254942,
+        head_pitch_deg=28.498067510765843, head_yaw_deg=-0.6048554277655,
+        head_roll_deg=9.81338178707109, tilt_deg=0.21273914068840716)
