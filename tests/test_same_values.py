@@ -206,8 +206,9 @@ def _robust_fit_before(z_map, step, u, v, z_c, fx, fy, full, m, roll, cfg, origi
         p = np.linalg.solve(a.T @ a + 1e-6 * np.eye(a.shape[1]), a.T @ y)
         return p, y - a @ p
 
-    obs = template._sample(z_map, step, u, v, z_c, fx, fy, full.xy_mm, np.array([roll]),
-                           origin, size)[0] - np.float32(z_c)
+    obs = template._sample_each(z_map, step, np.array([u]), np.array([v]), np.array([z_c]), fx,
+                                fy, full.xy_mm, np.array([roll]), origin,
+                                np.array([size]))[0] - np.float32(z_c)
     templ = full.depth_mm[m]
     tn = np.nan_to_num(full.nose_mm[m]).astype(np.float64)
     a_all = np.column_stack([np.nan_to_num(templ).astype(np.float64) - tn, tn,

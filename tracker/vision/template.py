@@ -142,31 +142,14 @@ class FaceFit:
     coarse_rolls_deg: tuple[float, ...] = ()
 
 
-def _sample(z_map: np.ndarray, step: int, u: float, v: float, z_c: float, fx: float,
-            fy: float, xy_mm: np.ndarray, rolls_rad: np.ndarray,
-            origin: tuple[int, int] = (0, 0), size: float = 1.0) -> np.ndarray:
-    """Depth (R, N) at the template grid rotated by each roll (and scaled by `size`), NaN
-    where unknown or outside.
-
-    Image v points down while the template's y points to the crown, hence the minus sign.
-    """
-    c, s = np.cos(rolls_rad)[:, None], np.sin(rolls_rad)[:, None]
-    x, y = xy_mm[None, :, 0], xy_mm[None, :, 1]
-    du = (c * x - s * y) * (fx * size / z_c)
-    dv = -(s * x + c * y) * (fy * size / z_c)
-    iu = np.rint((u - origin[0] + du) / step).astype(np.int64)
-    iv = np.rint((v - origin[1] + dv) / step).astype(np.int64)
-    hh, ww = z_map.shape
-    inside = (iu >= 0) & (iu < ww) & (iv >= 0) & (iv < hh)
-    out = np.full(iu.shape, np.nan, np.float32)
-    out[inside] = z_map[iv[inside], iu[inside]]
-    return out
-
-
 def _sample_each(z_map: np.ndarray, step: int, u: np.ndarray, v: np.ndarray, z_c: np.ndarray,
                  fx: float, fy: float, xy_mm: np.ndarray, rolls_rad: np.ndarray,
                  origin: tuple[int, int], size: np.ndarray) -> np.ndarray:
-    """`_sample` with a tip, a depth, a roll and a size of its own on every row (K,): (K, N)."""
+    """Depth (K, N) at the template grid for every row k: around tip (u, v) at depth z_c,
+    rotated by its roll and scaled by its size (all (K,)); NaN where unknown or outside.
+
+    Image v points down while the template's y points to the crown, hence the minus sign.
+    """
     c, s = np.cos(rolls_rad)[:, None], np.sin(rolls_rad)[:, None]
     x, y = xy_mm[None, :, 0], xy_mm[None, :, 1]
     px = (fx * size / z_c)[:, None]
@@ -323,9 +306,11 @@ def verify_faces(z_map: np.ndarray, step: int, tips: list, fx: float, fy: float,
                 for _, _, _, r in tips]
     # Every candidate's every roll at every size, as rows: candidate i's row r is roll
     # r % R_i at size r // R_i.
-    obs = np.concatenate([_sample(z_map, step, u, v, z_c, fx, fy, coarse.xy_mm, rolls, origin, sz)
-                          - np.float32(z_c)
-                          for (u, v, z_c, _), rolls in zip(tips, rolls_of) for sz in sizes])
+    each = [(u, v, z_c, roll, sz) for (u, v, z_c, _), rolls in zip(tips, rolls_of)
+            for sz in sizes for roll in rolls]
+    u_r, v_r, z_r, roll_r, size_r = (np.array(c, np.float64) for c in zip(*each))
+    obs = _sample_each(z_map, step, u_r, v_r, z_r, fx, fy, coarse.xy_mm, roll_r, origin, size_r) \
+        - np.array([np.float32(z) for z in z_r])[:, None]
     obs[~(np.abs(obs) < 2.0 * MAX_TEMPLATE_DEPTH_MM)] = np.nan
     msr, n_used, scale, nose = _coarse_fit(obs, coarse.depth_mm, coarse.nose_mm, coarse.xy_mm)
     n_templ = np.isfinite(coarse.depth_mm).sum(-1)[None, :]
@@ -514,31 +499,33 @@ def _robust_fits(z_map, step, fx, fy, full: FaceTemplates, jobs: list, cfg: Veri
     # quadric, a smooth blob.
     ssr0 = np.add.reduce(np.where(use, _wlsq(y_all, plane, pp, use)[1], 0.0) ** 2, axis=1)
     ssrq = np.add.reduce(np.where(use, _wlsq(y_all, quad, qq, use)[1], 0.0) ** 2, axis=1)
+    # The scores on whole arrays, then each fit's record from Python floats (the same values).
+    coverage_l = (n / n_templ).tolist()
+    explained_l = (1.0 - ssr / np.maximum(ssr0, 1e-6)).tolist()
+    quadric_l = (1.0 - ssr / np.maximum(ssrq, 1e-6)).tolist()
+    rms_l = rms.tolist()
+    fade_l = np.exp(-(rms / 6.0) ** 2).tolist()
+    p_l = p.tolist()
+    # Where each fitted face puts its nose tip, relative to the candidate (template origin).
+    offset_l = [float(a_full[mj, i0] @ pj) for mj, pj in zip(m.tolist(), p)]
     out = []
-    for j in range(len(jobs)):
-        mj, rj = int(m[j]), float(roll[j])
+    for j, (mj, rj, sj) in enumerate(zip(m.tolist(), roll.tolist(), size.tolist())):
+        name, roll_deg = full.names[mj], float(np.degrees(rj))
         if not alive[j]:
-            out.append(FaceFit(0.0, False, float(n_known[j] / n_templ[j]), float("nan"), float("nan"),
-                               float(np.degrees(rj)), full.names[mj], 0.0))
+            out.append(FaceFit(0.0, False, float(n_known[j] / n_templ[j]), float("nan"),
+                               float("nan"), roll_deg, name, 0.0))
             continue
-        coverage = n[j] / n_templ[j]
-        explained = 1.0 - float(ssr[j]) / max(float(ssr0[j]), 1e-6)
-        explained_quadric = 1.0 - float(ssr[j]) / max(float(ssrq[j]), 1e-6)
-        pj = p[j]
-        scale, nose = float(pj[0]), float(pj[1])
-        # Where the fitted face puts its nose tip, relative to the candidate (template origin).
-        offset = float(a_full[mj, i0] @ pj)
-        r_mm = float(rms[j])
-        score = max(0.0, explained) * min(1.0, coverage / 0.8) * float(np.exp(-(r_mm / 6.0) ** 2))
-        accepted = bool(coverage >= cfg.min_coverage and r_mm <= cfg.max_rms_mm
-                        and explained >= cfg.min_explained and score >= cfg.min_score
-                        and cfg.min_scale <= scale / size[j] <= cfg.max_scale
-                        and cfg.min_nose_scale <= nose <= cfg.max_nose_scale
-                        and cfg.min_offset_mm <= offset <= cfg.max_offset_mm)
-        out.append(FaceFit(score, accepted, float(coverage), r_mm, explained,
-                           float(np.degrees(rj)), full.names[mj], offset, scale, nose,
-                           _anterior(full.names[mj], rj, float(pj[3]) / 50.0, float(pj[4]) / 50.0),
-                           explained_quadric, float(size[j])))
+        coverage, explained, r_mm, pj = coverage_l[j], explained_l[j], rms_l[j], p_l[j]
+        scale, nose, offset = pj[0], pj[1], offset_l[j]
+        score = max(0.0, explained) * min(1.0, coverage / 0.8) * fade_l[j]
+        accepted = (coverage >= cfg.min_coverage and r_mm <= cfg.max_rms_mm
+                    and explained >= cfg.min_explained and score >= cfg.min_score
+                    and cfg.min_scale <= scale / sj <= cfg.max_scale
+                    and cfg.min_nose_scale <= nose <= cfg.max_nose_scale
+                    and cfg.min_offset_mm <= offset <= cfg.max_offset_mm)
+        out.append(FaceFit(score, accepted, coverage, r_mm, explained, roll_deg, name, offset,
+                           scale, nose, _anterior(name, rj, pj[3] / 50.0, pj[4] / 50.0),
+                           quadric_l[j], sj))
     return out
 
 
