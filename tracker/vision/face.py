@@ -295,8 +295,8 @@ def _new_face_fits(z: np.ndarray, s: int, cands: list[Candidate], k: Intrinsics,
                    cfg: FaceConfig, origin: tuple[int, int], rolls_deg: list | None = None,
                    wide: bool = False) -> list[FaceFit]:
     """The face fit at each candidate for a new track (at its own `rolls_deg`, or every
-    roll): refused, too, where a smooth blob (a
-    quadric) explains the surface clearly better than the face does (`min_over_quadric`);
+    roll): refused, too, where a smooth blob (a quadric) explains the surface clearly better
+    than the face does (`min_over_quadric`);
     in the `wide` pass, unless its score and its `explained_quadric` add up to
     `min_wide_evidence`.
 

@@ -310,7 +310,7 @@ def verify_faces(z_map: np.ndarray, step: int, tips: list, fx: float, fy: float,
             for sz in sizes for roll in rolls]
     u_r, v_r, z_r, roll_r, size_r = (np.array(c, np.float64) for c in zip(*each))
     obs = _sample_each(z_map, step, u_r, v_r, z_r, fx, fy, coarse.xy_mm, roll_r, origin, size_r) \
-        - np.array([np.float32(z) for z in z_r])[:, None]
+        - z_r.astype(np.float32)[:, None]
     obs[~(np.abs(obs) < 2.0 * MAX_TEMPLATE_DEPTH_MM)] = np.nan
     msr, n_used, scale, nose = _coarse_fit(obs, coarse.depth_mm, coarse.nose_mm, coarse.xy_mm)
     n_templ = np.isfinite(coarse.depth_mm).sum(-1)[None, :]
@@ -326,7 +326,7 @@ def verify_faces(z_map: np.ndarray, step: int, tips: list, fx: float, fy: float,
     rank = np.where(good, msr, np.inf)
     # The coarse pass is not robust: each candidate's best three (roll, size, template) are
     # fitted robustly, ...
-    picks, row0 = [], 0
+    picks, best, coarse_rolls, row0 = [], [], [], 0
     for i, ((u, v, z_c, _), rolls) in enumerate(zip(tips, rolls_of)):
         n_r = len(rolls)
         mine = rank[row0:row0 + n_r * len(sizes)]
@@ -335,24 +335,17 @@ def verify_faces(z_map: np.ndarray, step: int, tips: list, fx: float, fy: float,
             if not np.isfinite(mine[r, m]):
                 break
             picks.append((i, u, v, z_c, int(m), float(rolls[r % n_r]), sizes[r // n_r]))
-        row0 += n_r * len(sizes)
-    fits = _robust_fits(z_map, step, fx, fy, fine, [p[1:] for p in picks], cfg, origin)
-    best, row0 = [], 0
-    for rolls in rolls_of:
-        rows = len(rolls) * len(sizes)
-        best.append(FaceFit(0.0, False, float(min(cover[row0:row0 + rows].max(), 1.0)),
+        best.append(FaceFit(0.0, False, float(min(cover[row0:row0 + n_r * len(sizes)].max(), 1.0)),
                             float("nan"), float("nan"), 0.0, "", 0.0))
-        row0 += rows
-    best_rm: list = [None] * len(tips)
-    done = [False] * len(tips)
-    # Each candidate's rolls ordered by their best coarse fit at size 1, the best first.
-    coarse_rolls, row0 = [], 0
-    for rolls in rolls_of:
-        by_roll = rank[row0:row0 + len(rolls)].min(axis=1)
+        # Its rolls ordered by their best coarse fit at size 1, the best first.
+        by_roll = mine[:n_r].min(axis=1)
         coarse_rolls.append(tuple(float(np.degrees(rolls[r]))
                                   for r in np.argsort(by_roll, kind="stable")[:4]
                                   if np.isfinite(by_roll[r])))
-        row0 += len(rolls) * len(sizes)
+        row0 += n_r * len(sizes)
+    fits = _robust_fits(z_map, step, fx, fy, fine, [p[1:] for p in picks], cfg, origin)
+    best_rm: list = [None] * len(tips)
+    done = [False] * len(tips)
 
     def better(i: int, fit: FaceFit) -> bool:
         b = best[i]
