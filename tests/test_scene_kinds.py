@@ -131,7 +131,7 @@ OTHER_SIZES = {
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("name", list(OTHER_SIZES))
 def test_faces_of_other_sizes_pitched_and_rolled_are_found_at_once(tmp_path, name):
-    """The templates are fitted at three sizes and every 15 deg of roll: each of these
+    """The templates are fitted at three sizes and in 15 deg roll steps: each of these
     faces is found on its first frame and followed on every frame, at the tip's height."""
     _, rows = _render_and_track(tmp_path, "supine", *OTHER_SIZES[name], "--motion", "still",
                                 "--seconds", "0.6")
@@ -162,8 +162,8 @@ def _assert_followed_from_the_first_frame(tmp_path, **scene) -> None:
 def test_a_torso_fitted_weakly_as_a_face_does_not_win_over_the_head(tmp_path):
     """On this seated scene's first frame the torso's front, 225 mm below the nose, fitted a
     sideways face at a score of 0.60, and the head's own tip only 0.50 at the templates' size:
-    the first height was 236 mm off. With no clear face the wide pass fits every candidate
-    again (the tip at 0.76), and the best fit of both passes wins."""
+    the first height was 236 mm off. With no clear face the wide pass fits the face-shaped
+    candidates again (the tip at 0.76), and the best fit of both passes wins."""
     # (The scene of benchmarks/bench_acquisition.py's random_scene(404), exactly.)
     _assert_followed_from_the_first_frame(
         tmp_path, seed=404, scene="seated", face="scan", face_width_mm=133.23249662947399,

@@ -272,7 +272,7 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
     if cands and not any(c.fit.accepted and c.fit.score >= cfg.verify.good_score for c in cands):
         # No clear face: a face of another size, or rolled between the coarse steps (a head
         # smaller than the templates', pitched up 20 deg and rolled 10, fits them at 4-6 mm
-        # RMS), so every candidate is fitted again wide and the best fit wins (a seated
+        # RMS), so the candidates are fitted again wide and the best fit wins (a seated
         # torso's front once fitted a sideways face at 0.60 in the first pass while that
         # head's own tip, fitted at 0.50 there, fits at 0.74 and more). Only where the first
         # fit found something of a face's shape (`wide_from`): a hand, a fist or a pillow
