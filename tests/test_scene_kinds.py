@@ -145,11 +145,12 @@ def test_faces_of_other_sizes_pitched_and_rolled_are_found_at_once(tmp_path, nam
     assert np.all(np.abs(err) < 2.5), np.round(err, 2)
 
 
-def _assert_followed_from_the_first_frame(tmp_path, **scene) -> None:
-    """A rig recording of 3 frames of `scene` (KinectRig keywords), played from the command
-    line: every frame `ok`, at the tip's true height within 2.5 mm."""
+def _assert_followed_from_the_first_frame(tmp_path, skip: int = 0, **scene) -> None:
+    """A rig recording of 3 frames of `scene` (KinectRig keywords; after `skip` frames left
+    out), played from the command line: every frame `ok`, at the tip's true height within
+    2.5 mm."""
     from .util import write_rig_recording
-    write_rig_recording(tmp_path / "k.npz", 3, rgb=False, **scene)
+    write_rig_recording(tmp_path / "k.npz", 3, rgb=False, skip=skip, **scene)
     _, rows = _track(tmp_path)
     with RecordingReader(tmp_path / "k.npz") as r:
         truth = r.header.truth_height_mm
@@ -186,3 +187,32 @@ def test_a_face_whose_upside_down_twin_fits_better_is_found_by_the_wide_pass(tmp
         camera_distance_mm=914.872903515492, clip_mm=1111.4005191254942,
         head_pitch_deg=28.498067510765843, head_yaw_deg=-0.6048554277655,
         head_roll_deg=9.81338178707109, tilt_deg=0.21273914068840716)
+
+
+@pytest.mark.timeout(240)
+def test_a_face_rolled_between_the_coarse_rolls_is_found_by_the_last_wide_pass(tmp_path):
+    """A scanned head under the camera, pitched 25 deg, yawed 16 and rolled 10: at its tip the
+    first pass's fit (rolls in 30 deg steps) explains only 0.17 of the surface beyond a
+    plane, under the wide pass's 0.5, and no candidate fits a face. With no face found, the
+    wide pass fits the candidates explained from 0.1 too, and finds it (0.83, rolled 15 deg)."""
+    # (The scene of benchmarks/bench_acquisition.py's random_scene(258), exactly.)
+    _assert_followed_from_the_first_frame(
+        tmp_path, seed=258, face="scan", face_width_mm=149.8174822385397,
+        camera_distance_mm=847.1038714514266, tilt_deg=3.614435491360761,
+        head_pitch_deg=-24.751969134852324, head_yaw_deg=-16.124229638657287,
+        head_roll_deg=-10.082318720667084)
+
+
+@pytest.mark.timeout(240)
+def test_a_face_turned_up_and_aside_keeps_its_tip_against_a_point_ahead_by_the_templates_error(
+        tmp_path):
+    """A seated head pitched up 23 deg and yawed 22 fits a template 7-8 deg off on each axis,
+    and along that template's forward direction a point 78 mm up the face stood 8.4 mm ahead
+    of the tip: the tip was refused as a chin is, with its own nose ahead. The allowance
+    grows with the distance between the two (`FaceConfig.ahead_per_mm`)."""
+    # (The second frame of benchmarks/bench_acquisition.py's random_scene(314), exactly.)
+    _assert_followed_from_the_first_frame(
+        tmp_path, skip=1, seed=314, scene="seated", face="scan", face_width_mm=160.07639484489363,
+        camera_distance_mm=829.7979148969076, clip_mm=1158.823914350954,
+        head_pitch_deg=23.176663479339695, head_yaw_deg=21.81364795666724,
+        head_roll_deg=6.510196683015611, tilt_deg=1.3929093215196136, hand_near_face=True)

@@ -25,12 +25,16 @@ def run_cli(*args: str, cwd: Path | None = None, timeout: float = 120,
 
 
 def write_rig_recording(path: Path, n_frames: int, *, lift_mm=lambda i: 0.0, zero_frames=(),
-                        calib: str = "plane", rgb: bool = True, **rig_options) -> Path:
-    """A recording rendered by the synthetic Kinect, frame i at i/30 s."""
+                        calib: str = "plane", rgb: bool = True, skip: int = 0,
+                        **rig_options) -> Path:
+    """A recording rendered by the synthetic Kinect, frame i at i/30 s; `skip` frames are
+    rendered (depth only, as `benchmarks/bench_acquisition.py` renders) and left out first."""
     from tracker.recording import RecordingWriter
     from tracker.synth import HeadPose, KinectRig
 
     rig = KinectRig(**rig_options)
+    for _ in range(skip):
+        rig.render(HeadPose(), colour=False)
     plane = rig.table_plane if calib == "plane" else None
     height = rig.camera_height_mm if calib in ("plane", "height") else None
     with RecordingWriter(path, rig.intrinsics, table_plane=plane, camera_height_mm=height,

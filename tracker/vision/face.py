@@ -39,6 +39,13 @@ class FaceConfig:
     noise_sigmas: float = 3.0          # a nose stands out of its ring by this many of them
     head_radius_mm: float = 90.0       # half the face box shown in the view, and a face's reach
     max_ahead_mm: float = 5.0          # no candidate of the same face stands further forward
+    # ... beyond this much more per mm between the two along the face (sin 8 deg): the forward
+    # direction is the fitted template's, which lies up to ~10 deg from the face's own
+    # (pitch and yaw in 15 deg steps, roll in 30). A head pitched up 23 deg and yawed 22
+    # had its own tip refused for a point 78 mm away "8.4 mm ahead"; the chins, lips and
+    # brows refused over 920 fresh-start frames stood 0.33-0.86 mm ahead per mm away, or
+    # were refused by their nose's stronger peak as well.
+    ahead_per_mm: float = 0.139
     coarse_step: int = 2               # detection runs on every 2nd pixel
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     # When no candidate is clearly a face (`VerifyConfig.good_score`) at the templates' size
@@ -56,6 +63,8 @@ class FaceConfig:
     # only the wide pass found explained 0.54-0.9 at the first (one, 0.17, of 79); of a hand
     # alone's, a fist's and a bare pillow's candidates 0-20 % reach 0.5.
     wide_from: float = 0.5
+    # ... and, when that found no face either, at the candidates explained from this much.
+    wide_last_from: float = 0.1
 
 
 @dataclass(frozen=True)
@@ -279,16 +288,33 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
         # mostly fit none. Near the first pass's best rolls only (`wide_rolls`): 10-12 rolls
         # where all 24 cost 3 times the first pass.
         again = [c for c in cands if c.fit.explained >= cfg.wide_from]
-        step = cfg.wide.roll_step_deg
-        near = (-step, 0.0, step, 180.0 - step, 180.0, 180.0 + step)
-        rolls = [np.unique(np.round(np.add.outer(c.fit.coarse_rolls_deg[:cfg.wide_rolls], near),
-                                    6) % 360.0) for c in again]
-        for c, fit in zip(again, _new_face_fits(z, s, again, k, cfg, origin, rolls, wide=True)):
-            if (fit.accepted, fit.score) > (c.fit.accepted, c.fit.score):
-                c.fit = fit
+        rest = [c for c in cands if cfg.wide_last_from <= c.fit.explained < cfg.wide_from]
+        _wide(z, s, again, k, cfg, origin, cfg.wide_rolls)
+        if rest and not any(c.fit.accepted for c in cands):
+            # Still no face: the candidates whose first fit found less of a face's shape,
+            # too (`wide_last_from`). A scanned head pitched 20-25 deg, yawed 15-25 and rolled
+            # 10-14 fits the first pass's 30 deg rolls at its tip at explained 0.17-0.47, and
+            # the wide pass at 0.83-0.86, near its best coarse roll. Near that one only
+            # (half the fits): this costs a search more only where nothing was found.
+            _wide(z, s, rest, k, cfg, origin, 1)
     _not_behind(cands, k, cfg)
     cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
     return cands
+
+
+def _wide(z: np.ndarray, s: int, cands: list[Candidate], k: Intrinsics, cfg: FaceConfig,
+          origin: tuple[int, int], n_rolls: int) -> None:
+    """The wide pass at `cands`, near each one's `n_rolls` best coarse rolls and their
+    upside-down twins: a better fit replaces its first."""
+    if not cands:
+        return
+    step = cfg.wide.roll_step_deg
+    near = (-step, 0.0, step, 180.0 - step, 180.0, 180.0 + step)
+    rolls = [np.unique(np.round(np.add.outer(c.fit.coarse_rolls_deg[:n_rolls], near),
+                                6) % 360.0) for c in cands]
+    for c, fit in zip(cands, _new_face_fits(z, s, cands, k, cfg, origin, rolls, wide=True)):
+        if (fit.accepted, fit.score) > (c.fit.accepted, c.fit.score):
+            c.fit = fit
 
 
 def _new_face_fits(z: np.ndarray, s: int, cands: list[Candidate], k: Intrinsics,
@@ -341,11 +367,12 @@ def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:
         a = np.array(c.fit.anterior)
         for o in cands:
             d = pts[id(o)] - pts[id(c)]
-            if o is c or np.linalg.norm(d) >= cfg.head_radius_mm:
+            dist = float(np.linalg.norm(d))
+            if o is c or dist >= cfg.head_radius_mm:
                 continue
             # Ahead of it along the face's forward direction, or standing out of its ring far
             # more (the nose is the face's most prominent feature): this is not the nose.
-            if d @ a > cfg.max_ahead_mm or o.peak_mm > max(2.0 * c.peak_mm, c.peak_mm + 10.0):
+            if d @ a > cfg.max_ahead_mm + cfg.ahead_per_mm * dist or o.peak_mm > max(2.0 * c.peak_mm, c.peak_mm + 10.0):
                 c.fit.accepted = False
                 break
 
