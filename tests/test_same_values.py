@@ -114,6 +114,47 @@ def test_peak_check_in_closed_form_is_the_least_squares_one():
                 or abs(got[0] - want[0]) <= 1e-9 * max(1.0, abs(want[0])), (got, want)
 
 
+def _detrend_ring_before(drops, max_drop_mm=60.0):
+    """face.detrend_ring as it was (nine elementwise sums, a batched np.linalg.solve): the
+    reference for the one in closed form."""
+    from tracker.vision.face import _DIRS
+    w = np.isfinite(drops) & (drops <= max_drop_mm)
+    d = np.where(w, drops, 0.0)
+    cx, cy = _DIRS[:, 0], _DIRS[:, 1]
+    wf = w.astype(np.float64)
+    g = np.empty(drops.shape[:-1] + (3, 3))
+    basis = (np.ones(8), cx, cy)
+    for i in range(3):
+        for j in range(3):
+            g[..., i, j] = (wf * basis[i] * basis[j]).sum(-1)
+    h = np.stack([(d * b).sum(-1) for b in basis], -1)
+    g += np.eye(3) * 1e-6
+    p = np.linalg.solve(g, h[..., None])[..., 0]
+    p = np.where((w.sum(-1) >= 4)[..., None], p, 0.0)
+    tilt = p[..., 1:2] * cx + p[..., 2:3] * cy
+    return np.where(w, drops - tilt, np.where(np.isfinite(drops), np.inf, np.nan))
+
+
+def test_the_ring_plane_in_closed_form_is_the_least_squares_one():
+    """Rings of every kind: all 8 drops known, some unknown (NaN), some past the face's
+    outline (beyond 60 mm: known, but no tilt), fewer than 4 left (no tilt at all)."""
+    from tracker.vision.face import detrend_ring
+    rng = np.random.default_rng(8)
+    drops = (rng.normal(10.0, 15.0, (4000, 8)) + rng.normal(0, 20, (4000, 1))
+             * np.cos(np.arange(8) * np.pi / 4)).astype(np.float32)
+    drops[rng.random(drops.shape) < 0.15] = np.nan
+    drops[rng.random(drops.shape) < 0.1] = 80.0
+    drops[:200, 3:] = np.nan                                    # 3 left
+    got, want = detrend_ring(drops), _detrend_ring_before(drops)
+    assert np.array_equal(np.isnan(got), np.isnan(want))
+    assert np.array_equal(np.isinf(got), np.isinf(want))
+    fin = np.isfinite(want)
+    assert np.allclose(got[fin], want[fin], rtol=0, atol=1e-9)
+    assert np.array_equal(got[:200][fin[:200]], drops[:200][fin[:200]])   # no tilt
+    # (The rings' tilts are what the test is about: most of them are far from flat.)
+    assert np.abs(got[fin] - drops[fin]).max() > 10.0
+
+
 def _anterior_before(name, roll, slope_x, slope_y):
     """template._anterior as it was (numpy scalars, np.linalg.norm): the reference."""
     words = name.split()

@@ -17,6 +17,9 @@ from .template import FaceFit, VerifyConfig, verify_faces
 
 # Eight unit directions for the ring tests.
 _DIRS = np.array([(np.cos(a), np.sin(a)) for a in np.linspace(0, 2 * np.pi, 8, endpoint=False)])
+# The ring plane's basis products per direction (8, 6): 1, cx, cy, cx^2, cx cy, cy^2.
+_RING_BASIS = np.column_stack([np.ones(8), _DIRS[:, 0], _DIRS[:, 1], _DIRS[:, 0] ** 2,
+                               _DIRS[:, 0] * _DIRS[:, 1], _DIRS[:, 1] ** 2])
 
 
 @dataclass(frozen=True)
@@ -176,18 +179,24 @@ def detrend_ring(drops: np.ndarray, max_drop_mm: float = 60.0) -> np.ndarray:
     w = np.isfinite(drops) & (drops <= max_drop_mm)
     d = np.where(w, drops, 0.0)
     cx, cy = _DIRS[:, 0], _DIRS[:, 1]
-    wf = w.astype(np.float64)
-    g = np.empty(drops.shape[:-1] + (3, 3))
-    basis = (np.ones(8), cx, cy)
-    for i in range(3):
-        for j in range(3):
-            g[..., i, j] = (wf * basis[i] * basis[j]).sum(-1)
-    h = np.stack([(d * b).sum(-1) for b in basis], -1)
-    g += np.eye(3) * 1e-6
-    p = np.linalg.solve(g, h[..., None])[..., 0]
+    # The plane's normal equations (3 x 3, ridge 1e-6) as matrix products over the 8
+    # directions, solved by Cramer's rule on whole arrays (a batched np.linalg.solve and
+    # nine elementwise sums cost 2/3 of a search's candidates on a frame of 2000 local
+    # minima): only the tilt (p1, p2) is needed.
+    g = w.astype(np.float64) @ _RING_BASIS                 # (..., 6): 1, cx, cy, cx^2, cx cy, cy^2
+    h = d @ _RING_BASIS[:, :3]                             # (..., 3)
+    g00, g01, g02 = g[..., 0] + 1e-6, g[..., 1], g[..., 2]
+    g11, g12, g22 = g[..., 3] + 1e-6, g[..., 4], g[..., 5] + 1e-6
+    h0, h1, h2 = h[..., 0], h[..., 1], h[..., 2]
+    c00 = g11 * g22 - g12 * g12
+    c01 = g02 * g12 - g01 * g22
+    c02 = g01 * g12 - g02 * g11
+    det = g00 * c00 + g01 * c01 + g02 * c02
+    p1 = (c01 * h0 + (g00 * g22 - g02 * g02) * h1 + (g01 * g02 - g00 * g12) * h2) / det
+    p2 = (c02 * h0 + (g01 * g02 - g00 * g12) * h1 + (g00 * g11 - g01 * g01) * h2) / det
     # Too few samples on the face to tell a tilt: none.
-    p = np.where((w.sum(-1) >= 4)[..., None], p, 0.0)
-    tilt = p[..., 1:2] * cx + p[..., 2:3] * cy
+    few = (g[..., 0] < 4)[..., None]
+    tilt = np.where(few, 0.0, p1[..., None] * cx + p2[..., None] * cy)
     return np.where(w, drops - tilt, np.where(np.isfinite(drops), np.inf, np.nan))
 
 
