@@ -301,10 +301,11 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
         _wide(z, s, again, k, cfg, origin, cfg.wide_rolls)
         if rest and not any(c.fit.accepted for c in cands):
             # Still no face: the candidates whose first fit found less of a face's shape,
-            # too (`wide_last_from`). A scanned head pitched 20-25 deg, yawed 15-25 and rolled
-            # 10-14 fits the first pass's 30 deg rolls at its tip at explained 0.17-0.47, and
-            # the wide pass at 0.83-0.86, near its best coarse roll. Near that one only
-            # (half the fits): this costs a search more only where nothing was found.
+            # too (`wide_last_from`). Four scanned heads rolled 9-15 deg (three of them also
+            # pitched 8-25 and yawed 16-22) fitted the first pass's 30 deg rolls at their tips
+            # at explained 0.17-0.47, and the wide pass at 0.83-0.86, near their best coarse
+            # roll. Near that one only (6 rolls, not up to 12): this costs a search more only
+            # where nothing was found.
             _wide(z, s, rest, k, cfg, origin, 1)
     _not_behind(cands, k, cfg)
     cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
