@@ -27,12 +27,14 @@ demo: setup
 	$(BIN)/tracker --source $(DEMO) --csv heights.csv
 	$(BIN)/tracker evaluate $(DEMO) --plot demo-eval.png
 
+# Two workers (pytest-xdist): the CI machine's two cores. Every test stands alone (its own
+# tmp_path, ports from the OS), so the order does not matter.
 test: setup
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n 2
 
 # The edit loop: everything but the tests marked slow (real-time processes, long renders).
 test-fast: setup
-	$(BIN)/python -m pytest -q -m 'not slow'
+	$(BIN)/python -m pytest -q -n 2 -m 'not slow'
 
 bench: setup
 	for b in benchmarks/bench_*.py; do echo "== $$b"; $(BIN)/python $$b || exit 1; done
