@@ -382,7 +382,8 @@ def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:
                 continue
             # Ahead of it along the face's forward direction, or standing out of its ring far
             # more (the nose is the face's most prominent feature): this is not the nose.
-            if d @ a > cfg.max_ahead_mm + cfg.ahead_per_mm * dist or o.peak_mm > max(2.0 * c.peak_mm, c.peak_mm + 10.0):
+            if (d @ a > cfg.max_ahead_mm + cfg.ahead_per_mm * dist
+                    or o.peak_mm > max(2.0 * c.peak_mm, c.peak_mm + 10.0)):
                 c.fit.accepted = False
                 break
 
