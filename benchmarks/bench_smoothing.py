@@ -12,6 +12,7 @@ is followed within 0.1 mm, and the still head's sigma with the filter and withou
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import sys
 from pathlib import Path
 
@@ -52,7 +53,8 @@ def main() -> int:
     t0 = 3.0
     step = smoothstep(t - t0)
     print(f"{a.runs} runs of 6 s at {FPS:g} Hz, white noise {a.noise_mm} mm per frame; "
-          f"order {cfg.order}, tracking index {cfg.tracking_index}")
+          f"order {cfg.order}, tracking index {cfg.tracking_index}, still model {cfg.still_index} "
+          f"(stays {cfg.stay_probability})")
     for noise in (0.0, a.noise_mm):
         runs = 1 if noise == 0.0 else a.runs
         lags = {p: [] for p in (10, 50, 90)}
@@ -82,10 +84,20 @@ def main() -> int:
         print(f"jump 5 mm, noise {noise:.2f} mm: first frame's |filtered - true| {np.mean(first):.3f} "
               f"mm; frames until within {0.1 + 3 * noise:.2f} mm: {np.mean(frames):.2f} (lag "
               f"{1e3 * np.mean(frames) / FPS:.0f} ms)")
+    alone = dataclasses.replace(cfg, still_index=0.0)
     still = np.zeros(int(10 * FPS))
-    sig_f = np.mean([run(still, a.noise_mm, rng, cfg)[int(FPS):].std() for _ in range(a.runs // 4)])
-    print(f"still head, noise {a.noise_mm:.2f} mm: sigma after the first second {sig_f:.3f} mm "
-          f"filtered (x{sig_f / a.noise_mm:.2f})")
+    for label, c in (("", cfg), (" (the moving model alone)", alone)):
+        sig_f = np.mean([run(still, a.noise_mm, rng, c)[int(FPS):].std() for _ in range(a.runs // 4)])
+        print(f"still head, noise {a.noise_mm:.2f} mm: sigma after the first second {sig_f:.3f} mm "
+              f"filtered{label} (x{sig_f / a.noise_mm:.2f})")
+    # A head that never stops: the six-degree-of-freedom scenes' lift, 12 mm in a sine of 6.1 s.
+    t10 = np.arange(int(10 * FPS)) / FPS
+    sine = 12.0 * np.sin(2.0 * np.pi * t10 / 6.1)
+    for label, c in (("", cfg), (" (the moving model alone)", alone)):
+        rms = np.mean([np.sqrt(np.mean((run(sine, a.noise_mm, rng, c) - sine)[int(FPS):] ** 2))
+                       for _ in range(a.runs // 4)])
+        print(f"sine 12 mm, 6.1 s, noise {a.noise_mm:.2f} mm: rms error after the first second "
+              f"{rms:.3f} mm{label}")
     return 0
 
 

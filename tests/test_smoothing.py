@@ -33,6 +33,23 @@ def test_white_noise_on_a_still_head_is_reduced():
     assert out[30:].std() < 0.75 * raw[30:].std(), (out[30:].std(), raw[30:].std())
 
 
+def test_a_still_head_is_averaged_long_and_a_moving_one_is_not_held_back():
+    """The still model beside the moving one: white noise on a still head falls to under 0.4
+    of itself (the moving model alone: 0.70), while on the six-degree-of-freedom scenes'
+    lift (12 mm, a sine of 6.1 s) the error is within 10 % of the moving model's alone."""
+    rng = np.random.default_rng(8)
+    raw = rng.normal(0.0, 0.15, 600)
+    assert _filtered(raw)[30:].std() < 0.4 * raw[30:].std()
+    alone = SmoothingConfig(still_index=0.0)
+    assert _filtered(raw, alone)[30:].std() > 0.6 * raw[30:].std()   # what the still model adds
+    t = np.arange(600) / FPS
+    truth = 12.0 * np.sin(2.0 * np.pi * t / 6.1)
+    meas = truth + rng.normal(0.0, 0.15, t.size)
+    rms = [float(np.sqrt(np.mean((_filtered(meas, cfg) - truth)[30:] ** 2)))
+           for cfg in (SmoothingConfig(), alone)]
+    assert rms[0] <= 1.1 * rms[1], rms
+
+
 def test_the_step_is_followed_within_a_frame():
     """Noise-free, the filtered step crosses half-way within 10 ms of the step itself (less
     than a third of a frame) and stays within 0.1 mm of it; with 0.1 mm of noise per frame its

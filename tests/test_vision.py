@@ -138,8 +138,9 @@ def test_before_any_face_the_reading_is_lost():
 @pytest.mark.timeout(120)
 def test_tip_height_follows_a_nod_of_a_real_head():
     """The scanned head nodding +-5 deg about its nose tip: the face is not symmetric above
-    and below the nose, so the wide region's plain mean moves with the nod by about 1 mm;
-    the rigid fit of its reference shape keeps the tip's height within 0.55 mm."""
+    and below the nose, so the wide region's plain mean moves with the nod (0.2 mm over the
+    60 mm region, ~1 mm over 25 mm); the rigid fit of its reference shape keeps the tip's
+    height within 0.15 mm (0.06 here; 0.12 over 25 mm)."""
     from tracker.synth import HeadPose, KinectRig
     from tracker.vision.nose import TipHeightConfig
     rig = KinectRig(seed=5, face="scan", camera_height_mm=800.0, disparity_noise_px=0.0)
@@ -153,8 +154,8 @@ def test_tip_height_follows_a_nod_of_a_real_head():
         assert all(r.status == "ok" for r in out)
         err = np.array([r.height_mm - t for r, (_, _, t) in zip(out, frames)])
         worst[rigid] = float(np.max(np.abs(err - err[0])))
-    assert worst[True] < 0.55, worst
-    assert worst[False] > 0.8, worst   # the scene does show what the fit is for
+    assert worst[True] < 0.15, worst
+    assert worst[False] > 2.0 * worst[True], worst   # the scene does show what the fit is for
 
 
 @pytest.mark.timeout(240)

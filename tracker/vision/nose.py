@@ -494,14 +494,21 @@ _NAN32 = np.float32(np.nan)
 class TipHeightConfig:
     """The wide region whose displacement carries the tip's height from frame to frame."""
 
-    min_radius_mm: float = 25.0
-    # Kinect v1 noise grows with Z^2 and the region shrinks in pixels as 1/Z, so the mean's
-    # noise grows as Z^3 / radius: the radius follows Z^3 (25 mm at 600 mm holds ~0.05 mm),
-    # up to 60 mm, reached at 0.8 m (four seated kinds 0.85-0.9 m away: sigma 0.087-0.109 mm
-    # at 50 mm, 0.063-0.099 at 60; at 70 mm seated-param's doubled, 0.14 -> 0.28 mm).
-    max_radius_mm: float = 60.0
-    radius_at_ref_mm: float = 25.0
-    ref_depth_mm: float = 600.0
+    # The region's radius around the tip. A rigid motion fitted to more of the face is
+    # better determined: 60 mm, where 25 mm was used on a face up to 0.6 m away (growing as
+    # Z^3 to 60 mm at 0.8 m), took the sigma of the scanned head under the six-degree-of-
+    # freedom motion from 0.10-0.11 to 0.073-0.079 mm, of the supine mannequin from 0.028 to
+    # 0.016 and of the scanned head turned 25 deg from 0.052-0.062 to 0.024-0.026 (3
+    # renderings each, every 2nd pixel). Beyond 60 mm the seated parametric face's sigma
+    # doubled (0.14 -> 0.33 mm at 75).
+    radius_mm: float = 60.0
+    # Nearer than this the grid thins beyond `fit_stride`, its stride growing as
+    # (dense_depth_mm / Z)^2 (a tip at 0.47 m: every 6th pixel): a point's noise falls as Z^2,
+    # so a near face needs fewer of them, and the fit's time stays about that of a far face
+    # (60 mm on every 2nd pixel of a tip at 0.47 m would be ~4400 points, a supine frame's
+    # tracking 0.3 ms longer; at every 6th, ~500). Every 3rd pixel on the seated kinds at
+    # 0.85-0.9 m raised their sigma by 0.01-0.02 mm.
+    dense_depth_mm: float = 800.0
     # The region is the surface joined to the tip: grid neighbours whose depths differ by
     # more than this are not joined. Past a turned face's silhouette lies the pillow, which
     # does not move with the head: on the 30 deg-turned face it was a third of the region,
@@ -533,6 +540,7 @@ class TipHeightConfig:
     # kinds: sigma 0.15 -> 0.23-0.31 mm).
     drift_frames: int = 15
     max_drift_mm: float = 1.0
+    ref_depth_mm: float = 600.0
     # Fits in a row that fail (too little of the reference seen: a face that moves shows other
     # parts of itself, as a turned face's nose shadows a moving band of its cheek) before the
     # reference starts again at this frame. At once is best: on the 30 deg-turned face, 3
@@ -628,17 +636,13 @@ class TipHeight:
         again): the next fit starts from the last motion, not moved on at its last rate."""
         self._rate = np.zeros(6)
 
-    def radius_mm(self, z_mm: float) -> float:
-        c = self.cfg
-        r = c.radius_at_ref_mm * (z_mm / c.ref_depth_mm) ** 3
-        return float(min(max(r, c.min_radius_mm), c.max_radius_mm))
-
     def _start(self, depth_mm: np.ndarray, field: HeightField, u: float, v: float,
                px_per_mm: float, tip_z_mm: float) -> bool:
         """Anchor the reference grid at the tip; False when too little of it is seen."""
         c = self.cfg
-        st = c.fit_stride
-        self.r_px = max(3 * st, st * int(round(self.radius_mm(tip_z_mm) * px_per_mm / st)))
+        r_px = c.radius_mm * px_per_mm
+        st = self._st = max(c.fit_stride, int(round(c.fit_stride * (c.dense_depth_mm / tip_z_mm) ** 2)))
+        self.r_px = max(3 * st, st * int(round(r_px / st)))
         nk = self.r_px // st
         k = field.k
         o = np.arange(-nk, nk + 1, dtype=np.float64) * st
@@ -707,7 +711,7 @@ class TipHeight:
         by more than a parallel projection says (0.3 mm at 5 deg)."""
         self._ref_grids()
         f, ok = self.ref_h, self.ref_n > 0
-        st = float(self.cfg.fit_stride)
+        st = float(self._st)
         k = field.k
         h_u = np.zeros_like(f)
         h_v = np.zeros_like(f)
@@ -1016,7 +1020,7 @@ class TipHeight:
         """Without the motion model: the mean height change at the reference's own pixels."""
         self._ref_grids()
         c = self.cfg
-        st = c.fit_stride
+        st = self._st
         nk = self.r_px // st
         k = field.k
         us = np.rint(self._xn * k.fx + k.cx).astype(np.intp)

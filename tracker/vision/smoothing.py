@@ -1,4 +1,5 @@
-"""A causal filter on the tip height's region displacement: quieter on a still head, a jump passed at once."""
+"""A causal filter on the tip height's region displacement: quieter on a still head, a move
+followed within a frame or two, a jump passed at once."""
 
 from __future__ import annotations
 
@@ -33,6 +34,19 @@ class SmoothingConfig:
     noise_prior_mm: float = 0.15      # the measurement noise before the frames have said
     noise_prior_frames: int = 5       # ... weighted as this many frames
     noise_frames: int = 30            # the noise is learnt over about this many frames
+    # A second model, of a still head, beside the moving one (an interacting multiple-model
+    # filter, `StillOrMovingChannel`): a head that lies still is averaged over many frames
+    # (its position's noise relative to the measurement's, per frame: smaller is quieter),
+    # and a move hands over to the moving model within a frame or two. A still head is what
+    # a patient mostly is, and the moving model alone, whose acceleration must stay free to
+    # follow the paper's step, averages over few frames and is thrown off by its own
+    # manoeuvre alarms (white noise: sigma x0.70; with the still model x0.24). 0: the moving
+    # model alone.
+    still_index: float = 0.005
+    # The chance, per frame, that the head stays in the model it is in (still or moving).
+    stay_probability: float = 0.98
+    # The chance that the head is still when the filter starts.
+    still_at_start: float = 0.1
 
 
 class KalmanChannel:
@@ -161,14 +175,101 @@ def _matmul(a, b) -> list[list[float]]:
     return [[_dot(row, col) for col in cols] for row in a]
 
 
+class StillOrMovingChannel(KalmanChannel):
+    """One displacement channel (mm) through two models mixed by their evidence (an
+    interacting multiple-model filter: Blom and Bar-Shalom, 1988): the moving head of
+    `KalmanChannel` (its state `x`, covariance `p` and manoeuvre widening) and a still head,
+    a constant with a little process noise (`still_index`). Each frame the two are mixed by
+    the chance that the head changed model (`stay_probability`), each is updated, their
+    chances follow how well each predicted the frame, and the output is their weighted mean.
+    The noise is learnt, and a jump passed on, as in `KalmanChannel` (the jump judged on the
+    moving model's prediction)."""
+
+    def reset(self) -> None:
+        super().reset()
+        self.xs = 0.0          # the still model's value (mm) and its variance
+        self.ps = 0.0
+        self.mu_s = 0.5        # the chance that the head is still
+
+    def _start(self, value: float) -> float:
+        super()._start(value)
+        self.xs, self.ps, self.mu_s = float(value), self._var, self.cfg.still_at_start
+        return value
+
+    def update(self, value: float) -> float:
+        c = self.cfg
+        self._learn_noise(value)
+        if self.x is None:
+            return self._start(value)
+        r_var = self._var
+        stay = c.stay_probability
+        # Mixing: each model starts this frame from the two models' states, weighted by the
+        # chance that the head came from each (the still one has no velocity or acceleration).
+        mu_s = self.mu_s
+        mu_m = 1.0 - mu_s
+        c_s = stay * mu_s + (1.0 - stay) * mu_m
+        c_m = 1.0 - c_s
+        xs, ps = self.xs, self.ps
+        (x0, x1, x2), p = self.x, self.p
+        e0 = x0 - xs
+        # Into the still model: its value, the models' values weighted by where the head came
+        # from (w from the still one), and its variance with their spread.
+        w = stay * mu_s / c_s
+        xs0 = xs + (1.0 - w) * e0
+        ps0 = w * ps + (1.0 - w) * p[0][0] + w * (1.0 - w) * e0 * e0
+        # Into the moving model, the still one taken as having no velocity or acceleration:
+        # v P + v w e e^T (+ w ps at the value), e the moving state less the still one.
+        w = (1.0 - stay) * mu_s / c_m
+        v = 1.0 - w
+        vw = v * w
+        (p00, p01, p02), (p10, p11, p12), (p20, p21, p22) = p
+        a0, a1, a2 = vw * e0, vw * x1, vw * x2
+        pm = [[v * p00 + a0 * e0 + w * ps, v * p01 + a0 * x1, v * p02 + a0 * x2],
+              [v * p10 + a1 * e0, v * p11 + a1 * x1, v * p12 + a1 * x2],
+              [v * p20 + a2 * e0, v * p21 + a2 * x1, v * p22 + a2 * x2]]
+        m0, m1, m2 = x0 - w * e0, v * x1, v * x2
+        # The still model: a constant (and a little process noise).
+        ps1 = ps0 + c.still_index ** 2 * r_var
+        innov_s = value - xs0
+        s_s = ps1 + r_var
+        # The moving model, as KalmanChannel's.
+        x, p = _predict3(self._f, [m0, m1, m2], pm, self._gg, c.tracking_index ** 2 * r_var)
+        innov = value - x[0]
+        s = p[0][0] + r_var
+        if abs(innov) > max(c.jump_min_mm, c.jump_sigmas * math.sqrt(s)):
+            self.jumps += 1
+            return self._start(value)
+        if innov * innov > c.manoeuvre_sigmas ** 2 * s:
+            self.manoeuvres += 1
+            q = c.manoeuvre_index ** 2 * r_var
+            p = [[a + g * q for a, g in zip(row, gr)] for row, gr in zip(p, self._gg)]
+            s = p[0][0] + r_var
+        k = [row[0] / s for row in p]
+        self.x = [a + b * innov for a, b in zip(x, k)]
+        b0, b1, b2 = p[0]
+        self.p = [[a0 - ki * b0, a1 - ki * b1, a2 - ki * b2] for (a0, a1, a2), ki in zip(p, k)]
+        k_s = ps1 / s_s
+        self.xs = xs0 + k_s * innov_s
+        self.ps = ps1 * (1.0 - k_s)
+        # The models' chances, by how likely each made this frame's value.
+        l_s = c_s * math.exp(-0.5 * innov_s * innov_s / s_s) / math.sqrt(s_s)
+        l_m = c_m * math.exp(-0.5 * innov * innov / s) / math.sqrt(s)
+        total = l_s + l_m
+        mu_s = l_s / total if total > 0.0 else 0.5
+        # (Never quite certain: either model can take over again.)
+        self.mu_s = min(max(mu_s, 1e-6), 1.0 - 1e-6)
+        return self.mu_s * self.xs + (1.0 - self.mu_s) * self.x[0]
+
+
 class DisplacementFilter:
     """The region's displacement at the tip (height and depth, mm) through two channels;
     a jump in the height restarts both."""
 
     def __init__(self, cfg: SmoothingConfig | None = None):
         self.cfg = cfg or SmoothingConfig()
-        self.h = KalmanChannel(self.cfg)
-        self.z = KalmanChannel(self.cfg)
+        channel = StillOrMovingChannel if self.cfg.still_index > 0 else KalmanChannel
+        self.h = channel(self.cfg)
+        self.z = channel(self.cfg)
 
     def reset(self) -> None:
         self.h.reset()
