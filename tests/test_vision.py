@@ -158,6 +158,29 @@ def test_tip_height_follows_a_nod_of_a_real_head():
     assert worst[False] > 2.0 * worst[True], worst   # the scene does show what the fit is for
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+def test_the_wide_region_reads_a_head_moving_on_every_axis_closer():
+    """The scanned head under the six-degree-of-freedom motion (real rendered Kinect frames,
+    camera 0.8 m above the table): the rigid motion fitted to 60 mm of the face around the
+    tip carries the tip's height with half the error of one fitted to 25 mm (the
+    region's width before, at this depth): sigma 0.048 against 0.103 mm, the filter off."""
+    from tracker.synth import KinectRig
+    from tracker.synth.motion import six
+    from tracker.vision.nose import TipHeightConfig
+    rig = KinectRig(seed=5, face="scan", camera_height_mm=800.0)
+    frames = [rig.render(six(i / 30, 2.0), colour=False) for i in range(60)]
+    sigma = {}
+    for radius_mm in (25.0, 60.0):
+        cfg = TrackerConfig(tip=TipHeightConfig(radius_mm=radius_mm, smooth=False))
+        tr = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "test"), cfg)
+        out = [tr.process(Frame(i, i / 30, d)) for i, (d, _, _) in enumerate(frames)]
+        assert all(r.status == "ok" for r in out)
+        err = np.array([r.height_mm - t for r, (_, _, t) in zip(out, frames)])
+        sigma[radius_mm] = float(err[15:].std())
+    assert sigma[60.0] < 0.7 * sigma[25.0], sigma
+
+
 @pytest.mark.timeout(240)
 @pytest.mark.parametrize("seed", [4, 8])
 def test_a_face_found_again_while_held_goes_on_at_the_same_height(tmp_path, seed):
