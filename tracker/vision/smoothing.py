@@ -115,15 +115,24 @@ class KalmanChannel:
             # F P F^T + G G^T q: (F P) F^T, row by row.
             p = [[a + g * q for a, g in zip(_matvec(f, row), gr)]
                  for row, gr in zip(_matmul(f, self.p), gg)]
+        if self._correct(x, p, value, r_var) is None:
+            return self._start(value)
+        return self.x[0]
+
+    def _correct(self, x, p, value: float, r_var: float) -> tuple[float, float] | None:
+        """The predicted state `x` and covariance `p` corrected by this frame's `value` into
+        `self.x`, `self.p`; the innovation and its variance. None for a jump (nothing set:
+        the caller starts again there)."""
+        c = self.cfg
         innov = value - x[0]
         s = p[0][0] + r_var
         if abs(innov) > max(c.jump_min_mm, c.jump_sigmas * math.sqrt(s)):
             self.jumps += 1
-            return self._start(value)
+            return None
         if innov * innov > c.manoeuvre_sigmas ** 2 * s:
             self.manoeuvres += 1
             q = c.manoeuvre_index ** 2 * r_var
-            p = [[a + g * q for a, g in zip(row, gr)] for row, gr in zip(p, gg)]
+            p = [[a + g * q for a, g in zip(row, gr)] for row, gr in zip(p, self._gg)]
             s = p[0][0] + r_var
         k = [row[0] / s for row in p]
         self.x = [a + b * innov for a, b in zip(x, k)]
@@ -134,7 +143,7 @@ class KalmanChannel:
         else:
             p0 = p[0]
             self.p = [[a - ki * b for a, b in zip(row, p0)] for row, ki in zip(p, k)]
-        return self.x[0]
+        return innov, s
 
 
 def _predict3(f, x, p, gg, q):
@@ -234,20 +243,10 @@ class StillOrMovingChannel(KalmanChannel):
         s_s = ps1 + r_var
         # The moving model, as KalmanChannel's.
         x, p = _predict3(self._f, [m0, m1, m2], pm, self._gg, c.tracking_index ** 2 * r_var)
-        innov = value - x[0]
-        s = p[0][0] + r_var
-        if abs(innov) > max(c.jump_min_mm, c.jump_sigmas * math.sqrt(s)):
-            self.jumps += 1
+        got = self._correct(x, p, value, r_var)
+        if got is None:
             return self._start(value)
-        if innov * innov > c.manoeuvre_sigmas ** 2 * s:
-            self.manoeuvres += 1
-            q = c.manoeuvre_index ** 2 * r_var
-            p = [[a + g * q for a, g in zip(row, gr)] for row, gr in zip(p, self._gg)]
-            s = p[0][0] + r_var
-        k = [row[0] / s for row in p]
-        self.x = [a + b * innov for a, b in zip(x, k)]
-        b0, b1, b2 = p[0]
-        self.p = [[a0 - ki * b0, a1 - ki * b1, a2 - ki * b2] for (a0, a1, a2), ki in zip(p, k)]
+        innov, s = got
         k_s = ps1 / s_s
         self.xs = xs0 + k_s * innov_s
         self.ps = ps1 * (1.0 - k_s)
