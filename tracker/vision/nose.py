@@ -641,7 +641,8 @@ class TipHeight:
         """Anchor the reference grid at the tip; False when too little of it is seen."""
         c = self.cfg
         r_px = c.radius_mm * px_per_mm
-        st = self._st = max(c.fit_stride, int(round(c.fit_stride * (c.dense_depth_mm / tip_z_mm) ** 2)))
+        thin = int(round(c.fit_stride * (c.dense_depth_mm / tip_z_mm) ** 2))
+        st = self._st = max(c.fit_stride, thin)
         self.r_px = max(3 * st, st * int(round(r_px / st)))
         nk = self.r_px // st
         k = field.k

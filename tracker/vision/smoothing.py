@@ -194,6 +194,12 @@ class StillOrMovingChannel(KalmanChannel):
     The noise is learnt, and a jump passed on, as in `KalmanChannel` (the jump judged on the
     moving model's prediction)."""
 
+    def __init__(self, cfg: SmoothingConfig):
+        if cfg.order != 3:
+            raise ValueError("the still model is mixed with the constant-acceleration model "
+                             f"(order 3), not order {cfg.order}")
+        super().__init__(cfg)
+
     def reset(self) -> None:
         super().reset()
         self.xs = 0.0          # the still model's value (mm) and its variance
