@@ -216,3 +216,18 @@ def test_a_face_turned_up_and_aside_keeps_its_tip_against_a_point_ahead_by_the_t
         camera_distance_mm=829.7979148969076, clip_mm=1158.823914350954,
         head_pitch_deg=23.176663479339695, head_yaw_deg=21.81364795666724,
         head_roll_deg=6.510196683015611, tilt_deg=1.3929093215196136, hand_near_face=True)
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(240)
+@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known bug (README, 'not yet'): the wide pass takes the "
+                   "chest below a covered seated face for a face turned sideways, and it is "
+                   "followed for several frames; strict, so that the fix shows")
+def test_a_seated_head_with_a_hand_over_its_face_gives_no_height(tmp_path):
+    """The benchmark's rendering of a seated head with a hand over its face (seed 985): on
+    frame 45 a search took the chest, 942 mm away with the face at ~850, for a face turned
+    sideways (score 0.64, quadric share 0.43), and the tracker followed it, 93 mm off."""
+    header, rows = _render_and_track(tmp_path, "seated-hand-over-face", "--seconds", "1.7",
+                                     "--seed", "985")
+    status = [row[3] for row in rows]
+    assert "ok" not in status, status
