@@ -220,13 +220,11 @@ def test_a_face_turned_up_and_aside_keeps_its_tip_against_a_point_ahead_by_the_t
 
 @pytest.mark.slow
 @pytest.mark.timeout(240)
-@pytest.mark.xfail(strict=True, raises=AssertionError, reason="known bug (README, 'not yet'): the wide pass takes the "
-                   "chest below a covered seated face for a face turned sideways, and it is "
-                   "followed for several frames; strict, so that the fix shows")
 def test_a_seated_head_with_a_hand_over_its_face_gives_no_height(tmp_path):
     """The benchmark's rendering of a seated head with a hand over its face (seed 985): on
     frame 45 a search took the chest, 942 mm away with the face at ~850, for a face turned
-    sideways (score 0.64, quadric share 0.43), and the tracker followed it, 93 mm off."""
+    sideways (score 0.64, quadric share 0.43), and the tracker followed it for 17 frames,
+    93 mm off. That face lies in a surface as wide as a torso (`FaceConfig.max_embedded`)."""
     header, rows = _render_and_track(tmp_path, "seated-hand-over-face", "--seconds", "1.7",
                                      "--seed", "985")
     status = [row[3] for row in rows]

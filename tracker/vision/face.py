@@ -49,6 +49,17 @@ class FaceConfig:
     # brows refused over 920 fresh-start frames stood 0.33-0.86 mm ahead per mm away, or
     # were refused by their nose's stronger peak as well.
     ahead_per_mm: float = 0.139
+    # A new face is refused when, of `embed_samples` points at `embed_radius_mm` around its
+    # tip (past a head's sides), at least `max_embedded` are known and within
+    # `embed_near_mm` of the tip's depth: it would lie in a surface as wide as a torso. A
+    # head's sides fall away, or are unseen (unknown is no evidence either way). The chest
+    # below a seated head with a hand over its face fitted a face turned sideways (score
+    # 0.64, quadric share 0.43) and was followed, 93 mm off; its candidates had 8-13 such
+    # points, the true tips of 200 fresh-start frames 0-6 (0-2 on 94 %).
+    embed_radius_mm: float = 100.0
+    embed_near_mm: float = 30.0
+    embed_samples: int = 16
+    max_embedded: int = 8
     coarse_step: int = 2               # detection runs on every 2nd pixel
     verify: VerifyConfig = field(default_factory=VerifyConfig)
     # When no candidate is clearly a face (`VerifyConfig.good_score`) at the templates' size
@@ -308,6 +319,7 @@ def detect_faces(depth_mm: np.ndarray, k: Intrinsics, cfg: FaceConfig,
             # where nothing was found.
             _wide(z, s, rest, k, cfg, origin, 1)
     _not_behind(cands, k, cfg)
+    _not_embedded(z, s, origin, cands, k, cfg)
     cands.sort(key=lambda c: (c.fit.accepted, c.fit.score), reverse=True)
     return cands
 
@@ -386,6 +398,27 @@ def _not_behind(cands: list[Candidate], k: Intrinsics, cfg: FaceConfig) -> None:
                     or o.peak_mm > max(2.0 * c.peak_mm, c.peak_mm + 10.0)):
                 c.fit.accepted = False
                 break
+
+
+def _not_embedded(z: np.ndarray, s: int, origin: tuple[int, int], cands: list[Candidate],
+                  k: Intrinsics, cfg: FaceConfig) -> None:
+    """Refuse a face that lies in a wider surface (`FaceConfig.max_embedded`): `z` is the
+    search's smoothed depth map (every `s`-th pixel from `origin`, NaN unknown)."""
+    n = cfg.embed_samples
+    a = 2.0 * np.pi * np.arange(n) / n
+    cos, sin = np.cos(a), np.sin(a)
+    h, w = z.shape
+    for c in cands:
+        if not c.fit.accepted:
+            continue
+        r_px = cfg.embed_radius_mm * k.fx / c.z_mm
+        iu = np.rint((c.u + r_px * cos - origin[0]) / s).astype(np.intp)
+        iv = np.rint((c.v + r_px * sin - origin[1]) / s).astype(np.intp)
+        inside = (iu >= 0) & (iu < w) & (iv >= 0) & (iv < h)
+        depth = z[iv[inside], iu[inside]]
+        # (NaN, unknown, is never near.)
+        if np.count_nonzero(np.abs(depth - c.z_mm) <= cfg.embed_near_mm) >= cfg.max_embedded:
+            c.fit.accepted = False
 
 
 def detect_nose(depth_mm: np.ndarray, field_or_k, cfg: FaceConfig,
