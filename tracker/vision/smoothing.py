@@ -100,11 +100,14 @@ class KalmanChannel:
 
     def update(self, value: float) -> float:
         """The filtered value for this frame's raw `value`, mm."""
-        c = self.cfg
         self._learn_noise(value)
         if self.x is None:
             return self._start(value)
-        r_var = self._var
+        return self._step(value, self._var)
+
+    def _step(self, value: float, r_var: float) -> float:
+        """One frame's prediction and correction (the filter started, the noise learnt)."""
+        c = self.cfg
         gg = self._gg
         q = c.tracking_index ** 2 * r_var
         if len(self.x) == 3:
@@ -204,19 +207,15 @@ class StillOrMovingChannel(KalmanChannel):
         super().reset()
         self.xs = 0.0          # the still model's value (mm) and its variance
         self.ps = 0.0
-        self.mu_s = 0.5        # the chance that the head is still
+        self.mu_s = self.cfg.still_at_start   # the chance that the head is still
 
     def _start(self, value: float) -> float:
         super()._start(value)
         self.xs, self.ps, self.mu_s = float(value), self._var, self.cfg.still_at_start
         return value
 
-    def update(self, value: float) -> float:
+    def _step(self, value: float, r_var: float) -> float:
         c = self.cfg
-        self._learn_noise(value)
-        if self.x is None:
-            return self._start(value)
-        r_var = self._var
         stay = c.stay_probability
         # Mixing: each model starts this frame from the two models' states, weighted by the
         # chance that the head came from each (the still one has no velocity or acceleration).
