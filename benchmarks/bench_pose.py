@@ -1,11 +1,12 @@
 """Head-pose benchmark: accuracy per synthetic scene, registration time, relative rotations.
 
-    python benchmarks/bench_pose.py [--seconds 10] [--quick]
+    python benchmarks/bench_pose.py [--seconds 10] [--quick] [--scenes A,B] [--motions six,still]
 
 For each scene: a still recording gives the reference (`tracker reference`, 1 s), a recording
 of the six-degree-of-freedom motion (+-12 mm, +-5 deg on every axis) is registered against it,
 and the errors against truth_camera_from_head are printed per axis (bias, sigma, max |e - bias|)
-with the issue's targets. Registration time per 640x480 frame (p50, p99) on one core. Then the
+with the issue's targets; then the same for a head lying still (other noise than the
+reference's), as a patient mostly is during treatment. Registration time per 640x480 frame (p50, p99) on one core. Then the
 relative-rotation check: a reference from one still frame of the scanned head, a second frame
 turned 7-15 deg about a random axis, registered from a fresh start (no track).
 """
@@ -57,16 +58,17 @@ def eval_args(reference: str) -> SimpleNamespace:
                            reference=reference, reference_seconds=1.0)
 
 
-def scene_figures(name: str, kw: dict, seconds: float, folder: Path) -> dict:
-    still = folder / f"{name}-still.npz"
-    six = folder / f"{name}-six.npz"
+def scene_figures(name: str, kw: dict, seconds: float, folder: Path, motion: str = "six") -> dict:
+    still = folder / f"{name}-reference-capture.npz"
+    moved = folder / f"{name}-{motion}.npz"
     ref = folder / f"{name}-ref.npz"
-    synthesize(still, 1.2, "still", seed=11, rgb=False, drop_rate=0.0, zero_rate=0.0, **kw)
-    synthesize(six, seconds, "six", seed=12, rgb=False, **kw)
-    reference_cmd.run(SimpleNamespace(source=str(still), calib=None, mode=None, frame_timeout=None,
-                                      roi=None, min_nose_mm=6.0, lost_after_s=1.0, out=str(ref),
-                                      seconds=1.0, quiet=True, max_frames=None))
-    _, series = evaluate(str(six), eval_args(str(ref)))
+    if not ref.exists():
+        synthesize(still, 1.2, "still", seed=11, rgb=False, drop_rate=0.0, zero_rate=0.0, **kw)
+        reference_cmd.run(SimpleNamespace(source=str(still), calib=None, mode=None, frame_timeout=None,
+                                          roi=None, min_nose_mm=6.0, lost_after_s=1.0, out=str(ref),
+                                          seconds=1.0, quiet=True, max_frames=None))
+    synthesize(moved, seconds, motion, seed=12, rgb=False, **kw)
+    _, series = evaluate(str(moved), eval_args(str(ref)))
     return series["pose"]
 
 
@@ -137,7 +139,14 @@ def main() -> int:
     ap.add_argument("--seconds", type=float, default=10.0, help="length of each six-DoF recording")
     ap.add_argument("--quick", action="store_true", help="3 scenes, 4 s, 3 pairs per scene")
     ap.add_argument("--scenes", help="comma-separated scene names (default: all)")
+    ap.add_argument("--motions", default="six,still",
+                    help="the head's motions, each a recording per scene (default six,still)")
     args = ap.parse_args()
+    motions = [m for m in args.motions.split(",") if m]
+    unknown = [m for m in motions if m not in ("six", "still")]
+    if unknown or not motions:
+        print(f"bench_pose: --motions takes six and/or still, not {args.motions!r}", file=sys.stderr)
+        return 2
     scenes = SCENES
     if args.scenes:
         scenes = [s for s in SCENES if s[0] in args.scenes.split(",")]
@@ -150,14 +159,14 @@ def main() -> int:
           f"{TARGETS['p99_ms']} ms")
     wall_ok = cpu_ok = True
     with tempfile.TemporaryDirectory() as tmp:
-        for name, kw in scenes:
+        for (name, kw), motion in [(s, m) for m in motions for s in scenes]:
             try:
-                fig = scene_figures(name, kw, seconds, Path(tmp))
+                fig = scene_figures(name, kw, seconds, Path(tmp), motion)
             except InputError as exc:
-                print(f"\n{name}: NOT measured: {exc}")
+                print(f"\n{name} ({motion}): NOT measured: {exc}")
                 continue
             fails = check(fig)
-            print(f"\n{name}: {fig.ok_frames} ok / {fig.held_frames} held / {fig.lost_frames} lost of "
+            print(f"\n{name} ({motion}): {fig.ok_frames} ok / {fig.held_frames} held / {fig.lost_frames} lost of "
                   f"{fig.frames};  registration p50 {fig.register_p50_ms:.2f} ms, p99 "
                   f"{fig.register_p99_ms:.2f} ms wall clock; CPU p50 {fig.register_cpu_p50_ms:.2f} ms, "
                   f"p99 {fig.register_cpu_p99_ms:.2f} ms")

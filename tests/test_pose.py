@@ -226,6 +226,51 @@ def test_the_pose_filter_follows_a_steadily_accelerating_head_without_lag():
     assert np.all(err.std(axis=0)[[0, 1, 4]] < 0.7 * noise[[0, 1, 4]]), err.std(axis=0)
 
 
+def test_a_still_head_s_pose_is_averaged_long_and_a_moving_one_is_not_held_back():
+    """The still model beside the moving one (`PoseConfig.filter_still_index`): a head lying
+    still is averaged over many frames, a head in the six-degree-of-freedom motion is followed
+    as by the moving model alone, and a still head that starts to move is not held back."""
+    from tracker.synth.motion import six
+
+    cfg = P.PoseConfig()
+    def both():
+        return (P.PoseFilter(cfg.filter_jerk),
+                P.PoseFilter(cfg.filter_jerk, cfg.filter_still_index, cfg.filter_stay_probability,
+                             cfg.filter_still_at_start))
+    noise = np.array([0.25, 0.17, 0.06, 0.1, 0.18, 0.14])   # the raw fits at 1000 mm
+    t = np.arange(300) / 30.0
+    rng = np.random.default_rng(4)
+    still = rng.normal(0.0, noise, (t.size, 6))
+    moving_alone, mixed = both()
+    a = np.array([moving_alone.update(z, s) for z, s in zip(still, t)])[60:].std(axis=0) / noise
+    b = np.array([mixed.update(z, s) for z, s in zip(still, t)])[60:].std(axis=0) / noise
+    assert np.all(a > 0.45), a
+    assert np.all(b < 0.35) and np.all(b < 0.6 * a), (a, b)
+    # The benchmark's motion: +-12 mm and +-5 deg on every axis.
+    truth = np.array([[p.tx_mm, p.slide_mm, p.lift_mm, p.roll_deg, p.pitch_deg, p.yaw_deg]
+                      for p in (six(s, 10.0) for s in t)])
+    z = truth + rng.normal(0.0, noise, truth.shape)
+    moving_alone, mixed = both()
+    ra = np.sqrt(np.mean((np.array([moving_alone.update(v, s) for v, s in zip(z, t)]) - truth)[30:] ** 2, axis=0))
+    rb = np.sqrt(np.mean((np.array([mixed.update(v, s) for v, s in zip(z, t)]) - truth)[30:] ** 2, axis=0))
+    assert np.all(rb < 1.05 * ra), (ra, rb)
+    # Still for 4 s, then 3 mm/s on every axis (3 deg/s): a 2 mm (2 deg) beam tolerance is
+    # crossed when the moving model alone crosses it (over the six axes, within a frame on
+    # average); over the first 2 s of the move the still model's lag costs some (rms up to
+    # 1.5 times the moving model's alone).
+    ramp = 3.0 * np.clip(t - 4.0, 0.0, None)[:, None] * np.ones(6)
+    z = ramp + still
+    moving_alone, mixed = both()
+    oa = np.array([moving_alone.update(v, s) for v, s in zip(z, t)])
+    ob = np.array([mixed.update(v, s) for v, s in zip(z, t)])
+    crossed = lambda o: np.argmax(o >= 2.0, axis=0)   # noqa: E731 - the first frame past 2
+    assert np.all(ob[t < 4.0] < 2.0) and np.all(ob[-1] > 2.0)
+    assert np.mean(crossed(ob) - crossed(oa)) <= 1.0, (crossed(oa), crossed(ob))
+    onset = (t >= 4.0) & (t < 6.0)
+    ea = np.sqrt(np.mean((oa - ramp)[onset] ** 2, axis=0))
+    eb = np.sqrt(np.mean((ob - ramp)[onset] ** 2, axis=0))
+    assert np.all(eb < 1.6 * ea), (ea, eb)
+
 def test_the_reference_lookup_is_exact_on_a_plane():
     """Depth along each ray (bilinear) and the normal there, on a tilted plane's depth map."""
     k = Intrinsics(580.0, 580.0, 319.5, 239.5, 640, 480)

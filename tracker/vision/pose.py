@@ -43,6 +43,14 @@ class PoseConfig:
     lost_after_s: float = 1.0          # no good fit for this long: `lost`
     filter_jerk: float = 30.0          # the pose filter's head jerk, mm/s^3 and deg/s^3
                                        # (0: no filter, every pose is the frame's own fit)
+    # A still head beside the moving one in the pose filter (`PoseFilter`), as in the tip
+    # height's (`smoothing.SmoothingConfig`): a patient lying still, as one mostly is during
+    # treatment, is averaged over many frames. Its value's noise per frame relative to the
+    # measurement's (0: the moving model alone), the chance per frame that the head stays in
+    # the model it is in, and the chance that it is still when the filter starts.
+    filter_still_index: float = 0.005
+    filter_stay_probability: float = 0.999
+    filter_still_at_start: float = 0.1
 
 
 # -- rigid motions -----------------------------------------------------------------------------
@@ -463,7 +471,15 @@ class PoseFilter:
     barely smoothed, a noisy one (lateral, at a far camera) more. Modelling the acceleration,
     not only the velocity, lets a smoothly moving head be followed without lag under heavier
     smoothing. An innovation beyond 5 noise sigmas is a real move: that axis jumps to the
-    measurement at once."""
+    measurement at once.
+
+    With `still_index` > 0 each axis also has a still model, a constant with a little process
+    noise, and the two are mixed by their evidence (an interacting multiple-model filter, the
+    same mixing as the tip height's `smoothing.StillOrMovingChannel`, here over the six axes at
+    once): a still head is averaged over many frames, while a moving one is followed by the
+    moving model alone. The moving model alone cannot average a still head long: its jerk must
+    stay free for a head that moves (a still head's sigma x0.55-0.65 of the raw fits', with
+    the still model x0.2-0.3)."""
 
     GATE_SIGMAS = 5.0
     MAX_GAP_S = 0.2
@@ -471,14 +487,25 @@ class PoseFilter:
     # wide, so that the first frames after a start follow the measurements.
     START_SPEED = 30.0
     START_ACCEL = 300.0
+    FRAME_S = 1.0 / 30.0   # the still model's process noise is per frame of this length
 
-    def __init__(self, jerk: float):
+    def __init__(self, jerk: float, still_index: float = 0.0, stay_probability: float = 0.999,
+                 still_at_start: float = 0.1):
+        if still_index < 0 or not 0.0 < stay_probability < 1.0 or not 0.0 < still_at_start < 1.0:
+            raise ValueError("the still model needs still_index >= 0 and chances strictly "
+                             "between 0 and 1")
         self.jerk = float(jerk)
+        self.still_index = float(still_index)
+        self.stay = float(stay_probability)
+        self.still_at_start = float(still_at_start)
         self.reset()
 
     def reset(self) -> None:
         self._x: np.ndarray | None = None       # (3, 6): position, velocity, acceleration
         self._p: np.ndarray | None = None       # (6, 3, 3) their covariance per axis
+        self._xs: np.ndarray | None = None      # (6,) the still model's value, its variance ...
+        self._ps: np.ndarray | None = None
+        self._mu: np.ndarray | None = None      # ... and the chance that the axis is still
         self._t: float | None = None
         self._raw: list[np.ndarray] = []
         self._abs_d2: np.ndarray | None = None
@@ -491,6 +518,30 @@ class PoseFilter:
         self._p[axes, 0, 0] = var[axes]
         self._p[axes, 1, 1] = self.START_SPEED ** 2
         self._p[axes, 2, 2] = self.START_ACCEL ** 2
+        self._xs[axes] = z[axes]
+        self._ps[axes] = var[axes]
+        self._mu[axes] = self.still_at_start
+
+    def _mix(self) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """Each model's start for this frame from the two models' states, weighted by the
+        chance that the axis came from each (the still model has no velocity or
+        acceleration): the moving state (3, 6) and covariance (6, 3, 3), the still value and
+        variance (6,), and the chance (6,) that the axis is still before this frame."""
+        stay = self.stay
+        mu_s = self._mu
+        c_s = stay * mu_s + (1.0 - stay) * (1.0 - mu_s)
+        x, p, xs, ps = self._x, self._p, self._xs, self._ps
+        e0 = x[0] - xs
+        w = stay * mu_s / c_s                          # into the still model: from the still one
+        xs0 = xs + (1.0 - w) * e0
+        ps0 = w * ps + (1.0 - w) * p[:, 0, 0] + w * (1.0 - w) * e0 * e0
+        w = (1.0 - stay) * mu_s / (1.0 - c_s)          # into the moving one: from the still one
+        v = 1.0 - w
+        e = np.stack((e0, x[1], x[2]))                 # the moving state less the still one
+        pm = v[:, None, None] * p + (v * w)[:, None, None] * (e.T[:, :, None] * e.T[:, None, :])
+        pm[:, 0, 0] += w * ps
+        xm = np.stack((x[0] - w * e0, v * x[1], v * x[2]))
+        return xm, pm, xs0, ps0, c_s
 
     def update(self, z: np.ndarray, t_s: float) -> np.ndarray:
         """The filtered pose (6,) after the raw measurement z (6,) at t_s."""
@@ -513,24 +564,47 @@ class PoseFilter:
         sv = np.maximum(self._abs_d2 / (math.sqrt(6.0) * math.sqrt(2.0 / math.pi)), 1e-3)
         var = sv * sv
         if self._x is None:
-            self._x = np.zeros((3, 6))
-            self._p = np.zeros((6, 3, 3))
+            self._x, self._p = np.zeros((3, 6)), np.zeros((6, 3, 3))
+            self._xs, self._ps, self._mu = np.zeros(6), np.zeros(6), np.zeros(6)
             self._restart(z, var, np.ones(6, bool))
             return z.copy()
+        still = self.still_index > 0
+        if still:
+            x, p, xs, ps, c_s = self._mix()
+        else:
+            x, p = self._x, self._p
         f = np.array([[1.0, dt, 0.5 * dt * dt], [0.0, 1.0, dt], [0.0, 0.0, 1.0]])
         g = np.array([dt ** 3 / 6.0, 0.5 * dt * dt, dt])
-        x = f @ self._x
-        p = f @ self._p @ f.T + (self.jerk ** 2) * np.outer(g, g)
+        x = f @ x
+        p = f @ p @ f.T + (self.jerk ** 2) * np.outer(g, g)
         inn = z - x[0]
-        gain = p[:, :, 0] / (p[:, 0, 0] + var)[:, None]            # (6, 3)
+        s = p[:, 0, 0] + var
+        gain = p[:, :, 0] / s[:, None]            # (6, 3)
         self._x = x + (gain * inn[:, None]).T
         self._p = p - gain[:, :, None] * p[:, 0, None, :]
+        out = self._x[0].copy()
+        if still:
+            ps = ps + self.still_index ** 2 * var * (dt / self.FRAME_S)
+            inn_s = z - xs
+            s_s = ps + var
+            k_s = ps / s_s
+            self._xs = xs + k_s * inn_s
+            self._ps = ps * (1.0 - k_s)
+            # The models' chances, by how likely each made this frame's value (never quite
+            # certain: either model can take over again).
+            l_s = c_s * np.exp(-0.5 * inn_s * inn_s / s_s) / np.sqrt(s_s)
+            l_m = (1.0 - c_s) * np.exp(-0.5 * inn * inn / s) / np.sqrt(s)
+            total = l_s + l_m
+            mu = np.divide(l_s, total, out=np.full(6, 0.5), where=total > 0.0)
+            self._mu = np.clip(mu, 1e-6, 1.0 - 1e-6)
+            out = self._mu * self._xs + (1.0 - self._mu) * out
         # Judged against the innovation's own spread (the prediction's and the noise's): just
         # after a (re)start the prediction is loose, and a merely noisy frame is no move.
-        jump = np.abs(inn) > self.GATE_SIGMAS * np.sqrt(p[:, 0, 0] + var)
+        jump = np.abs(inn) > self.GATE_SIGMAS * np.sqrt(s)
         if np.any(jump):
             self._restart(z, var, jump)
-        return self._x[0].copy()
+            out[jump] = z[jump]
+        return out
 
 
 # -- the pose tracker --------------------------------------------------------------------------
@@ -561,7 +635,9 @@ class PoseTracker:
         self.counts = {"ok": 0, "held": 0, "lost": 0, "acquisitions": 0}
         self.last_fit: Fit | None = None
         self.last_live: LivePoints | None = None
-        self.filter = PoseFilter(self.cfg.filter_jerk) if self.cfg.filter_jerk > 0 else None
+        c = self.cfg
+        self.filter = PoseFilter(c.filter_jerk, c.filter_still_index, c.filter_stay_probability,
+                                 c.filter_still_at_start) if c.filter_jerk > 0 else None
 
     def reset(self, reference: ReferenceSurface) -> None:
         """A new reference: forget the track."""
