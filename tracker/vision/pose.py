@@ -479,7 +479,7 @@ class PoseFilter:
     once): a still head is averaged over many frames, while a moving one is followed by the
     moving model alone. The moving model alone cannot average a still head long: its jerk must
     stay free for a head that moves (a still head's sigma x0.55-0.65 of the raw fits', with
-    the still model x0.2-0.3)."""
+    the still model about x0.2)."""
 
     GATE_SIGMAS = 5.0
     MAX_GAP_S = 0.2
