@@ -142,6 +142,23 @@ def test_supine_faces_of_several_shapes_are_found(face):
     assert best is not None and np.hypot(best.u - u, best.v - v) < 8, (best, u, v)
 
 
+
+def test_a_small_nose_standing_less_than_8_mm_out_of_its_ring_is_found():
+    """The issue's smallest nose (12 mm), seated at 860 mm, pitched -9 deg and rolled -12:
+    on this frame (a fresh start of `bench_acquisition`'s scene 464) its tip stands only
+    7.8 mm out of its 25 mm ring, and a candidate floor of 8 mm found no face at all."""
+    rig = KinectRig(seed=464, face="param", face_width_mm=161.58, nose_mm=12.09, scene="seated",
+                    camera_distance_mm=860.49, clip_mm=1089.37, head_pitch_deg=-8.54,
+                    head_yaw_deg=9.72, head_roll_deg=-11.71, tilt_deg=0.80)
+    depth, _, _ = rig.render(HeadPose(), colour=False)
+    u, v, z = rig.nose_tip_pixel(HeadPose())
+    near = [c for c in detect_faces(depth, K, FaceConfig(min_peak_mm=6.0))
+            if np.hypot(c.u - u, c.v - v) < 6]
+    assert near and 7.0 <= near[0].peak_mm < 8.0, [(c.u, c.v, c.peak_mm) for c in near]
+    assert detect_nose(depth, K, FaceConfig(min_peak_mm=8.0)) is None
+    m = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "test")).process(Frame(0, 0.0, depth))
+    assert m.status == "ok" and np.hypot(m.tip_uv[0] - u, m.tip_uv[1] - v) < 10 * 580 / z, (m, u, v)
+
 def test_a_head_repositioned_30_mm_while_lost_is_followed_again():
     """The jump check compares heights within one track only: after `lost`, a head found
     again 30 mm higher and 30 mm along the couch is followed at once."""

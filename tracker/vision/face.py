@@ -27,7 +27,11 @@ class FaceConfig:
     """Shape limits of a face, mm. Defaults fit adult faces, supine or seated."""
 
     peak_radius_mm: float = 25.0       # ring on which the nose tip stands out toward the camera
-    min_peak_mm: float = 8.0           # a nose stands at least this much out of that ring
+    # A nose stands at least this much out of that ring. A 12 mm nose (the issue's smallest)
+    # pitched -9 deg and rolled -12 deg at 860 mm stood out 7.8 mm on one frame of fresh
+    # starts and 11.4 on the next; at 7 mm instead of 8 the no-face and covered kinds still
+    # find no face (0 of 48 fresh starts each) and the face fits refuse the bumps let in.
+    min_peak_mm: float = 7.0
     min_ring_known: int = 6            # of 8 ring samples; unknown ones are no evidence
     max_ring_drop_mm: float = 60.0     # a ring sample further behind is off the face (falls away)
     min_depth_mm: float = 350.0        # a Kinect v1 sees 0.4-3.5 m
