@@ -142,7 +142,6 @@ def test_supine_faces_of_several_shapes_are_found(face):
     assert best is not None and np.hypot(best.u - u, best.v - v) < 8, (best, u, v)
 
 
-
 def test_a_small_nose_standing_less_than_8_mm_out_of_its_ring_is_found():
     """The issue's smallest nose (12 mm), seated at 860 mm, pitched -9 deg and rolled -12:
     on this frame (a fresh start of `bench_acquisition`'s scene 464) its tip stands only
@@ -158,6 +157,7 @@ def test_a_small_nose_standing_less_than_8_mm_out_of_its_ring_is_found():
     assert detect_nose(depth, K, FaceConfig(min_peak_mm=8.0)) is None
     m = HeightTracker(rig.intrinsics, Calibration(rig.table_plane, "test")).process(Frame(0, 0.0, depth))
     assert m.status == "ok" and np.hypot(m.tip_uv[0] - u, m.tip_uv[1] - v) < 10 * 580 / z, (m, u, v)
+
 
 def test_a_head_repositioned_30_mm_while_lost_is_followed_again():
     """The jump check compares heights within one track only: after `lost`, a head found

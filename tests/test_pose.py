@@ -234,9 +234,7 @@ def test_a_still_head_s_pose_is_averaged_long_and_a_moving_one_is_not_held_back(
 
     cfg = P.PoseConfig()
     def both():
-        return (P.PoseFilter(cfg.filter_jerk),
-                P.PoseFilter(cfg.filter_jerk, cfg.filter_still_index, cfg.filter_stay_probability,
-                             cfg.filter_still_at_start))
+        return P.PoseFilter(cfg.filter_jerk), P.PoseFilter(cfg.filter_jerk, cfg.filter_still_index)
     noise = np.array([0.25, 0.17, 0.06, 0.1, 0.18, 0.14])   # the raw fits at 1000 mm
     t = np.arange(300) / 30.0
     rng = np.random.default_rng(4)
@@ -270,6 +268,26 @@ def test_a_still_head_s_pose_is_averaged_long_and_a_moving_one_is_not_held_back(
     ea = np.sqrt(np.mean((oa - ramp)[onset] ** 2, axis=0))
     eb = np.sqrt(np.mean((ob - ramp)[onset] ** 2, axis=0))
     assert np.all(eb < 1.6 * ea), (ea, eb)
+
+
+@pytest.mark.timeout(300)
+def test_a_still_head_s_published_pose_is_quieter_than_the_moving_model_alone_gives(
+        tmp_path, still_reference):
+    """Through the CLI: a head lying still for 3 s (other noise than the reference's) is
+    published with the still model's quiet, a few times below what the moving model alone
+    gives (`PoseConfig.filter_still_index`)."""
+    from tracker import reference
+    ref = reference.load(still_reference)
+    rec = write_pose_recording(tmp_path / "still.npz", [HeadPose()] * 90, seed=21)
+    proc = run_cli("--source", str(rec), "--reference", str(still_reference), "--pose-csv", "p.csv",
+                   "--fast", "--no-zenoh", "--quiet", cwd=tmp_path, timeout=240)
+    assert proc.returncode == 0, proc.stderr
+    err = _errors(rec, _pose_rows(tmp_path / "p.csv"), ref)[30:]    # from 1 s on
+    assert not np.isnan(err).any()
+    sigma = err.std(axis=0)
+    # Measured: tx 0.005 mm, pitch 0.002 deg; with the moving model alone 0.035 and 0.023.
+    assert sigma[0] < 0.015 and sigma[4] < 0.010, sigma
+
 
 def test_the_reference_lookup_is_exact_on_a_plane():
     """Depth along each ray (bilinear) and the normal there, on a tilted plane's depth map."""

@@ -489,8 +489,9 @@ class PoseFilter:
     START_ACCEL = 300.0
     FRAME_S = 1.0 / 30.0   # the still model's process noise is per frame of this length
 
-    def __init__(self, jerk: float, still_index: float = 0.0, stay_probability: float = 0.999,
-                 still_at_start: float = 0.1):
+    def __init__(self, jerk: float, still_index: float = 0.0,
+                 stay_probability: float = PoseConfig.filter_stay_probability,
+                 still_at_start: float = PoseConfig.filter_still_at_start):
         if still_index < 0 or not 0.0 < stay_probability < 1.0 or not 0.0 < still_at_start < 1.0:
             raise ValueError("the still model needs still_index >= 0 and chances strictly "
                              "between 0 and 1")
