@@ -12,7 +12,7 @@ from tracker.recording import RecordingReader
 from tracker.vision.face import HeightField
 from tracker.vision.nose import NoseConfig, TipHeight, TipHeightConfig, _cap_fit, locate_tip
 
-from .util import run_cli
+from .util import REPO, run_cli
 
 
 def _cone_tip(a_px: float = 7.0):
@@ -387,3 +387,26 @@ def test_a_restart_within_a_track_keeps_the_tracks_offset():
     # (The old average held the first frame's 0.6 mm / 30: the offset is 0.58, not 0.6.
     # A band started again at the restart would have read 245.0.)
     assert np.ptp(after) < 1e-6 and abs(after[0] - before[-1]) < 0.05, (before[-1], after[:3])
+
+
+def test_the_jump_s_median_is_numpy_s_and_playing_a_step_does_not_import_numpy_ma(step_recording):
+    """A jump since the last frame (the paper's 8.1 mm step) is judged around the residuals'
+    median; np.median's first call imports numpy.ma (38 ms of a process's run), which nothing
+    else in a playback needs."""
+    import os
+    import subprocess
+    import sys
+
+    from tracker.vision.nose import _median
+
+    rng = np.random.default_rng(5)
+    for n in (1, 2, 3, 4, 7, 50, 51, 1200):
+        x = rng.normal(0.0, 2.0, n)
+        assert _median(x) == float(np.median(x)), n
+    code = ("import sys\nfrom tracker.cli import main\n"
+            f"rc = main(['--source', {str(step_recording)!r}, '--fast', '--no-zenoh', '--quiet'])\n"
+            "print(rc, 'numpy.ma' in sys.modules)\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          env=dict(os.environ, PYTHONPATH=str(REPO)))
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.split()[-2:] == ["0", "False"], proc.stdout + proc.stderr

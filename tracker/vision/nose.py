@@ -474,6 +474,18 @@ def region_mean(depth_mm: np.ndarray, field: HeightField, u: float, v: float,
                       slice(x0, x1), valid)
 
 
+def _median(x: np.ndarray) -> float:
+    """np.median of a non-empty 1-D array of finite values, bit for bit (its middle order
+    statistics, two averaged as np.mean averages them), without np.median's first call
+    importing numpy.ma: 38 ms of a process's run, on the first jump it follows."""
+    n = x.size
+    k = n // 2
+    if n % 2:
+        return float(np.partition(x, k)[k])
+    p = np.partition(x, (k - 1, k))
+    return float((p[k - 1] + p[k]) / 2.0)
+
+
 @lru_cache(maxsize=4)
 def _aranges(n: int) -> np.ndarray:
     """0, 1, ..., n - 1 as float64 (read-only, shared)."""
@@ -810,7 +822,7 @@ class TipHeight:
                 n_m = _count(m)
                 if _count(inl) < 0.5 * n_m and n_m:
                     # A jump since the last frame (a step, a held gap): judged around the median.
-                    med = float(np.median(res[m]))
+                    med = _median(res[m])
                     motion[:3] += med * np.asarray(field.normal)
                     res, m = self._residual(depth_mm, field, q, motion)
                     gate = c.outlier_mm
