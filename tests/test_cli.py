@@ -9,7 +9,7 @@ import numpy as np
 
 from tracker.recording import RecordingReader
 
-from .util import run_cli
+from .util import run_cli, write_rig_recording
 
 
 def read_csv(path):
@@ -134,6 +134,45 @@ def test_no_calibration_at_all_fits_the_table(tmp_path, uncalibrated_recording):
     # No start-up loss: the table fit and the first search give a reading on frame 0.
     assert ev["first_status"] == "ok" and ev["acquisitions"] == 1
     assert (tmp_path / "e.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_empty_first_frames_do_not_spoil_the_table_fit(tmp_path):
+    """A camera's first frames are often empty. With no calibration the table is fitted from
+    the first frames that have depth, each pixel from the frames that read it: one empty frame
+    among them used to leave no pixel known ("too few depth readings", exit 2)."""
+    from tracker.recording import RecordingWriter
+
+    src = write_rig_recording(tmp_path / "src.npz", 14, calib="none", rgb=False,
+                              camera_height_mm=850.0, tilt_deg=4.0, seed=4)
+    empty = (0, 1, 2, 6)
+    with RecordingReader(src) as r:
+        frames = list(r.frames())
+        k = r.header.intrinsics
+    rec = tmp_path / "empty-first.npz"
+    with RecordingWriter(rec, k) as w:
+        for f in frames:
+            w.append(np.zeros_like(f.depth_mm) if f.index in empty else f.depth_mm, f.t_s,
+                     None, f.truth_height_mm)
+    proc = run_cli("--source", str(rec), "--fast", "--no-zenoh", "--quiet", "--csv", "h.csv",
+                   cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    rows = read_csv(tmp_path / "h.csv")
+    assert len(rows) == 14
+    # The first frame with depth reads the tip; the empty ones hold (the first ones: nothing yet).
+    assert [r[3] for r in rows[:4]] == ["lost", "lost", "lost", "ok"]
+    assert rows[6][3] == "held" and all(r[3] == "ok" for i, r in enumerate(rows[3:], 3) if i != 6)
+    assert abs(float(rows[3][2]) - frames[3].truth_height_mm) < 1.5
+    proc = run_cli("calibrate", "--source", str(rec), "--out", "rig.toml", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    d = tomllib.loads((tmp_path / "rig.toml").read_text())["table"]["plane"][3]
+    assert abs(d - 850.0) < 3.0
+    # Nothing but empty frames: one line, exit 2.
+    with RecordingWriter(tmp_path / "blank.npz", k) as w:
+        for i in range(5):
+            w.append(np.zeros_like(frames[0].depth_mm), i / 30.0)
+    proc = run_cli("--source", "blank.npz", "--fast", "--no-zenoh", cwd=tmp_path)
+    assert proc.returncode == 2 and "every frame is empty" in proc.stderr, proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1, proc.stderr
 
 
 def test_calibrate_writes_a_file_the_tracker_reads(tmp_path, uncalibrated_recording):

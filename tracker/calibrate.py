@@ -17,7 +17,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_source_arguments(parser, calib=False)
     parser.add_argument("--out", required=True, metavar="PATH.toml", help="calibration file to write")
     parser.add_argument("--frames", type=int, default=10, metavar="N",
-                        help="frames to fit from (their per-pixel median; default %(default)s)")
+                        help="frames with depth to fit from (their per-pixel median; default %(default)s)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -26,15 +26,17 @@ def run(args: argparse.Namespace) -> int:
     if not args.out.endswith(".toml"):
         raise InputError(f"--out {args.out}: a calibration file's name must end in .toml")
     with open_source(args.source, **source_options(args)) as source:
-        depth = []
+        depth, n_read = [], 0
         for frame in source.frames():
-            depth.append(frame.depth_mm)
-            if len(depth) >= args.frames:
+            n_read += 1
+            if frame.depth_mm.any():   # a camera's first frames are often empty
+                depth.append(frame.depth_mm)
+            if len(depth) >= args.frames or n_read >= 10 * args.frames:
                 break
         k = source.intrinsics
-    if not depth:
+    if not n_read:
         raise InputError(f"{args.source}: delivered no frames")
-    calib = fit_table_plane(depth, k)
+    calib = fit_table_plane(depth or [frame.depth_mm], k)
     a, b, c, d = calib.table_plane
     note = f"fitted by `tracker calibrate` from {len(depth)} frames of {args.source}"
     try:

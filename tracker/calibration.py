@@ -118,6 +118,18 @@ def depth_to_points(depth_mm: np.ndarray, k: Intrinsics, step: int = 1) -> np.nd
     return np.column_stack(((u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z))
 
 
+def _median_of_readings(stack: np.ndarray) -> np.ndarray:
+    """Per pixel of a stack (N, H, W) of depth frames: the median of its readings (> 0)
+    where more than half the frames have one, else 0; float64. (np.median over NaN for
+    "no reading" gives NaN wherever a single frame misses.)"""
+    n_valid = np.count_nonzero(stack, axis=0)
+    srt = np.sort(np.where(stack > 0, stack.astype(np.float64), np.inf), axis=0)
+    lo = np.take_along_axis(srt, np.maximum(n_valid - 1, 0)[None] // 2, axis=0)[0]
+    hi = np.take_along_axis(srt, (n_valid // 2)[None], axis=0)[0]
+    med = np.where(n_valid % 2 == 1, lo, (lo + hi) / 2.0)
+    return np.where(n_valid * 2 > len(stack), med, 0.0)
+
+
 def fit_table_plane(depth_frames: Iterable[np.ndarray], k: Intrinsics, *,
                     distance_mm: float = 6.0, seed: int = 0) -> Calibration:
     """Fit the table with open3d's RANSAC plane segmentation, ignoring the head and body.
@@ -132,12 +144,13 @@ def fit_table_plane(depth_frames: Iterable[np.ndarray], k: Intrinsics, *,
     frames = [np.asarray(f) for f in depth_frames]
     if not frames:
         raise CalibrationError("no frames to fit the table plane from")
-    stack = np.stack(frames)
-    # The per-pixel median of a few frames removes dropouts and all-zero frames.
-    valid = stack > 0
-    med = np.where(valid.sum(0) * 2 > len(frames),
-                   np.median(np.where(valid, stack, np.nan), axis=0), 0)
-    med = np.nan_to_num(med).astype(np.float64)
+    # An all-zero frame (a camera's first ones often are) carries nothing: left out.
+    frames = [f for f in frames if f.any()]
+    if not frames:
+        raise CalibrationError("no depth readings in the frames to fit the table plane from "
+                               "(every frame is empty): is the camera covered or starting up?")
+    # The per-pixel median of the readings, where most frames have one (dropouts removed).
+    med = _median_of_readings(np.stack(frames))
     step = max(1, int(round(k.width / 160)))
     pts = depth_to_points(med, k, step)
     if len(pts) < 500:

@@ -23,6 +23,7 @@ from .vision.face import FaceConfig, Roi
 from .vision.pipeline import HeightTracker, Measurement, TrackerConfig
 
 CALIB_FIT_FRAMES = 10
+CALIB_MAX_FRAMES = 90   # frames read at most for them: 3 s at 30 Hz
 
 
 def add_source_arguments(parser: argparse.ArgumentParser, calib: bool = True) -> None:
@@ -130,13 +131,19 @@ def open_tracker(args: argparse.Namespace, source: Source, frames: Iterator[Fram
         k = ck if (ck.width, ck.height) == (k.width, k.height) else ck.scaled(k.width, k.height)
     head: list[Frame] = []
     if calib is None:
+        # The fit takes the first CALIB_FIT_FRAMES frames with depth: a camera's first frames
+        # are often empty, and an empty frame says nothing of the table. (Bounded: a covered
+        # camera ends in the fit's own error, not in a wait.)
+        with_depth = []
         for f in frames:
             head.append(f)
-            if len(head) >= CALIB_FIT_FRAMES:
+            if f.depth_mm.any():
+                with_depth.append(f.depth_mm)
+            if len(with_depth) >= CALIB_FIT_FRAMES or len(head) >= CALIB_MAX_FRAMES:
                 break
         if not head:
             raise InputError("the source delivered no frames")
-        calib = fit_table_plane([f.depth_mm for f in head], k)
+        calib = fit_table_plane(with_depth or [head[0].depth_mm], k)
     roi = Roi.parse(args.roi, k.width, k.height) if getattr(args, "roi", None) else None
     cfg = TrackerConfig(face=FaceConfig(min_peak_mm=getattr(args, "min_nose_mm", FaceConfig.min_peak_mm)),
                         lost_after_s=args.lost_after_s)
