@@ -325,8 +325,8 @@ def test_seq_filter_accepts_across_the_wrap_and_drops_stale():
     # late, from before the wrap, sent again now (a newer capture time): seq order drops it
     assert f.accept(encode_udp(reading(2**32 - 1, t=t[4] + 1))) is None
     assert f.last_error.kind == "stale" and "late" in str(f.last_error)
-    assert f.accept(encode_udp(reading(2, t=t[2]))) is None  # duplicated: its time is not newer
-    assert "replayed" in str(f.last_error)
+    assert f.accept(encode_udp(reading(2, t=t[2]))) is None  # duplicated
+    assert "duplicated" in str(f.last_error)
     assert f.accept(encode_udp(reading(4, t=t[4] + 1))).seq == 4  # a gap is fine: 3 was lost
     assert f.counts["accepted"] == 7 and f.counts["stale"] == 2
 
@@ -359,21 +359,25 @@ def test_seq_filter_follows_a_restarted_sender_but_not_replays():
     # the same datagram replayed many times in a row is not a new stream either
     for _ in range(10):
         assert f.accept(encode_udp(reading(50))) is None
-    # nor is a replay whose seq is ahead of the live one (an earlier run that counted further)
-    assert f.accept(encode_udp(reading(5000, t=1000.0 + 150 / 30))) is None
-    assert "replayed" in str(f.last_error)
-    # an old stretch of the stream replayed in order, however long, is not a new stream: its
-    # capture times are from the past
-    for s in range(100, 160):
-        assert f.accept(encode_udp(reading(s))) is None
     assert f.counts["resync"] == 0
-    # a restarted sender counts from 0 on a clock that went on: dropped at first, followed
-    # after 5 in order
-    t_now = 1000.0 + live / 30
-    out = [f.accept(encode_udp(reading(s, t=t_now + s / 30))) for s in range(8)]
+    # a restarted sender counts from 0 again: dropped at first, followed after 5 in order
+    out = [f.accept(encode_udp(reading(s, t=2000.0 + s / 30))) for s in range(8)]
     assert [r is None for r in out] == [True] * 4 + [False] * 4
     assert [r.seq for r in out[4:]] == [4, 5, 6, 7]
     assert f.counts["resync"] == 1 and f.last_seq == 7
+
+
+def test_seq_filter_follows_a_restarted_sender_that_sends_the_same_times_again():
+    """Only seq decides (spec/messages.md): a tracker restarted on the same recording sends
+    its capture times `t` again, and a sender may send no clock at all (t constant)."""
+    f = SeqFilter()
+    for s in range(30):
+        assert f.accept(encode_udp(reading(s))) is not None
+    again = [f.accept(encode_udp(reading(s))) for s in range(30)]   # the same datagrams
+    assert [r is None for r in again] == [True] * 14 + [False] * 16
+    assert f.counts["resync"] == 1 and f.counts["stale"] == 14 and f.last_seq == 29
+    g = SeqFilter()
+    assert all(g.accept(encode_udp(reading(s, t=0.0))) is not None for s in range(20))
 
 
 def test_udp_publisher_to_receiver_with_every_bad_kind():

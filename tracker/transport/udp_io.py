@@ -122,13 +122,10 @@ class SeqFilter:
 
     A tracker that restarts counts `seq` from 0 again, which the plain rule would drop as stale
     until it passed the old count (minutes at 30 Hz). So after `resync_after` consecutive stale
-    datagrams that are in order among themselves and whose capture times `t` are all newer
-    than the last accepted one (a restarted sender: its clock goes on), the filter follows the
-    new stream and counts a `resync`. A datagram whose `t` is not newer than the last accepted
-    one is a replay and is dropped as `stale` whatever its seq: an old stretch of the stream
-    replayed in order, or a replay of a restarted sender's earlier run with higher seqs. (So a
-    sender whose clock stepped back is followed only once its times pass the last accepted one;
-    until then the controller fails safe on stale heights.)
+    datagrams that are in order among themselves, the filter follows the new stream and counts
+    a `resync`; a replay mixed into a live stream never reaches that many in a row. Only `seq`
+    decides, as the spec says: a sender's `t` is its capture time, which a restarted tracker
+    replaying the same recording sends again (a rule on `t` never followed its second run).
     """
 
     def __init__(self, resync_after: int = 15, decode: Callable[[bytes], Any] = decode_udp):
@@ -137,7 +134,6 @@ class SeqFilter:
         self.resync_after = resync_after
         self._decode = decode
         self.last_seq: int | None = None
-        self.last_t_s: float | None = None
         self.last_error: MessageError | None = None
         self.counts: dict[str, int] = {"accepted": 0, **{k: 0 for k in DROP_KINDS}, "resync": 0}
         self._run_last: int | None = None  # newest seq of the current run of stale datagrams
@@ -150,11 +146,6 @@ class SeqFilter:
         except MessageError as exc:
             return self._drop(exc)
         seq = reading.seq
-        if self.last_t_s is not None and not reading.t_s > self.last_t_s:
-            self._run_last, self._run_len = None, 0   # from the past: a replay
-            return self._drop(MessageError(
-                "stale", f"replayed: seq {seq} captured at t={reading.t_s!r}, not after the last "
-                         f"accepted t={self.last_t_s!r}"))
         if self.last_seq is not None and not seq_newer(seq, self.last_seq):
             if self._run_last is not None and seq_newer(seq, self._run_last):
                 self._run_len += 1
@@ -172,7 +163,6 @@ class SeqFilter:
                         self.last_seq, seq, self._run_len)
         self._run_last, self._run_len = None, 0
         self.last_seq = seq
-        self.last_t_s = reading.t_s
         self.last_error = None
         self.counts["accepted"] += 1
         return reading
