@@ -101,7 +101,8 @@ CAPTURE = """
     finally:
         src.close()
     info["temp_dir_left"] = info["temp_dir"] != "None" and __import__("os").path.exists(info["temp_dir"])
-    np.savez(out, depth=np.stack(depth), rgb=np.stack(rgb), t=np.array(t))
+    colour = {"rgb": np.stack(rgb)} if rgb and all(c is not None for c in rgb) else {}
+    np.savez(out, depth=np.stack(depth), t=np.array(t), **colour)
     print(json.dumps(info))
 """
 
@@ -237,10 +238,15 @@ def test_dummy_device_delivers_real_frames(tmp_path):
     assert proc.returncode == 0, proc.stderr
     info = json.loads(proc.stdout.splitlines()[-1])
     data = np.load(tmp_path / "f.npz")
-    depth, rgb, t = data["depth"], data["rgb"], data["t"]
-    assert depth.shape == (12, 240, 320) and rgb.shape == (12, 240, 320, 3)
+    depth, t = data["depth"], data["t"]
+    assert depth.shape == (12, 240, 320)
     check_dummy_depth(depth)
-    check_dummy_rgb(rgb)
+    # The DummyDevice cannot register depth to colour, so its colour (another camera's view)
+    # is left out: a recording's rgb lies on the depth grid (spec/recording-npz.md).
+    assert "rgb" not in data
+    assert info["meta"]["colour"] == ("left out: not registered to the depth grid "
+                                      "(registration off (not supported by the device))")
+    assert "no colour (not registered to depth: left out)" in info["description"]
     # Device timestamps: DummyDevice stamps frame k at k * 33000 us.
     assert np.all(np.diff(t) > 0)
     ticks = t * 1e6 / 33000
@@ -285,7 +291,7 @@ def test_device_going_quiet_ends_with_error_and_keeps_the_frames(tmp_path):
     assert "openni:Dummy stopped sending frames" in line and "after 5 frames" in line
     with RecordingReader(out) as rec:
         hd = rec.header
-        assert hd.n_frames == 5 and hd.has_rgb
+        assert hd.n_frames == 5 and not hd.has_rgb   # unregistered colour is left out
         frames = list(rec.frames())
     check_dummy_depth(np.stack([f.depth_mm for f in frames]))
     assert np.all(np.diff(hd.timestamps_s) > 0)
@@ -366,7 +372,8 @@ def test_record_cli_from_dummy(tmp_path):
                        "--max-frames", "10")
     assert proc.returncode == 0, proc.stderr
     with RecordingReader(tmp_path / "x.npz") as rec:
-        assert rec.header.n_frames == 10 and rec.header.has_rgb
+        assert rec.header.n_frames == 10 and not rec.header.has_rgb   # not registered: no rgb
+        assert "left out" in rec.header.meta["colour"]
         check_dummy_depth(np.stack([f.depth_mm for f in rec.frames()]))
     # The recording plays back with `tracker --source`. The Dummy films a test pattern, not a
     # table: with a calibration every frame is processed (and finds no face); without one the

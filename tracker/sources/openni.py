@@ -278,6 +278,14 @@ class OpenNISource(Source):
         depth_mode = self._setup_depth(wanted)
         colour_mode = self._setup_colour(depth_mode) if want_colour else None
         registered = self._setup_registration(colour_mode is not None)
+        if colour_mode is not None and not registered and not self.is_file:
+            # A recording's rgb is colour on the depth pixel grid (spec/recording-npz.md), as
+            # RealSense (aligned) and libfreenect (registered) give it: unregistered colour is
+            # the other camera's view, a few centimetres away. Left out.
+            self._colour.close()
+            self._colour = colour_mode = None
+            self.meta["colour"] = (f"left out: not registered to the depth grid (registration "
+                                   f"{self.meta['registration']})")
         self._mirror_flip = {"depth": self._setup_mirroring(self._depth, "depth")}
         if self._colour is not None:
             self._mirror_flip["colour"] = self._setup_mirroring(self._colour, "colour")
@@ -300,7 +308,9 @@ class OpenNISource(Source):
         if not self.is_file and (depth_mode.width, depth_mode.height, depth_mode.fps) != \
                 (wanted.width, wanted.height, wanted.fps):
             parts[0] += f" (nearest to the requested {wanted.width}x{wanted.height}@{wanted.fps})"
-        parts.append(f"colour {colour_mode}" if colour_mode else "no colour")
+        parts.append(f"colour {colour_mode}" if colour_mode else
+                     "no colour" + (" (not registered to depth: left out)"
+                                    if self.meta.get("colour", "").startswith("left out") else ""))
         parts.append(f"registration {self.meta['registration']}")
         if self.is_file:
             parts.append(f"{self.n_frames} depth frames")
