@@ -76,6 +76,38 @@ def test_big_endian_and_fortran_order_still_play(tmp_path):
     np.testing.assert_array_equal(got, depth)
 
 
+@pytest.mark.parametrize("saver", [np.savez, np.savez_compressed])
+def test_fortran_ordered_members_play_in_bounded_memory(tmp_path, saver, monkeypatch):
+    """Readers must stream (spec/recording-npz.md): a Fortran-ordered member's frames are
+    strided across all of it, and loading it whole held the whole recording in memory
+    (here 7.9-8.5 MB at the peak; now 0.4 MB)."""
+    import tracemalloc
+
+    import tracker.recording as recording
+
+    n = 480
+    m = good_members(n)
+    depth = m["depth"]
+    rgb = np.random.default_rng(2).integers(0, 255, (n, 48, 64, 3)).astype(np.uint8)
+    m["depth"] = np.asfortranarray(depth.astype(">u2"))
+    m["rgb"] = np.asfortranarray(rgb)
+    saver(tmp_path / "f.npz", **m)
+    monkeypatch.setattr(recording, "FORTRAN_CHUNK_BYTES", 64 * 1024)
+    got_d, got_c = [], []
+    with RecordingReader(tmp_path / "f.npz") as r:
+        tracemalloc.start()
+        for f in r.frames():
+            assert f.depth_mm.flags.c_contiguous and f.rgb.flags.c_contiguous
+            got_d.append(f.depth_mm[::7, ::5].copy())
+            got_c.append(f.rgb[::7, ::5].copy())
+        peak = tracemalloc.get_traced_memory()[1]
+        tracemalloc.stop()
+    np.testing.assert_array_equal(np.stack(got_d), depth[:, ::7, ::5])
+    np.testing.assert_array_equal(np.stack(got_c), rgb[:, ::7, ::5])
+    # The colour member alone is 4.4 MB: a few chunks and frames are held, never the member.
+    assert peak < rgb.nbytes / 8, peak
+
+
 def test_writer_refuses_what_the_spec_forbids(tmp_path):
     with RecordingWriter(tmp_path / "w.npz", K) as w:
         w.append(np.zeros((48, 64), np.uint16), 1.0)

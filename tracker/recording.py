@@ -129,6 +129,63 @@ class _Member:
             raise _fail(self._path, f"member {self.name[:-4]!r} cannot be read ({exc})") from None
 
 
+# Bytes of a Fortran-ordered member put in frame order at a time (`_FrameFiles`).
+FORTRAN_CHUNK_BYTES = 16 << 20
+
+
+class _FrameFiles:
+    """Members (N, ...) whose frames are read one at a time: a C-ordered member from the
+    archive as it is, a Fortran-ordered one from a temporary copy in frame order."""
+
+    def __init__(self, path: Path, members: list["_Member"], tmp: Path):
+        self.path, self.members, self.tmp = path, members, tmp
+        self._streams: list = []
+
+    def __enter__(self) -> "_FrameFiles":
+        for m in self.members:
+            if m.fortran:
+                self._streams.append(open(self._frame_order(m), "rb"))
+            else:
+                self._streams.append(m.open_data())
+        return self
+
+    def __exit__(self, *_exc) -> None:
+        for fp in self._streams:
+            fp.close()
+
+    def frame(self, j: int, i: int) -> np.ndarray:
+        """Frame i (read in order) of member j, in the member's dtype and frame shape."""
+        m = self.members[j]
+        shape = m.shape[1:]
+        n_bytes = int(np.prod(shape)) * m.dtype.itemsize
+        buf = self._streams[j].read(n_bytes)
+        if len(buf) != n_bytes:
+            raise _fail(self.path, f"truncated archive: {m.name[:-4]} ends at frame {i}")
+        return np.frombuffer(buf, dtype=m.dtype).reshape(shape, order="F" if m.fortran else "C")
+
+    def _frame_order(self, m: "_Member") -> Path:
+        """The member's data rewritten frame after frame (each frame's own elements still in
+        Fortran order) into a file in `tmp`. In Fortran order the frame index varies fastest:
+        the data are, per element of a frame, that element in every frame."""
+        n = m.shape[0]
+        per_frame = int(np.prod(m.shape[1:]))
+        item = m.dtype.itemsize
+        out_path = self.tmp / f"{m.name[:-4]}.raw"
+        k = max(1, FORTRAN_CHUNK_BYTES // max(1, n * item))   # frame elements per chunk
+        with m.open_data() as src, open(out_path, "wb") as out:
+            out.truncate(n * per_frame * item)
+            fd = out.fileno()
+            for q0 in range(0, per_frame, k):
+                kk = min(k, per_frame - q0)
+                buf = src.read(kk * n * item)
+                if len(buf) != kk * n * item:
+                    raise _fail(self.path, f"truncated archive: {m.name[:-4]} ends early")
+                rows = np.frombuffer(buf, dtype=m.dtype).reshape(kk, n).T.copy()   # (n, kk)
+                for i in range(n):
+                    os.pwrite(fd, rows[i].data, (i * per_frame + q0) * item)
+        return out_path
+
+
 class _RgbAt:
     """Reads one frame's colour (H, W, 3) uint8 at a byte offset of the open recording."""
 
@@ -390,18 +447,27 @@ class RecordingReader:
         return m.info.header_offset + 30 + name_len + extra_len + m.data_offset
 
     def _frames_fortran(self) -> Iterator[Frame]:
-        # Fortran-ordered frames are strided across the whole member: they cannot be streamed,
-        # so such a file (rare: numpy writes C order) is loaded whole.
+        """Frames of a recording with a Fortran-ordered depth or rgb member (numpy writes C
+        order; `np.asfortranarray` before `np.savez` gives this). Such a member's frames are
+        strided across all of it, so it is first put in frame order in a temporary file, one
+        bounded chunk at a time, and the frames are then read from there: memory stays that of
+        a C-ordered file's play (a 600-frame 640x480 file loaded whole took 233 MB)."""
         hd = self.header
-        depth = np.ascontiguousarray(self._members["depth"].load(), dtype=np.uint16)
-        rgb = self._members["rgb"].load() if hd.has_rgb else None
         truth = hd.truth_height_mm
         poses = hd.truth_camera_from_head
-        for i in range(hd.n_frames):
-            yield Frame(i, float(hd.timestamps_s[i]), depth[i],
-                        None if rgb is None else np.ascontiguousarray(rgb[i]),
-                        float(truth[i]) if truth is not None else float("nan"),
-                        None if poses is None else poses[i])
+        names = ["depth"] + (["rgb"] if hd.has_rgb else [])
+        members = [self._members[n] for n in names]
+        try:
+            with tempfile.TemporaryDirectory(prefix="tracker-fortran-") as tmp, \
+                    _FrameFiles(self.path, members, Path(tmp)) as files:
+                for i in range(hd.n_frames):
+                    depth = np.ascontiguousarray(files.frame(0, i), dtype=np.uint16)
+                    rgb = np.ascontiguousarray(files.frame(1, i)) if hd.has_rgb else None
+                    yield Frame(i, float(hd.timestamps_s[i]), depth, rgb,
+                                float(truth[i]) if truth is not None else float("nan"),
+                                None if poses is None else poses[i])
+        except (zipfile.BadZipFile, EOFError, OSError) as exc:
+            raise _fail(self.path, f"corrupt archive while playing ({exc})") from None
 
     def close(self) -> None:
         self._zf.close()
