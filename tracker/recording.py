@@ -129,6 +129,15 @@ class _Member:
             raise _fail(self._path, f"member {self.name[:-4]!r} cannot be read ({exc})") from None
 
 
+def _temporary_folder(beside: Path) -> tempfile.TemporaryDirectory:
+    """A temporary folder beside the recording (a disk with room for it: /tmp may be memory),
+    else the system's."""
+    try:
+        return tempfile.TemporaryDirectory(prefix=".tracker-fortran-", dir=beside)
+    except OSError:
+        return tempfile.TemporaryDirectory(prefix="tracker-fortran-")
+
+
 # Bytes of a Fortran-ordered member put in frame order at a time (`_FrameFiles`).
 FORTRAN_CHUNK_BYTES = 16 << 20
 
@@ -458,7 +467,7 @@ class RecordingReader:
         names = ["depth"] + (["rgb"] if hd.has_rgb else [])
         members = [self._members[n] for n in names]
         try:
-            with tempfile.TemporaryDirectory(prefix="tracker-fortran-") as tmp, \
+            with _temporary_folder(self.path.parent) as tmp, \
                     _FrameFiles(self.path, members, Path(tmp)) as files:
                 for i in range(hd.n_frames):
                     depth = np.ascontiguousarray(files.frame(0, i), dtype=np.uint16)
