@@ -104,3 +104,37 @@ def test_a_hard_kill_leaves_a_folder_that_recover_turns_into_the_recording(tmp_p
     # Recovering again, or into an existing file, is refused in one line.
     again = run_cli("recover", str(partial), "--out", "other.npz", cwd=tmp_path)
     assert again.returncode == 2 and len(again.stderr.strip().splitlines()) == 1
+
+
+@pytest.mark.timeout(120)
+def test_signals_while_the_recording_is_written_lose_nothing(tmp_path):
+    """A second Ctrl-C (or SIGTERM) while `tracker record` writes its file used to throw every
+    frame away, with exit 0 and no word. Now the file is finished first, and that is said."""
+    import numpy as np
+
+    from tracker.recording import Intrinsics, RecordingWriter
+
+    n = 150
+    rng = np.random.default_rng(0)
+    with RecordingWriter(tmp_path / "src.npz", Intrinsics(580.0, 580.0, 319.5, 239.5, 640, 480)) as w:
+        for i in range(n):
+            w.append(rng.integers(400, 900, (480, 640)).astype(np.uint16), i / 30.0)
+    proc = subprocess.Popen([sys.executable, "-m", "tracker", "record", "--source", "src.npz",
+                             "--out", "out.npz", "--compress"], cwd=tmp_path, env=ENV,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in proc.stderr:   # ready: the frames are all taken and the file is being written
+        lines.append(line)
+        if "; writing out.npz" in line:
+            break
+    sent = 0
+    while proc.poll() is None:
+        proc.send_signal(signal.SIGINT if sent % 2 == 0 else signal.SIGTERM)
+        sent += 1
+        time.sleep(0.01)
+    err = "".join(lines) + proc.stderr.read()
+    assert sent > 0, err
+    assert "still writing the recording; it is finished first" in err, err
+    with RecordingReader(tmp_path / "out.npz") as r:
+        assert r.header.n_frames == n and len(list(r.frames())) == n
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npz", "src.npz"]

@@ -5,10 +5,13 @@ from __future__ import annotations
 import json
 import os
 import shutil
+import signal
 import struct
+import sys
 import tempfile
+import threading
 import zipfile
-from contextlib import nullcontext
+from contextlib import contextmanager, nullcontext
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Callable, Iterator
@@ -554,6 +557,8 @@ class RecordingWriter:
             raise RecordingError(f"{self.path}: a recording's name must end in .npz")
         if not self.path.parent.exists():
             raise RecordingError(f"{self.path}: folder {self.path.parent} does not exist")
+        if self.path.is_dir():
+            raise RecordingError(f"{self.path}: is a folder")
         self.intrinsics = intrinsics
         self.table_plane = None if table_plane is None else check_plane(table_plane, str(path))
         self.camera_height_mm = camera_height_mm
@@ -629,13 +634,22 @@ class RecordingWriter:
         for fp in (self._depth, self._rgb, self._pose, self._frames):
             if fp is not None:
                 fp.close()
-        try:
-            if self.n_frames == 0:
-                return None
-            _assemble(self._tmp, self.path, self.n_frames)
-            return self.path
-        finally:
+        if self.n_frames == 0:
             shutil.rmtree(self._tmp, ignore_errors=True)
+            return None
+        with _signals_wait():
+            try:
+                _assemble(self._tmp, self.path, self.n_frames)
+            except BaseException as exc:
+                # The frames stay where they are: nothing recorded is lost to a failed
+                # assembly (a folder where the file should go, a full disk).
+                why = exc.strerror if isinstance(exc, OSError) and exc.strerror else (
+                    str(exc) or type(exc).__name__)
+                raise RecordingError(
+                    f"{self.path}: could not be written ({why}); its {self.n_frames} frames "
+                    f"are kept: tracker recover {self._tmp} --out NEW.npz") from None
+            shutil.rmtree(self._tmp, ignore_errors=True)
+        return self.path
 
     def abort(self) -> None:
         """Throw the partial recording away."""
@@ -651,6 +665,31 @@ class RecordingWriter:
     def __exit__(self, exc_type, exc, tb) -> None:
         # Every frame taken so far is kept on any exit, Ctrl-C included.
         self.close()
+
+
+@contextmanager
+def _signals_wait():
+    """Ctrl-C and SIGTERM wait while a recording is assembled: the first one already asked
+    to stop, and a second, as an impatient hand gives, used to throw every frame away. Said
+    once and otherwise ignored (SIGKILL still ends the process, and `tracker recover` then
+    rebuilds the file from its folder). Off the main thread, nothing changes."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    got: list[int] = []
+
+    def note(signum, _frame):
+        if not got:
+            print("tracker: still writing the recording; it is finished first (its frames "
+                  "are safe on disk)", file=sys.stderr, flush=True)
+        got.append(signum)
+
+    old = {s: signal.signal(s, note) for s in (signal.SIGINT, signal.SIGTERM)}
+    try:
+        yield
+    finally:
+        for s, h in old.items():
+            signal.signal(s, h)
 
 
 def _assemble(tmp: Path, out: Path, n_frames: int | None = None) -> int:
