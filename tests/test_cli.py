@@ -124,6 +124,55 @@ def test_bad_options_and_calibration_files_exit_2_with_one_line(tmp_path, step_r
         assert len(lines) == 1 and "Traceback" not in proc.stderr, (args, proc.stderr)
 
 
+def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_path, step_recording):
+    """Each of these once overwrote a file the user had (a recording, a reference, a model's
+    data, a CSV) or ended in a traceback: now one line, exit 2, and every file as it was."""
+    import shutil
+
+    rec = tmp_path / "same.npz"
+    shutil.copy(step_recording, rec)
+    (tmp_path / "d.npz").mkdir()
+    (tmp_path / "precious.csv").write_text("precious,data\n")
+    (tmp_path / "binary.toml").write_bytes(b"\x93NUMPY\xff\xfe")
+    before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    src = ("--source", "same.npz", "--fast", "--no-zenoh")
+    cases = [
+        (src + ("--csv", "same.npz"), "--csv same.npz: is the --source file"),
+        (src + ("--debug-csv", "same.npz"), "is the --source file"),
+        (src + ("--pose-csv", "same.npz"), "is the --source file"),
+        (src + ("--csv", "o.csv", "--debug-csv", "o.csv"), "--debug-csv o.csv: is also --csv's file"),
+        (src + ("--csv", "o.csv", "--pose-csv", "./o.csv"), "is also --csv's file"),
+        (src + ("--csv", "d.npz"), "--csv d.npz: is a folder"),
+        # a bad option later on the line leaves an existing CSV alone
+        (src + ("--csv", "precious.csv", "--pose-csv", "nodir/p.csv"), "does not exist"),
+        (src + ("--csv", "precious.csv", "--capture-seconds", "-1"), "--capture-seconds"),
+        (src + ("--rerun-connect", "notaurl"), "--rerun-connect notaurl"),
+        (("reference", "--source", "same.npz", "--out", "same.npz"), "is the --source file"),
+        (("reference", "--source", "same.npz", "--out", "d.npz"), "is a folder"),
+        (("record", "--source", "same.npz", "--out", "same.npz"), "is the --source file"),
+        (("record", "--source", "same.npz", "--out", "d.npz"), "is a folder"),
+        (("synth", "--seconds", "0.1", "--out", "d.npz"), "is a folder"),
+        (("synth", "--seconds", "0.1", "--seed", "-1", "--out", "s.npz"), "seed -1"),
+        (("evaluate", "same.npz", "--json", "same.npz", "--no-plot"), "is the recording file"),
+        (("evaluate", "same.npz", "--plot", "x.txt"), "--plot x.txt"),
+        (("evaluate", "same.npz", "--json", "d.npz", "--no-plot"), "is a folder"),
+        (("recover", "same.npz", "--out", "nodir/r.npz"), "does not exist"),
+        (("loop", "--seconds", "1", "--setpoint-mm", "250", "--seed", "-1"), "seed -1"),
+        (("loop", "--seconds", "1", "--setpoint-mm", "250", "--model", "binary.toml"),
+         "not a text file"),
+        (("twin", "--lift-mm", "nan"), "--lift-mm"),
+        (("twin", "--lift-mm", "-1000"), "--lift-mm"),
+    ]
+    for args, says in cases:
+        proc = run_cli(*args, cwd=tmp_path)
+        lines = proc.stderr.strip().splitlines()
+        assert proc.returncode == 2, (args, proc.stderr)
+        assert len(lines) == 1 and "Traceback" not in proc.stderr, (args, proc.stderr)
+        assert says in lines[0], (args, lines)
+    after = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
+    assert after == before
+
+
 def test_no_calibration_at_all_fits_the_table(tmp_path, uncalibrated_recording):
     proc = run_cli("evaluate", str(uncalibrated_recording), "--json", "e.json", "--plot", "e.png",
                    cwd=tmp_path)

@@ -37,6 +37,17 @@ class ArgumentParser(argparse.ArgumentParser):
         raise SystemExit(2)
 
 
+def seed_arg(text: str) -> int:
+    """A random seed option's value: a whole number >= 0 (numpy refuses a negative one late)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"seed {text!r} must be a whole number >= 0") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"seed {value} must be >= 0")
+    return value
+
+
 def guarded(prog: str, run: Callable[[], int]) -> int:
     """Run `run`, mapping the exception tree to the exit statuses of spec/cli.md."""
     try:

@@ -11,6 +11,7 @@ from pathlib import Path
 import numpy as np
 
 from .errors import InputError
+from .paths import check_outputs
 from .service import add_tracking_arguments, check_common, open_tracker
 from .sources.npz import NpzSource
 
@@ -165,14 +166,21 @@ def plot(series: dict, ev: Evaluation, out: str, title: str) -> None:
     plt.close(fig)
 
 
+# What matplotlib's Agg canvas writes (the others it refuses after the whole evaluation).
+PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "jpg", "jpeg", "tif", "tiff", "webp", "eps", "ps")
+
+
 def run(args: argparse.Namespace) -> int:
     check_common(args)
     if not args.recording.lower().endswith(".npz"):
         raise InputError(f"{args.recording}: evaluate reads .npz recordings")
     out = None if args.no_plot else (args.plot or f"{Path(args.recording).stem}-eval.png")
-    for p in (out, args.json):
-        if p and not Path(p).resolve().parent.is_dir():
-            raise InputError(f"{p}: folder does not exist")
+    if out and Path(out).suffix.lower().lstrip(".") not in PLOT_FORMATS:
+        raise InputError(f"--plot {out}: a plot's name must end in one of "
+                         + ", ".join(f".{f}" for f in PLOT_FORMATS))
+    check_outputs({"--plot": out, "--json": args.json},
+                  {"recording": args.recording, "--calib": args.calib,
+                   "--reference": args.reference})
     if not (args.reference_seconds > 0):
         raise InputError(f"--reference-seconds must be positive, got {args.reference_seconds}")
     ev, series = evaluate(args.recording, args)
@@ -186,5 +194,8 @@ def run(args: argparse.Namespace) -> int:
         figures = asdict(ev)
         if series["pose"] is not None:
             figures["pose"] = asdict(series["pose"])
-        Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
+        try:
+            Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
+        except OSError as exc:
+            raise InputError(f"--json {args.json}: {exc.strerror}") from None
     return 0

@@ -34,6 +34,11 @@ def add_pose_arguments(parser: argparse.ArgumentParser) -> None:
                              "averages this long (default %(default)s s)")
 
 
+def check_pose_arguments(args: argparse.Namespace) -> None:
+    if not (args.capture_seconds > 0 and math.isfinite(args.capture_seconds)):
+        raise InputError(f"--capture-seconds must be a positive number, got {args.capture_seconds}")
+
+
 def open_reference(path: str) -> Reference:
     """Load and check `--reference` before anything else opens."""
     return load(path)
@@ -108,8 +113,7 @@ class PoseOutput:
     def __init__(self, args: argparse.Namespace, stack: ExitStack, k: Intrinsics,
                  calibration: Calibration, source_meta: dict | None, live: bool,
                  session=None, reference: Reference | None = None):
-        if not (args.capture_seconds > 0 and math.isfinite(args.capture_seconds)):
-            raise InputError(f"--capture-seconds must be a positive number, got {args.capture_seconds}")
+        check_pose_arguments(args)
         self.k, self.calibration = k, calibration
         self.quiet = getattr(args, "quiet", False)
         self.capture_seconds = float(args.capture_seconds)

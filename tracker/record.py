@@ -7,6 +7,7 @@ import sys
 import time
 
 from .errors import InputError
+from .paths import check_outputs
 from .recording import RecordingWriter
 from .service import add_source_arguments, install_sigterm, source_options
 from .sources import open_source
@@ -32,6 +33,7 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--seconds must be positive, got {args.seconds}")
     if not args.out.endswith(".npz"):
         raise InputError(f"--out {args.out}: a recording's name must end in .npz")
+    check_outputs({"--out": args.out}, {"--source": args.source, "--calib": args.calib})
     install_sigterm()
     from .calibration import load_calib
     calib = load_calib(args.calib) if args.calib else None

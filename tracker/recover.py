@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 
+from .paths import check_outputs
 from .recording import recover_partial
 
 
@@ -15,6 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    check_outputs({"--out": args.out})
     n = recover_partial(args.partial, args.out)
     print(f"tracker recover: {n} frames -> {args.out}", file=sys.stderr)
     return 0

@@ -272,6 +272,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    from .paths import check_outputs
     from .service import check_common, install_sigterm, open_tracker, source_options
     from .sources import open_source
     check_common(args)
@@ -280,8 +281,7 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     if out.suffix != ".npz":
         raise InputError(f"--out {out}: a reference's name must end in .npz")
-    if not out.resolve().parent.is_dir():
-        raise InputError(f"--out {out}: folder {out.parent} does not exist")
+    check_outputs({"--out": out}, {"--source": args.source, "--calib": args.calib})
     install_sigterm()
     with open_source(args.source, **source_options(args)) as source:
         frames: Iterator[Frame] = iter(source.frames())

@@ -12,6 +12,7 @@ from typing import Iterator
 
 from .calibration import Calibration, fit_table_plane, resolve
 from .errors import InputError
+from .paths import check_outputs
 from .recording import Frame
 from .sources import add_camera_arguments, camera_options, open_source
 from .sources.base import Source
@@ -108,10 +109,14 @@ def check_common(args: argparse.Namespace) -> None:
         from .transport.udp_io import parse_hostport
         for target in args.udp:
             parse_hostport(target)
-    for name in ("csv", "debug_csv", "rerun_save"):
-        path = getattr(args, name, None)
-        if path and not Path(path).resolve().parent.is_dir():
-            raise InputError(f"--{name.replace('_', '-')} {path}: folder does not exist")
+    if getattr(args, "capture_seconds", None) is not None:
+        from .pose_service import check_pose_arguments
+        check_pose_arguments(args)
+    # Every output checked before any is opened (opening a CSV empties it).
+    check_outputs({f"--{n.replace('_', '-')}": getattr(args, n, None)
+                   for n in ("csv", "debug_csv", "pose_csv", "rerun_save")},
+                  {"--source": getattr(args, "source", None), "--calib": getattr(args, "calib", None),
+                   "--reference": getattr(args, "reference", None)})
 
 
 def open_tracker(args: argparse.Namespace, source: Source, frames: Iterator[Frame],
@@ -291,6 +296,7 @@ def run(args: argparse.Namespace) -> int:
     viz.check_args(args)
     install_sigterm()
     from .pose_service import PoseOutput, open_reference
+    from .reference import check_compatible
     reference = open_reference(args.reference) if args.reference else None
     n = 0
     with ExitStack() as stack:
@@ -299,6 +305,8 @@ def run(args: argparse.Namespace) -> int:
         frames = iter(source.frames())
         tracker, frames = open_tracker(args, source, frames, reference and Calibration(
             reference.table_plane, f"the reference's ({reference.calibration_origin})"))
+        if reference is not None:   # before any output opens: a wrong one is exit 2
+            check_compatible(reference, tracker.k, tracker.calibration, source.meta)
         opened: dict = {}
         sinks = open_sinks(args, stack, source.live, opened)
         poses = PoseOutput(args, stack, tracker.k, tracker.calibration, source.meta, source.live,

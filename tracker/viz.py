@@ -3,12 +3,14 @@
 from __future__ import annotations
 
 import argparse
+import re
 import sys
 from dataclasses import dataclass
 
 import numpy as np
 
 from .errors import InputError
+from .paths import check_outputs
 
 APP_ID = "tracker"
 # Entity paths, shared by the tracker and the controller process so their logs line up.
@@ -20,6 +22,10 @@ CONTROL = "control"
 POSE = "pose"
 REFERENCE_3D = "world/reference_face"
 LIVE_3D = "world/live_face"
+
+# What a viewer's gRPC endpoint looks like to rerun-sdk 0.41 (anything else it refuses late,
+# with a traceback): rerun+http://HOST:PORT/proxy, rerun:// or rerun+https:// alike.
+_CONNECT_URL = re.compile(r"rerun(\+https?)?://(\[[^\]\s]+\]|[^/:\s\[\]]+):\d{1,5}/proxy")
 
 STATUS_COLOURS = {"ok": (40, 170, 60), "held": (230, 160, 20), "lost": (220, 40, 40)}
 
@@ -69,6 +75,11 @@ def check_args(args: argparse.Namespace) -> None:
     save = getattr(args, "rerun_save", None)
     if save and not save.endswith(".rrd"):
         raise InputError(f"--rerun-save {save}: a Rerun file's name must end in .rrd")
+    check_outputs({"--rerun-save": save})
+    connect = getattr(args, "rerun_connect", None)
+    if connect is not None and not _CONNECT_URL.fullmatch(connect):
+        raise InputError(f"--rerun-connect {connect}: expected a viewer's URL such as "
+                         "rerun+http://127.0.0.1:9876/proxy")
 
 
 def blueprint():

@@ -10,6 +10,7 @@ from typing import Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
+from ..cli import seed_arg
 from ..errors import InputError
 from ..transport.messages import Reading
 from .fir import ResampledFir
@@ -191,7 +192,7 @@ def add_arguments(parser) -> None:
                              "tracker, default) or noise (Gaussian 0.2 mm, 0.1 mm quantisation)")
     parser.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",
                         help="synthetic Kinect image size (default 640x480; 320x240 is 3x faster)")
-    parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--seed", type=seed_arg, default=0, help="random seed (default 0)")
     parser.add_argument("--csv", default=None, help="write rows here (default: stdout)")
     parser.add_argument("--quiet", action="store_true", help="no progress or summary on stderr")
 

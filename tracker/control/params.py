@@ -130,6 +130,8 @@ def read_model_toml(path: str | Path | None = None) -> tuple[Path | str, dict[st
         raise InputError(f"model file {p}: {exc.strerror or exc}") from None
     except tomllib.TOMLDecodeError as exc:
         raise InputError(f"model file {p}: not valid TOML ({exc})") from None
+    except UnicodeDecodeError:
+        raise InputError(f"model file {p}: not a text file (TOML is UTF-8)") from None
 
 
 MODEL_KEYS = ("Kp", "Tz", "Tp1", "Tp2", "Td")

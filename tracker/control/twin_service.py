@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import sys
 import threading
 import time
@@ -72,6 +73,9 @@ def settings_from_args(args: argparse.Namespace) -> TwinSettings:
         raise InputError("--rate-hz and --command-timeout-s must be > 0")
     if args.seconds is not None and not args.seconds > 0:
         raise InputError("--seconds must be > 0")
+    # The bladder lifts the head from its rest height; it cannot hold it below.
+    if not (math.isfinite(args.lift_mm) and args.lift_mm >= 0):
+        raise InputError(f"--lift-mm must be a height >= 0 mm above rest, got {args.lift_mm}")
     udp = None
     if args.valve_udp is not None:
         from ..transport.udp_io import parse_hostport

@@ -7,6 +7,7 @@ import math
 import sys
 import time
 
+from ..cli import seed_arg
 from ..errors import InputError
 from .motion import MOTIONS
 from .rig import FACES, SCENE_KINDS
@@ -52,7 +53,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="share of frames whose depth is all zero (default 0.01)")
     parser.add_argument("--noise-px", type=float, default=0.07,
                         help="disparity noise sigma, px (default 0.07)")
-    parser.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    parser.add_argument("--seed", type=seed_arg, default=0, help="random seed (default 0)")
     parser.add_argument("--no-rgb", action="store_true", help="write no colour images")
     parser.add_argument("--compress", action="store_true", help="deflate the archive (smaller, slower)")
     parser.add_argument("--size", type=_size, default=(640, 480), metavar="WxH",

@@ -104,10 +104,13 @@ def run(args: argparse.Namespace) -> int:
 
 
 def run_identify(args: argparse.Namespace) -> int:
+    from ..paths import check_outputs
     from .data import load_npz
     from .identify import _quiet, identify, stderr_progress
     from .report import write_model_file, write_report
 
+    check_outputs({"--out": args.out}, {"data": args.data, "--template": args.template},
+                  makes_folders=True)
     data = load_npz(args.data)
     template = None if args.no_template else args.template
     progress = _quiet if args.quiet else stderr_progress

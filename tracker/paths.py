@@ -1,0 +1,41 @@
+"""Checks on a command's output paths before anything is opened: no output overwrites an
+input or another output, none is a folder, each one's folder exists."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+from .errors import InputError
+
+
+def _same(a: Path, b: Path) -> bool:
+    if a.resolve() == b.resolve():
+        return True
+    try:
+        return a.exists() and b.exists() and os.path.samefile(a, b)   # hard links too
+    except OSError:
+        return False
+
+
+def check_outputs(outputs: dict[str, str | os.PathLike | None],
+                  inputs: dict[str, str | os.PathLike | None] | None = None, *,
+                  makes_folders: bool = False) -> None:
+    """InputError naming the option when an output (option name -> path, None: not given) is
+    a folder, lies in a folder that does not exist (unless the command makes it), is one of
+    `inputs` (option -> path; a source that is not a file, such as `kinect`, is never one),
+    or is another output."""
+    given = [(name, Path(p)) for name, p in outputs.items() if p]
+    for name, path in given:
+        if path.is_dir():
+            raise InputError(f"{name} {path}: is a folder")
+        if not makes_folders and not path.resolve().parent.is_dir():
+            raise InputError(f"{name} {path}: folder {path.parent} does not exist")
+    for name, path in given:
+        for in_name, src in (inputs or {}).items():
+            if src and Path(src).is_file() and _same(path, Path(src)):
+                raise InputError(f"{name} {path}: is the {in_name} file; it would be overwritten")
+    for i, (name, path) in enumerate(given):
+        for other, opath in given[:i]:
+            if _same(path, opath):
+                raise InputError(f"{name} {path}: is also {other}'s file; give each its own")
