@@ -134,7 +134,49 @@ def test_signals_while_the_recording_is_written_lose_nothing(tmp_path):
         time.sleep(0.01)
     err = "".join(lines) + proc.stderr.read()
     assert sent > 0, err
-    assert "still writing the recording; it is finished first" in err, err
+    assert "still writing the recording; it is finished first" in err, (sent, proc.returncode, err)
+    assert (tmp_path / "out.npz").exists(), (sent, proc.returncode, err, list(tmp_path.iterdir()))
     with RecordingReader(tmp_path / "out.npz") as r:
         assert r.header.n_frames == n and len(list(r.frames())) == n
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npz", "src.npz"]
+
+
+@pytest.mark.timeout(120)
+def test_a_signal_mid_frame_leaves_every_output_with_the_same_frames(tmp_path):
+    """A signal while a frame is published takes effect once it is done: the height, debug and
+    pose CSVs have the same frames, and the summary counts them (they were a row apart)."""
+    sim = f"sim:tcp/127.0.0.1:{free_port()}"
+    csv = tmp_path / "h.csv"
+    proc = start_live(["--source", sim, "--no-zenoh", "--csv", "h.csv", "--debug-csv", "d.csv",
+                       "--pose-csv", "p.csv"], tmp_path,
+                      lambda: csv.exists() and len(csv.read_text().splitlines()) > 9)
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=30)
+    assert proc.returncode == 0, err
+    rows = {name: (tmp_path / name).read_text().splitlines()[1:] for name in ("h.csv", "d.csv", "p.csv")}
+    assert all(text.endswith("\n") for text in ((tmp_path / n).read_text() for n in rows))
+    n = len(rows["h.csv"])
+    assert n > 8 and len(rows["d.csv"]) == n and len(rows["p.csv"]) == n, err
+    assert [r.split(",")[0] for r in rows["p.csv"]] == [r.split(",")[0] for r in rows["h.csv"]]
+    (line,) = [x for x in err.splitlines() if " frames: " in x]
+    counts = [int(w) for w in line.replace(",", " ").split() if w.isdigit()]
+    assert counts[0] == n and sum(counts[1:]) == n, line
+
+
+@pytest.mark.timeout(120)
+def test_a_second_ctrl_c_while_the_outputs_close_is_said_and_waits(tmp_path):
+    """Two Ctrl-C 50 ms apart with a Rerun file open crashed the process (a KeyboardInterrupt
+    inside the Rerun SDK's flush: exit -11); the second now waits for the outputs to close."""
+    sim = f"sim:tcp/127.0.0.1:{free_port()}"
+    csv = tmp_path / "h.csv"
+    proc = start_live(["--source", sim, "--no-zenoh", "--csv", "h.csv", "--rerun-save", "r.rrd"],
+                      tmp_path, lambda: csv.exists() and len(csv.read_text().splitlines()) > 9)
+    proc.send_signal(signal.SIGINT)
+    time.sleep(0.05)   # the scenario itself: an impatient second press
+    proc.send_signal(signal.SIGINT)
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert "Traceback" not in err, err
+    assert (tmp_path / "r.rrd").stat().st_size > 0
+    rows = csv.read_text().splitlines()[1:]
+    assert len(rows) > 8 and all(r.count(",") == 5 for r in rows)

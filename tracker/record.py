@@ -62,9 +62,8 @@ def run(args: argparse.Namespace) -> int:
                     break
         finally:
             # Every frame taken so far is kept: Ctrl-C, SIGTERM, a device gone, all alike.
-            if n and not args.quiet:
-                print(f"tracker record: {n} frames; writing {args.out}", file=sys.stderr, flush=True)
-            path = writer.close()
+            path = writer.close(None if args.quiet else lambda n_frames: print(
+                f"tracker record: {n_frames} frames; writing {args.out}", file=sys.stderr, flush=True))
             if not args.quiet:
                 where = path if path else "nothing written (no frames)"
                 print(f"tracker record: {n} frames -> {where}", file=sys.stderr, flush=True)

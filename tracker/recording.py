@@ -626,8 +626,9 @@ class RecordingWriter:
         self._last_t = float(t_s)
         self.n_frames += 1
 
-    def close(self) -> Path | None:
-        """Assemble the recording; returns its path, or None when no frame was written."""
+    def close(self, announce: Callable[[int], None] | None = None) -> Path | None:
+        """Assemble the recording; returns its path, or None when no frame was written.
+        `announce(n_frames)` is called as the assembly starts, once signals wait for it."""
         if self._closed:
             return self.path if self.n_frames else None
         self._closed = True
@@ -638,6 +639,8 @@ class RecordingWriter:
             shutil.rmtree(self._tmp, ignore_errors=True)
             return None
         with _signals_wait():
+            if announce is not None:
+                announce(self.n_frames)
             try:
                 _assemble(self._tmp, self.path, self.n_frames)
             except BaseException as exc:
@@ -667,6 +670,18 @@ class RecordingWriter:
         self.close()
 
 
+def write_line_from_handler(line: str) -> None:
+    """One line to stderr from a signal handler: unbuffered, so never reentrant."""
+    try:
+        sys.stderr.flush()
+    except (OSError, ValueError, RuntimeError):
+        pass
+    try:
+        os.write(sys.stderr.fileno(), (line + "\n").encode())
+    except (OSError, ValueError, AttributeError):
+        pass
+
+
 @contextmanager
 def _signals_wait():
     """Ctrl-C and SIGTERM wait while a recording is assembled: the first one already asked
@@ -680,8 +695,9 @@ def _signals_wait():
 
     def note(signum, _frame):
         if not got:
-            print("tracker: still writing the recording; it is finished first (its frames "
-                  "are safe on disk)", file=sys.stderr, flush=True)
+            # (os.write: a print here can land inside the program's own print to stderr.)
+            write_line_from_handler("tracker: still writing the recording; it is finished first "
+                                    "(its frames are safe on disk)")
         got.append(signum)
 
     old = {s: signal.signal(s, note) for s in (signal.SIGINT, signal.SIGTERM)}

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 import signal
 import sys
 import time
@@ -13,7 +14,7 @@ from typing import Iterator
 from .calibration import Calibration, fit_table_plane, resolve
 from .errors import InputError
 from .paths import check_outputs
-from .recording import Frame
+from .recording import Frame, write_line_from_handler
 from .sources import add_camera_arguments, camera_options, open_source
 from .sources.base import Source
 from . import viz
@@ -86,6 +87,58 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 class SigTerm(KeyboardInterrupt):
     """SIGTERM stops like Ctrl-C: every output closed and readable."""
+
+
+class StopAtFrameEnd:
+    """Ctrl-C and SIGTERM in the service's frame loop.
+
+    While a frame is processed and published, a signal takes effect once that frame is done,
+    so every output has its row or none has (one landing between the CSV row and the pose row
+    left the CSVs a row apart, and the summary's counts off by one). While the loop waits for
+    a frame it stops at once: a camera may never send one. Once stopping, the outputs are
+    closed uninterrupted: a second signal is said and ignored (a KeyboardInterrupt inside the
+    Rerun SDK's flush crashed the process), a third stops at once; once they are closed, the
+    rest of the exit ignores them. Off the main thread (tests driving `run` directly) nothing
+    is installed."""
+
+    def __init__(self):
+        self.busy = False
+        self.requested = False
+        self.stopping = False
+        self._extra = 0
+        self._old: dict = {}
+
+    def _handler(self, signum, _frame) -> None:
+        if self.stopping:
+            self._extra += 1
+            if self._extra == 1:
+                write_line_from_handler("tracker: stopping, closing the outputs (once more to "
+                                        "quit at once)")
+                return
+        elif self.busy:
+            self.requested = True
+            return
+        self.stopping = True
+        raise SigTerm() if signum == signal.SIGTERM else KeyboardInterrupt()
+
+    def __enter__(self) -> "StopAtFrameEnd":
+        try:
+            self._old = {s: signal.signal(s, self._handler) for s in (signal.SIGINT, signal.SIGTERM)}
+        except ValueError:
+            self._old = {}   # not the main thread
+        return self
+
+    def __exit__(self, exc_type, *_exc) -> None:
+        if self._old and (self.requested or (exc_type is not None
+                                             and issubclass(exc_type, KeyboardInterrupt))):
+            # Stopped by a signal, every output closed: the process ends next, and a press
+            # landing in the interpreter's own exit (after it has dropped Python's handlers,
+            # while native libraries still shut down) killed it with -2. Ignored from here.
+            for s in self._old:
+                signal.signal(s, signal.SIG_IGN)
+            return
+        for s, h in self._old.items():
+            signal.signal(s, h)
 
 
 def install_sigterm() -> None:
@@ -299,7 +352,8 @@ def run(args: argparse.Namespace) -> int:
     from .reference import check_compatible
     reference = open_reference(args.reference) if args.reference else None
     n = 0
-    with ExitStack() as stack:
+    # (Entered first: its handlers also cover the outputs' closing, which the stack does.)
+    with StopAtFrameEnd() as stop, ExitStack() as stack:
         source = stack.enter_context(
             open_source(args.source, **source_options(args)))
         frames = iter(source.frames())
@@ -329,6 +383,7 @@ def run(args: argparse.Namespace) -> int:
                   f"tilt {tracker.calibration.tilt_deg:.2f} deg)", file=sys.stderr, flush=True)
         try:
             for frame in paced(frames, source.live, args.fast):
+                stop.busy = True
                 m = tracker.process(frame)
                 reading = to_reading(m)
                 for sink in sinks:
@@ -343,9 +398,11 @@ def run(args: argparse.Namespace) -> int:
                     poses.log_rerun(rerun_log, pose)
                 progress.update(reading)
                 n += 1
-                if args.max_frames is not None and n >= args.max_frames:
+                stop.busy = False
+                if stop.requested or (args.max_frames is not None and n >= args.max_frames):
                     break
         finally:
+            stop.stopping = True
             if not args.quiet:
                 c = tracker.counts
                 print(f"tracker: {n} frames: {c['ok']} ok, {c['held']} held, {c['lost']} lost",
