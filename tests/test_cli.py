@@ -241,6 +241,21 @@ def test_calibrate_writes_a_file_the_tracker_reads(tmp_path, uncalibrated_record
     assert all(r[3] == "ok" for r in read_csv(tmp_path / "h.csv"))
 
 
+def test_evaluate_says_how_far_it_is(step_recording, monkeypatch, capsys):
+    """A long recording's evaluation takes minutes: progress lines on stderr (every 5 s;
+    here at every frame)."""
+    from types import SimpleNamespace
+
+    from tracker import evaluate
+
+    monkeypatch.setattr(evaluate, "PROGRESS_EVERY_S", -1.0)
+    evaluate.evaluate(str(step_recording), SimpleNamespace(
+        calib=None, roi=None, lost_after_s=1.0, min_nose_mm=7.0, reference=None,
+        reference_seconds=1.0))
+    lines = capsys.readouterr().err.splitlines()
+    assert lines == [f"tracker evaluate: frame {i} of 40" for i in range(40)]
+
+
 def test_evaluate_reports_accuracy_and_speed(tmp_path, step_recording):
     proc = run_cli("evaluate", str(step_recording), "--json", "e.json", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 import time
 from dataclasses import asdict, dataclass
 from pathlib import Path
@@ -14,6 +15,8 @@ from .errors import InputError
 from .paths import check_outputs
 from .service import add_tracking_arguments, check_common, open_tracker
 from .sources.npz import NpzSource
+
+PROGRESS_EVERY_S = 5.0   # a progress line at most this often while evaluating
 
 
 @dataclass
@@ -90,7 +93,13 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
             poses = PoseEvaluation(tracker.k, tracker.calibration, reference,
                                    getattr(args, "reference_seconds", 1.0), path, source.meta)
         t, meas, truth, status, dt_ms, cpu_ms, empty, acquired = [], [], [], [], [], [], [], []
+        # A long recording takes minutes: a line every few seconds says how far it is.
+        t_said = time.monotonic()
         for frame in frames:
+            if time.monotonic() - t_said > PROGRESS_EVERY_S:
+                t_said = time.monotonic()
+                print(f"tracker evaluate: frame {frame.index} of {source.n_frames}",
+                      file=sys.stderr, flush=True)
             t0, c0 = time.perf_counter(), time.thread_time()
             r = tracker.process(frame)
             dt_ms.append(1e3 * (time.perf_counter() - t0))
