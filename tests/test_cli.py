@@ -285,6 +285,13 @@ def test_record_copies_a_recording_frame_for_frame(tmp_path, step_recording):
     assert proc.returncode == 0, proc.stderr
     with RecordingReader(tmp_path / "s.npz") as r:
         assert r.header.n_frames == 15 and not r.header.has_rgb
+    # A synthetic recording's pose truth is copied too (it was dropped).
+    run_cli("synth", "--seconds", "0.2", "--size", "320x240", "--no-rgb", "--quiet", "--motion",
+            "six", "--out", "p.npz", cwd=tmp_path, check=True)
+    run_cli("record", "--source", "p.npz", "--out", "pc.npz", "--quiet", cwd=tmp_path, check=True)
+    with RecordingReader(tmp_path / "p.npz") as a, RecordingReader(tmp_path / "pc.npz") as b:
+        assert a.header.truth_camera_from_head is not None
+        np.testing.assert_array_equal(b.header.truth_camera_from_head, a.header.truth_camera_from_head)
 
 
 def test_min_nose_option_decides_what_counts_as_a_nose(tmp_path, step_recording):

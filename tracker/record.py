@@ -52,8 +52,8 @@ def run(args: argparse.Namespace) -> int:
                     t_first = frame.t_s
                 if args.seconds is not None and frame.t_s - t_first >= args.seconds:
                     break
-                writer.append(frame.depth_mm, frame.t_s,
-                              None if args.no_rgb else frame.rgb, frame.truth_height_mm)
+                writer.append(frame.depth_mm, frame.t_s, None if args.no_rgb else frame.rgb,
+                              frame.truth_height_mm, frame.truth_camera_from_head)
                 n += 1
                 if not args.quiet and time.monotonic() - t_last_print > 2.0:
                     t_last_print = time.monotonic()

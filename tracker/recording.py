@@ -313,7 +313,7 @@ class RecordingReader:
         if n > 1 and not np.all(np.diff(ts) > 0):
             i = int(np.argmin(np.diff(ts) > 0))
             raise _fail(p, f"timestamps are not strictly increasing (frame {i + 1}: "
-                           f"{ts[i + 1]!r} after {ts[i]!r})")
+                           f"{float(ts[i + 1])!r} after {float(ts[i])!r})")
 
         k = self._check("intrinsics", "f", (4,), "float64").load()
         fx, fy, cx, cy = (float(v) for v in k)

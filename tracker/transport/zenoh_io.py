@@ -107,7 +107,8 @@ def make_config(config_path: str | os.PathLike | None = None, *, listen: str | N
     if config_path is not None:
         path = os.fspath(config_path)
         if not os.path.isfile(path):
-            raise InputError(f"Zenoh config {path}: no such file")
+            raise InputError(f"Zenoh config {path}: "
+                             + ("is a folder" if os.path.isdir(path) else "no such file"))
         try:
             return zenoh.Config.from_file(path)
         except zenoh.ZError as exc:
