@@ -3,12 +3,10 @@
 from __future__ import annotations
 
 import argparse
-import os
 import signal
 import sys
 import time
 from contextlib import ExitStack, closing
-from pathlib import Path
 from typing import Iterator
 
 from .calibration import Calibration, fit_table_plane, resolve
