@@ -171,6 +171,14 @@ def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_
         assert says in lines[0], (args, lines)
     after = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
     assert after == before
+    # What is not a regular file may take several outputs, as before; a plot name without a
+    # suffix is a PNG, as matplotlib writes it.
+    ok = run_cli(*src, "--max-frames", "3", "--csv", "/dev/null", "--debug-csv", "/dev/null",
+                 cwd=tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    ok = run_cli("evaluate", "same.npz", "--plot", "plain", cwd=tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    assert (tmp_path / "plain.png").read_bytes()[:4] == b"\x89PNG"
 
 
 def test_no_calibration_at_all_fits_the_table(tmp_path, uncalibrated_recording):

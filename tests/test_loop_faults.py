@@ -79,12 +79,13 @@ def test_valve_port_under_garbage_and_replays_follows_only_its_commander(hub):
             d = (os.urandom(i % 60) if k == 0 else sent[i % 20][:30] + b"\xff" + sent[i % 20][31:]
                  if k == 1 else sent[i % 20] if k == 2 else other)
             tx.sendto(d, ("127.0.0.1", port))
-            if i % 50 == 49:
-                time.sleep(0.002)    # bounded in time (~0.5 s) as well as in count
+            if i % 25 == 24:
+                time.sleep(0.002)    # bounded in time (~1 s) as well as in count
         twin_state.clear()
-        # (a loaded kernel may drop some of the burst itself: most must arrive and be counted)
+        # (a loaded kernel drops some of the burst itself: on a busy 2-core machine 7 in 10
+        # once; many must still arrive and be counted)
         m = twin_state.wait(lambda m: m["counts"]["bad"] + m["counts"]["replayed"] + m["counts"]["refused"]
-                            >= 5000, "the burst counted")
+                            >= 2500, "the burst counted")
         assert m["hold"] is True and m["counts"]["commands"] == 21     # nothing moved the valves
         assert m["commander"] == f"{0xA:016x}"
     finally:

@@ -108,6 +108,35 @@ def test_fortran_ordered_members_play_in_bounded_memory(tmp_path, saver, monkeyp
     assert peak < rgb.nbytes / 8, peak
 
 
+def test_fortran_order_falls_back_to_the_system_folder_when_there_is_no_room_beside(
+        tmp_path, monkeypatch):
+    """The frame-order copy goes beside the recording; a full disk there (ENOSPC) read as a
+    corrupt archive."""
+    import errno
+
+    import tracker.recording as recording
+
+    m = good_members(6)
+    m["depth"] = np.asfortranarray(m["depth"])
+    (tmp_path / "rec").mkdir()
+    np.savez(tmp_path / "rec" / "f.npz", **m)
+    real = recording._FrameFiles._frame_order
+    used = []
+
+    def full_beside(self, member):
+        used.append(self.tmp.parent)
+        if self.tmp.parent == tmp_path / "rec":
+            raise OSError(errno.ENOSPC, "No space left on device")
+        return real(self, member)
+
+    monkeypatch.setattr(recording._FrameFiles, "_frame_order", full_beside)
+    with RecordingReader(tmp_path / "rec" / "f.npz") as r:
+        got = np.stack([f.depth_mm for f in r.frames()])
+    np.testing.assert_array_equal(got, m["depth"])
+    assert used[0] == tmp_path / "rec" and used[1] != tmp_path / "rec"
+    assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == ["f.npz"]
+
+
 def test_writer_refuses_what_the_spec_forbids(tmp_path):
     with RecordingWriter(tmp_path / "w.npz", K) as w:
         w.append(np.zeros((48, 64), np.uint16), 1.0)

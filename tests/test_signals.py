@@ -134,6 +134,7 @@ def test_signals_while_the_recording_is_written_lose_nothing(tmp_path):
         time.sleep(0.01)
     err = "".join(lines) + proc.stderr.read()
     assert sent > 0, err
+    assert proc.returncode == 0, (sent, proc.returncode, err)   # signals after it: ignored
     assert "still writing the recording; it is finished first" in err, (sent, proc.returncode, err)
     assert (tmp_path / "out.npz").exists(), (sent, proc.returncode, err, list(tmp_path.iterdir()))
     with RecordingReader(tmp_path / "out.npz") as r:

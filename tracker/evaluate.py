@@ -175,8 +175,12 @@ def plot(series: dict, ev: Evaluation, out: str, title: str) -> None:
     plt.close(fig)
 
 
-# What matplotlib's Agg canvas writes (the others it refuses after the whole evaluation).
-PLOT_FORMATS = ("png", "pdf", "svg", "svgz", "jpg", "jpeg", "tif", "tiff", "webp", "eps", "ps")
+def _plot_formats() -> list[str]:
+    """What matplotlib writes here (anything else it refused after the whole evaluation)."""
+    import matplotlib
+    matplotlib.use("Agg")
+    from matplotlib.figure import Figure
+    return sorted(Figure().canvas.get_supported_filetypes())
 
 
 def run(args: argparse.Namespace) -> int:
@@ -184,9 +188,11 @@ def run(args: argparse.Namespace) -> int:
     if not args.recording.lower().endswith(".npz"):
         raise InputError(f"{args.recording}: evaluate reads .npz recordings")
     out = None if args.no_plot else (args.plot or f"{Path(args.recording).stem}-eval.png")
-    if out and Path(out).suffix.lower().lstrip(".") not in PLOT_FORMATS:
-        raise InputError(f"--plot {out}: a plot's name must end in one of "
-                         + ", ".join(f".{f}" for f in PLOT_FORMATS))
+    if out and Path(out).suffix:   # (no suffix: matplotlib writes a PNG, as before)
+        formats = _plot_formats()
+        if Path(out).suffix.lower().lstrip(".") not in formats:
+            raise InputError(f"--plot {out}: a plot's name must end in one of "
+                             + ", ".join(f".{f}" for f in formats))
     check_outputs({"--plot": out, "--json": args.json},
                   {"recording": args.recording, "--calib": args.calib,
                    "--reference": args.reference})

@@ -10,6 +10,10 @@ from .errors import InputError
 
 
 def _same(a: Path, b: Path) -> bool:
+    """The same file (a device, a FIFO or a terminal may take several outputs, as before)."""
+    for p in (a, b):
+        if p.exists() and not p.is_file():
+            return False
     if a.resolve() == b.resolve():
         return True
     try:

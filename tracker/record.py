@@ -9,7 +9,7 @@ import time
 from .errors import InputError
 from .paths import check_outputs
 from .recording import RecordingWriter
-from .service import add_source_arguments, install_sigterm, source_options
+from .service import add_source_arguments, ignore_stop_signals, install_sigterm, source_options
 from .sources import open_source
 
 
@@ -61,9 +61,12 @@ def run(args: argparse.Namespace) -> int:
                 if args.max_frames is not None and n >= args.max_frames:
                     break
         finally:
+            stopped = isinstance(sys.exc_info()[1], KeyboardInterrupt)   # SigTerm too
             # Every frame taken so far is kept: Ctrl-C, SIGTERM, a device gone, all alike.
             path = writer.close(None if args.quiet else lambda n_frames: print(
                 f"tracker record: {n_frames} frames; writing {args.out}", file=sys.stderr, flush=True))
+            if stopped or writer.signals_while_closing:
+                ignore_stop_signals()   # the file is in place: the rest is the exit
             if not args.quiet:
                 where = path if path else "nothing written (no frames)"
                 print(f"tracker record: {n} frames -> {where}", file=sys.stderr, flush=True)

@@ -132,13 +132,35 @@ class _Member:
             raise _fail(self._path, f"member {self.name[:-4]!r} cannot be read ({exc})") from None
 
 
-def _temporary_folder(beside: Path) -> tempfile.TemporaryDirectory:
-    """A temporary folder beside the recording (a disk with room for it: /tmp may be memory),
-    else the system's."""
-    try:
-        return tempfile.TemporaryDirectory(prefix=".tracker-fortran-", dir=beside)
-    except OSError:
-        return tempfile.TemporaryDirectory(prefix="tracker-fortran-")
+@contextmanager
+def _reordered(path: Path, members: list["_Member"]) -> Iterator["_FrameFiles"]:
+    """`_FrameFiles` of the members, their temporary copy beside the recording (a disk with
+    room for it: /tmp may be memory), else in the system's temporary folder; RecordingError
+    saying so when neither has room."""
+    need_mb = sum(m.info.file_size for m in members if m.fortran) / 2**20
+    last: OSError | None = None
+    for where in (path.parent, None):
+        try:
+            tmp = tempfile.TemporaryDirectory(prefix=".tracker-fortran-", dir=where)
+        except OSError as exc:
+            last = exc
+            continue
+        with tmp:
+            files = _FrameFiles(path, members, Path(tmp.name))
+            try:
+                files.__enter__()
+            except OSError as exc:   # no room: try the other folder
+                files.__exit__(None, None, None)
+                last = exc
+                continue
+            try:
+                yield files
+            finally:
+                files.__exit__(None, None, None)
+            return
+    raise RecordingError(f"{path}: its Fortran-ordered frames need a {need_mb:.0f} MB temporary "
+                         f"copy in frame order, and there is no room for it beside the "
+                         f"recording or in {tempfile.gettempdir()} ({last.strerror if last else ''})")
 
 
 # Bytes of a Fortran-ordered member put in frame order at a time (`_FrameFiles`).
@@ -470,8 +492,7 @@ class RecordingReader:
         names = ["depth"] + (["rgb"] if hd.has_rgb else [])
         members = [self._members[n] for n in names]
         try:
-            with _temporary_folder(self.path.parent) as tmp, \
-                    _FrameFiles(self.path, members, Path(tmp)) as files:
+            with _reordered(self.path, members) as files:
                 for i in range(hd.n_frames):
                     depth = np.ascontiguousarray(files.frame(0, i), dtype=np.uint16)
                     rgb = np.ascontiguousarray(files.frame(1, i)) if hd.has_rgb else None
@@ -582,6 +603,7 @@ class RecordingWriter:
         self._frames = open(self._tmp / "frames.raw", "wb", buffering=0)
         self._last_t: float | None = None
         self._closed = False
+        self.signals_while_closing = 0   # Ctrl-C / SIGTERM that waited for close()
 
     def append(self, depth_mm: np.ndarray, t_s: float, rgb: np.ndarray | None = None,
                truth_height_mm: float | None = None,
@@ -638,9 +660,12 @@ class RecordingWriter:
         if self.n_frames == 0:
             shutil.rmtree(self._tmp, ignore_errors=True)
             return None
-        with _signals_wait():
+        with _signals_wait() as waited:
             if announce is not None:
-                announce(self.n_frames)
+                try:
+                    announce(self.n_frames)
+                except (OSError, ValueError):
+                    pass   # stderr gone (a `| tee` that Ctrl-C ended too): the file matters more
             try:
                 _assemble(self._tmp, self.path, self.n_frames)
             except BaseException as exc:
@@ -652,6 +677,7 @@ class RecordingWriter:
                     f"{self.path}: could not be written ({why}); its {self.n_frames} frames "
                     f"are kept: tracker recover {self._tmp} --out NEW.npz") from None
             shutil.rmtree(self._tmp, ignore_errors=True)
+        self.signals_while_closing = len(waited)
         return self.path
 
     def abort(self) -> None:
@@ -688,10 +714,10 @@ def _signals_wait():
     to stop, and a second, as an impatient hand gives, used to throw every frame away. Said
     once and otherwise ignored (SIGKILL still ends the process, and `tracker recover` then
     rebuilds the file from its folder). Off the main thread, nothing changes."""
+    got: list[int] = []   # the signals that waited (yielded)
     if threading.current_thread() is not threading.main_thread():
-        yield
+        yield got
         return
-    got: list[int] = []
 
     def note(signum, _frame):
         if not got:
@@ -702,7 +728,7 @@ def _signals_wait():
 
     old = {s: signal.signal(s, note) for s in (signal.SIGINT, signal.SIGTERM)}
     try:
-        yield
+        yield got
     finally:
         for s, h in old.items():
             signal.signal(s, h)

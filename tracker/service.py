@@ -132,11 +132,20 @@ class StopAtFrameEnd:
             # Stopped by a signal, every output closed: the process ends next, and a press
             # landing in the interpreter's own exit (after it has dropped Python's handlers,
             # while native libraries still shut down) killed it with -2. Ignored from here.
-            for s in self._old:
-                signal.signal(s, signal.SIG_IGN)
+            ignore_stop_signals()
             return
         for s, h in self._old.items():
             signal.signal(s, h)
+
+
+def ignore_stop_signals() -> None:
+    """SIGINT and SIGTERM ignored from here (the outputs are closed, the process only exits:
+    a signal in the interpreter's own exit, after Python's handlers are gone, killed it)."""
+    try:
+        for s in (signal.SIGINT, signal.SIGTERM):
+            signal.signal(s, signal.SIG_IGN)
+    except ValueError:
+        pass   # not the main thread
 
 
 def install_sigterm() -> None:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import re
 import sys
 from dataclasses import dataclass
 
@@ -22,10 +21,6 @@ CONTROL = "control"
 POSE = "pose"
 REFERENCE_3D = "world/reference_face"
 LIVE_3D = "world/live_face"
-
-# What a viewer's gRPC endpoint looks like to rerun-sdk 0.41 (anything else it refuses late,
-# with a traceback): rerun+http://HOST:PORT/proxy, rerun:// or rerun+https:// alike.
-_CONNECT_URL = re.compile(r"rerun(\+https?)?://(\[[^\]\s]+\]|[^/:\s\[\]]+):\d{1,5}/proxy")
 
 STATUS_COLOURS = {"ok": (40, 170, 60), "held": (230, 160, 20), "lost": (220, 40, 40)}
 
@@ -77,9 +72,15 @@ def check_args(args: argparse.Namespace) -> None:
         raise InputError(f"--rerun-save {save}: a Rerun file's name must end in .rrd")
     check_outputs({"--rerun-save": save})
     connect = getattr(args, "rerun_connect", None)
-    if connect is not None and not _CONNECT_URL.fullmatch(connect):
-        raise InputError(f"--rerun-connect {connect}: expected a viewer's URL such as "
-                         "rerun+http://127.0.0.1:9876/proxy")
+    if connect is not None:
+        # The SDK's own judgement (its URL forms change between versions), before anything
+        # runs: it refused a bad one only when the run began, with a traceback.
+        import rerun as rr
+        try:
+            rr.GrpcSink(connect)
+        except Exception as exc:   # the SDK raises plain RuntimeError / ValueError
+            why = " ".join(str(exc).split())   # one line
+            raise InputError(f"--rerun-connect {connect}: not a viewer's URL ({why})") from None
 
 
 def blueprint():
