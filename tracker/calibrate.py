@@ -7,7 +7,7 @@ import sys
 
 import numpy as np
 
-from .calibration import fit_table_plane, save_calib
+from .calibration import fit_table_plane, frames_for_fit, save_calib
 from .errors import InputError
 from .service import add_source_arguments, source_options
 from .sources import open_source
@@ -26,19 +26,14 @@ def run(args: argparse.Namespace) -> int:
     if not args.out.endswith(".toml"):
         raise InputError(f"--out {args.out}: a calibration file's name must end in .toml")
     with open_source(args.source, **source_options(args)) as source:
-        depth, n_read = [], 0
-        for frame in source.frames():
-            n_read += 1
-            if frame.depth_mm.any():   # a camera's first frames are often empty
-                depth.append(frame.depth_mm)
-            if len(depth) >= args.frames or n_read >= 10 * args.frames:
-                break
+        read = frames_for_fit(source.frames(), args.frames, 10 * args.frames)
         k = source.intrinsics
-    if not n_read:
+    if not read:
         raise InputError(f"{args.source}: delivered no frames")
-    calib = fit_table_plane(depth or [frame.depth_mm], k)
+    calib = fit_table_plane([f.depth_mm for f in read], k)
+    n_fit = sum(bool(f.depth_mm.any()) for f in read)
     a, b, c, d = calib.table_plane
-    note = f"fitted by `tracker calibrate` from {len(depth)} frames of {args.source}"
+    note = f"fitted by `tracker calibrate` from {n_fit} frames of {args.source}"
     try:
         save_calib(args.out, calib, k, note)
     except OSError as exc:

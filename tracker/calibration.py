@@ -118,12 +118,26 @@ def depth_to_points(depth_mm: np.ndarray, k: Intrinsics, step: int = 1) -> np.nd
     return np.column_stack(((u - k.cx) * z / k.fx, (v - k.cy) * z / k.fy, z))
 
 
+def frames_for_fit(frames: Iterable, n_with_depth: int, max_read: int) -> list:
+    """The first frames of a stream (items with `depth_mm`), up to `n_with_depth` of them with
+    any depth: a camera's first frames are often empty, and an empty one says nothing of the
+    table. At most `max_read` are read, so a covered camera ends in the fit's own error."""
+    read, n = [], 0
+    for f in frames:
+        read.append(f)
+        n += bool(f.depth_mm.any())
+        if n >= n_with_depth or len(read) >= max_read:
+            break
+    return read
+
+
 def _median_of_readings(stack: np.ndarray) -> np.ndarray:
     """Per pixel of a stack (N, H, W) of depth frames: the median of its readings (> 0)
     where more than half the frames have one, else 0; float64. (np.median over NaN for
     "no reading" gives NaN wherever a single frame misses.)"""
-    n_valid = np.count_nonzero(stack, axis=0)
-    srt = np.sort(np.where(stack > 0, stack.astype(np.float64), np.inf), axis=0)
+    valid = stack > 0
+    n_valid = np.count_nonzero(valid, axis=0)
+    srt = np.sort(np.where(valid, stack.astype(np.float64), np.inf), axis=0)
     lo = np.take_along_axis(srt, np.maximum(n_valid - 1, 0)[None] // 2, axis=0)[0]
     hi = np.take_along_axis(srt, (n_valid // 2)[None], axis=0)[0]
     med = np.where(n_valid % 2 == 1, lo, (lo + hi) / 2.0)

@@ -14,7 +14,7 @@ import numpy as np
 from .calibration import Calibration
 from .errors import InputError
 from .recording import Frame, Intrinsics
-from .reference import DEFAULT_SECONDS, Reference, check_compatible, from_frames, load
+from .reference import DEFAULT_SECONDS, Reference, from_frames, load
 from .transport.fanout import LIVE_MAILBOX, FanOut
 from .transport.messages import Pose, encode_pose_json, encode_pose_udp
 from .vision.pose import PoseConfig, PoseResult, PoseTracker
@@ -107,13 +107,13 @@ class PoseOutput:
     """Per frame: register against the reference (file or captured live) and publish the pose.
 
     Poses go out on Zenoh and UDP only while there is a reference; `--pose-csv` has a row for
-    every processed frame (`lost` before any reference).
+    every processed frame (`lost` before any reference). The caller has checked the options
+    (`check_pose_arguments`) and the reference (`check_compatible`) before opening any output.
     """
 
     def __init__(self, args: argparse.Namespace, stack: ExitStack, k: Intrinsics,
-                 calibration: Calibration, source_meta: dict | None, live: bool,
-                 session=None, reference: Reference | None = None):
-        check_pose_arguments(args)
+                 calibration: Calibration, live: bool, session=None,
+                 reference: Reference | None = None):
         self.k, self.calibration = k, calibration
         self.quiet = getattr(args, "quiet", False)
         self.capture_seconds = float(args.capture_seconds)
@@ -122,7 +122,6 @@ class PoseOutput:
         self.reference = reference
         self.tracker: PoseTracker | None = None
         if reference is not None:
-            check_compatible(reference, k, calibration, source_meta)
             self.tracker = PoseTracker(reference.surface, self.cfg)
         self.last: PoseResult | None = None
         self._logged_reference: Reference | None = None

@@ -146,17 +146,15 @@ def _reordered(path: Path, members: list["_Member"]) -> Iterator["_FrameFiles"]:
             last = exc
             continue
         with tmp:
-            files = _FrameFiles(path, members, Path(tmp.name))
             try:
-                files.__enter__()
+                files = _FrameFiles(path, members, Path(tmp.name))
             except OSError as exc:   # no room: try the other folder
-                files.__exit__(None, None, None)
                 last = exc
                 continue
             try:
                 yield files
             finally:
-                files.__exit__(None, None, None)
+                files.close()
             return
     raise RecordingError(f"{path}: its Fortran-ordered frames need a {need_mb:.0f} MB temporary "
                          f"copy in frame order, and there is no room for it beside the "
@@ -174,16 +172,15 @@ class _FrameFiles:
     def __init__(self, path: Path, members: list["_Member"], tmp: Path):
         self.path, self.members, self.tmp = path, members, tmp
         self._streams: list = []
+        try:
+            for m in members:
+                self._streams.append(open(self._frame_order(m), "rb") if m.fortran
+                                     else m.open_data())
+        except BaseException:
+            self.close()
+            raise
 
-    def __enter__(self) -> "_FrameFiles":
-        for m in self.members:
-            if m.fortran:
-                self._streams.append(open(self._frame_order(m), "rb"))
-            else:
-                self._streams.append(m.open_data())
-        return self
-
-    def __exit__(self, *_exc) -> None:
+    def close(self) -> None:
         for fp in self._streams:
             fp.close()
 

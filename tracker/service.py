@@ -9,7 +9,7 @@ import time
 from contextlib import ExitStack, closing
 from typing import Iterator
 
-from .calibration import Calibration, fit_table_plane, resolve
+from .calibration import Calibration, fit_table_plane, frames_for_fit, resolve
 from .errors import InputError
 from .paths import check_outputs
 from .recording import Frame, write_line_from_handler
@@ -196,19 +196,10 @@ def open_tracker(args: argparse.Namespace, source: Source, frames: Iterator[Fram
         k = ck if (ck.width, ck.height) == (k.width, k.height) else ck.scaled(k.width, k.height)
     head: list[Frame] = []
     if calib is None:
-        # The fit takes the first CALIB_FIT_FRAMES frames with depth: a camera's first frames
-        # are often empty, and an empty frame says nothing of the table. (Bounded: a covered
-        # camera ends in the fit's own error, not in a wait.)
-        with_depth = []
-        for f in frames:
-            head.append(f)
-            if f.depth_mm.any():
-                with_depth.append(f.depth_mm)
-            if len(with_depth) >= CALIB_FIT_FRAMES or len(head) >= CALIB_MAX_FRAMES:
-                break
+        head = frames_for_fit(frames, CALIB_FIT_FRAMES, CALIB_MAX_FRAMES)
         if not head:
             raise InputError("the source delivered no frames")
-        calib = fit_table_plane(with_depth or [head[0].depth_mm], k)
+        calib = fit_table_plane([f.depth_mm for f in head], k)
     roi = Roi.parse(args.roi, k.width, k.height) if getattr(args, "roi", None) else None
     cfg = TrackerConfig(face=FaceConfig(min_peak_mm=getattr(args, "min_nose_mm", FaceConfig.min_peak_mm)),
                         lost_after_s=args.lost_after_s)
@@ -370,7 +361,7 @@ def run(args: argparse.Namespace) -> int:
             check_compatible(reference, tracker.k, tracker.calibration, source.meta)
         opened: dict = {}
         sinks = open_sinks(args, stack, source.live, opened)
-        poses = PoseOutput(args, stack, tracker.k, tracker.calibration, source.meta, source.live,
+        poses = PoseOutput(args, stack, tracker.k, tracker.calibration, source.live,
                            opened.get("session"), reference)
         rerun_log = None
         if viz.wanted(args):

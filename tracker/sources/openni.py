@@ -278,7 +278,8 @@ class OpenNISource(Source):
         depth_mode = self._setup_depth(wanted)
         colour_mode = self._setup_colour(depth_mode) if want_colour else None
         registered = self._setup_registration(colour_mode is not None)
-        if colour_mode is not None and not registered and not self.is_file:
+        colour_dropped = colour_mode is not None and not registered and not self.is_file
+        if colour_dropped:
             # A recording's rgb is colour on the depth pixel grid (spec/recording-npz.md), as
             # RealSense (aligned) and libfreenect (registered) give it: unregistered colour is
             # the other camera's view, a few centimetres away. Left out.
@@ -309,8 +310,7 @@ class OpenNISource(Source):
                 (wanted.width, wanted.height, wanted.fps):
             parts[0] += f" (nearest to the requested {wanted.width}x{wanted.height}@{wanted.fps})"
         parts.append(f"colour {colour_mode}" if colour_mode else
-                     "no colour" + (" (not registered to depth: left out)"
-                                    if self.meta.get("colour", "").startswith("left out") else ""))
+                     "no colour" + (" (not registered to depth: left out)" if colour_dropped else ""))
         parts.append(f"registration {self.meta['registration']}")
         if self.is_file:
             parts.append(f"{self.n_frames} depth frames")
