@@ -137,6 +137,36 @@ def test_fortran_order_falls_back_to_the_system_folder_when_there_is_no_room_bes
     assert sorted(p.name for p in (tmp_path / "rec").iterdir()) == ["f.npz"]
 
 
+def test_a_recording_that_cannot_be_written_keeps_its_frames(tmp_path, monkeypatch):
+    """A full disk at the assembly: a failure (exit 1, not bad input), the frames' folder kept
+    and the error names the line that rebuilds the file from it."""
+    import errno
+
+    import tracker.recording as recording
+    from tracker.errors import InputError, TrackerError
+
+    m = good_members(4)
+    w = RecordingWriter(tmp_path / "r.npz", K)
+    for i in range(4):
+        w.append(m["depth"][i], i / 30.0)
+    real = recording._assemble
+
+    def full(*_args, **_kw):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(recording, "_assemble", full)
+    with pytest.raises(TrackerError) as got:
+        w.close()
+    assert not isinstance(got.value, InputError)
+    assert "No space left on device" in str(got.value) and "4 frames are kept" in str(got.value)
+    (partial,) = [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+    assert f"tracker recover {partial} --out NEW.npz" in str(got.value)
+    monkeypatch.setattr(recording, "_assemble", real)
+    assert recording.recover_partial(partial, tmp_path / "back.npz") == 4
+    with RecordingReader(tmp_path / "back.npz") as r:
+        np.testing.assert_array_equal(np.stack([f.depth_mm for f in r.frames()]), m["depth"])
+
+
 def test_writer_refuses_what_the_spec_forbids(tmp_path):
     with RecordingWriter(tmp_path / "w.npz", K) as w:
         w.append(np.zeros((48, 64), np.uint16), 1.0)

@@ -19,7 +19,7 @@ from typing import IO, Callable, Iterator
 import numpy as np
 from numpy.lib import format as npformat
 
-from .errors import RecordingError
+from .errors import RecordingError, TrackerError
 
 try:  # ISA-L's CRC-32 is ~25x zlib's: checking every depth byte then costs ~0.01 ms a frame
     from isal.isal_zlib import crc32 as _crc32
@@ -667,10 +667,10 @@ class RecordingWriter:
                 _assemble(self._tmp, self.path, self.n_frames)
             except BaseException as exc:
                 # The frames stay where they are: nothing recorded is lost to a failed
-                # assembly (a folder where the file should go, a full disk).
+                # assembly (a full disk). Not bad input: exit status 1 (spec/cli.md).
                 why = exc.strerror if isinstance(exc, OSError) and exc.strerror else (
                     str(exc) or type(exc).__name__)
-                raise RecordingError(
+                raise TrackerError(
                     f"{self.path}: could not be written ({why}); its {self.n_frames} frames "
                     f"are kept: tracker recover {self._tmp} --out NEW.npz") from None
             shutil.rmtree(self._tmp, ignore_errors=True)
