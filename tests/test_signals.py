@@ -2,10 +2,13 @@
 
 from __future__ import annotations
 
+import fcntl
+import os
 import signal
 import subprocess
 import sys
 import time
+from pathlib import Path
 
 import pytest
 
@@ -142,42 +145,156 @@ def test_signals_while_the_recording_is_written_lose_nothing(tmp_path):
     assert sorted(p.name for p in tmp_path.iterdir()) == ["out.npz", "src.npz"]
 
 
+# A pipe's capacity set from either end (fcntl.F_SETPIPE_SZ, Linux): one page fills in seconds.
+F_SETPIPE_SZ = getattr(fcntl, "F_SETPIPE_SZ", 1031)
+
+
+def blocked_writing_a_pipe(pid: int) -> bool:
+    """The process's main thread sleeps in a write to a full pipe or FIFO (its wchan)."""
+    try:
+        return "pipe_write" in Path(f"/proc/{pid}/wchan").read_text()
+    except OSError:
+        return False
+
+
+def signal_pending(pid: int, signum: int) -> bool:
+    """`signum` sent to the process and not yet delivered (/proc: its pending masks)."""
+    try:
+        status = Path(f"/proc/{pid}/status").read_text().splitlines()
+    except OSError:
+        return False
+    masks = [int(line.split()[1], 16) for line in status if line.startswith(("SigPnd:", "ShdPnd:"))]
+    return any(m >> (signum - 1) & 1 for m in masks)
+
+
+def wait_until(ready, proc, what: str, timeout_s: float = 60.0) -> None:
+    end = time.monotonic() + timeout_s
+    while not ready():
+        if proc.poll() is not None or time.monotonic() > end:
+            proc.kill()
+            raise AssertionError(f"{what}: not within {timeout_s} s (exit {proc.poll()})")
+        time.sleep(0.005)
+
+
+def read_to_end(fd: int) -> bytes:
+    os.set_blocking(fd, True)
+    chunks = []
+    while chunk := os.read(fd, 1 << 16):
+        chunks.append(chunk)
+    return b"".join(chunks)
+
+
 @pytest.mark.timeout(120)
 def test_a_signal_mid_frame_leaves_every_output_with_the_same_frames(tmp_path):
     """A signal while a frame is published takes effect once it is done: the height, debug and
-    pose CSVs have the same frames, and the summary counts them (they were a row apart)."""
+    pose CSVs have the same frames, and the summary counts them (they were a row apart).
+
+    Mid-frame for certain: the pose CSV is a FIFO that the test stops reading, so the service
+    blocks on a frame's pose row after writing that frame's height row (live rows go out one by
+    one), and the signal lands there."""
     sim = f"sim:tcp/127.0.0.1:{free_port()}"
-    csv = tmp_path / "h.csv"
-    proc = start_live(["--source", sim, "--no-zenoh", "--csv", "h.csv", "--debug-csv", "d.csv",
-                       "--pose-csv", "p.csv"], tmp_path,
-                      lambda: csv.exists() and len(csv.read_text().splitlines()) > 9)
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=30)
+    fifo = tmp_path / "p.csv"
+    os.mkfifo(fifo)
+    rfd = os.open(fifo, os.O_RDONLY | os.O_NONBLOCK)
+    try:
+        fcntl.fcntl(rfd, F_SETPIPE_SZ, 4096)
+        proc = subprocess.Popen([sys.executable, "-m", "tracker", "--source", sim, "--no-zenoh",
+                                 "--csv", "h.csv", "--debug-csv", "d.csv", "--pose-csv", "p.csv"],
+                                cwd=tmp_path, env=ENV, stdout=subprocess.DEVNULL,
+                                stderr=subprocess.PIPE, text=True)
+        wait_until(lambda: blocked_writing_a_pipe(proc.pid), proc, "blocked on the pose FIFO")
+        heights_then = len((tmp_path / "h.csv").read_text().splitlines())
+        proc.send_signal(signal.SIGINT)
+        wait_until(lambda: not signal_pending(proc.pid, signal.SIGINT), proc, "SIGINT delivered")
+        pose_text = read_to_end(rfd).decode()
+        _, err = proc.communicate(timeout=30)
+    finally:
+        os.close(rfd)
     assert proc.returncode == 0, err
-    rows = {name: (tmp_path / name).read_text().splitlines()[1:] for name in ("h.csv", "d.csv", "p.csv")}
-    assert all(text.endswith("\n") for text in ((tmp_path / n).read_text() for n in rows))
+    texts = {"h.csv": (tmp_path / "h.csv").read_text(), "d.csv": (tmp_path / "d.csv").read_text(),
+             "p.csv": pose_text}
+    assert all(text.endswith("\n") for text in texts.values()), texts
+    rows = {name: text.splitlines()[1:] for name, text in texts.items()}
     n = len(rows["h.csv"])
-    assert n > 8 and len(rows["d.csv"]) == n and len(rows["p.csv"]) == n, err
+    # The blocked frame's height row was out before the signal; that frame was finished.
+    assert n >= heights_then - 1 > 8, (n, heights_then)
+    assert len(rows["d.csv"]) == n and len(rows["p.csv"]) == n, (n, len(rows["d.csv"]), len(rows["p.csv"]), err)
     assert [r.split(",")[0] for r in rows["p.csv"]] == [r.split(",")[0] for r in rows["h.csv"]]
     (line,) = [x for x in err.splitlines() if " frames: " in x]
     counts = [int(w) for w in line.replace(",", " ").split() if w.isdigit()]
     assert counts[0] == n and sum(counts[1:]) == n, line
 
 
-@pytest.mark.timeout(120)
+@pytest.mark.timeout(180)
 def test_a_second_ctrl_c_while_the_outputs_close_is_said_and_waits(tmp_path):
     """Two Ctrl-C 50 ms apart with a Rerun file open crashed the process (a KeyboardInterrupt
-    inside the Rerun SDK's flush: exit -11); the second now waits for the outputs to close."""
-    sim = f"sim:tcp/127.0.0.1:{free_port()}"
+    inside the Rerun SDK's flush: exit -11); the second now waits for the outputs to close.
+
+    In the shutdown for certain: the service's stderr is a pipe that the test fills, so after
+    the first press the summary line blocks there; the second press lands then, and is said
+    once the pipe drains. (A progress line, every 2 s, may block instead, inside a frame, where
+    a press only asks for the stop: then the case is set up again.)"""
     csv = tmp_path / "h.csv"
-    proc = start_live(["--source", sim, "--no-zenoh", "--csv", "h.csv", "--rerun-save", "r.rrd"],
-                      tmp_path, lambda: csv.exists() and len(csv.read_text().splitlines()) > 9)
-    proc.send_signal(signal.SIGINT)
-    time.sleep(0.05)   # the scenario itself: an impatient second press
-    proc.send_signal(signal.SIGINT)
-    _, err = proc.communicate(timeout=60)
+    for attempt in range(3):
+        for name in ("h.csv", "r.rrd"):
+            (tmp_path / name).unlink(missing_ok=True)
+        r, w = os.pipe()
+        fcntl.fcntl(w, F_SETPIPE_SZ, 4096)
+        sim = f"sim:tcp/127.0.0.1:{free_port()}"
+        proc = subprocess.Popen([sys.executable, "-m", "tracker", "--source", sim, "--no-zenoh",
+                                 "--csv", "h.csv", "--rerun-save", "r.rrd"], cwd=tmp_path, env=ENV,
+                                stdout=subprocess.DEVNULL, stderr=w)
+        before = bytearray()
+        os.set_blocking(r, False)
+
+        def started() -> bool:
+            try:
+                while chunk := os.read(r, 1 << 16):
+                    before.extend(chunk)
+            except BlockingIOError:
+                pass
+            return csv.exists() and len(csv.read_text().splitlines()) > 9
+
+        try:
+            wait_until(started, proc, "frames in the CSV")
+            # Fill the pipe to the last byte with NULs, which the service never writes, through
+            # an end of its own (O_NONBLOCK on the shared one would make the service's writes fail).
+            fill = os.open(f"/proc/self/fd/{w}", os.O_WRONLY | os.O_NONBLOCK)
+            for size in (512, 64, 8, 1):
+                try:
+                    while True:
+                        os.write(fill, b"\0" * size)
+                except BlockingIOError:
+                    pass
+            os.close(fill)
+            os.close(w)
+            w = -1
+            proc.send_signal(signal.SIGINT)
+            wait_until(lambda: blocked_writing_a_pipe(proc.pid), proc, "blocked on stderr")
+            proc.send_signal(signal.SIGINT)
+            wait_until(lambda: not signal_pending(proc.pid, signal.SIGINT), proc, "SIGINT delivered")
+            after = read_to_end(r)
+            proc.wait(timeout=60)
+        finally:
+            if w >= 0:
+                os.close(w)
+            os.close(r)
+            if proc.poll() is None:
+                proc.kill()
+        late = after.replace(b"\0", b"").decode()
+        err = before.decode() + late
+        if late.startswith("tracker: frame "):
+            continue   # a progress line took the full pipe, inside a frame: set up again
+        break
+    else:
+        raise AssertionError(f"three progress lines in a row took the full pipe: {err}")
     assert proc.returncode == 0, err
     assert "Traceback" not in err, err
+    # The press was said while the summary line waited (the handler writes unbuffered), and
+    # the summary followed.
+    lines = late.splitlines()
+    assert any(" frames: " in x for x in lines), late
+    assert any("stopping, closing the outputs" in x for x in lines), late
     assert (tmp_path / "r.rrd").stat().st_size > 0
     rows = csv.read_text().splitlines()[1:]
     assert len(rows) > 8 and all(r.count(",") == 5 for r in rows)
