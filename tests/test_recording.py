@@ -167,6 +167,81 @@ def test_a_recording_that_cannot_be_written_keeps_its_frames(tmp_path, monkeypat
         np.testing.assert_array_equal(np.stack([f.depth_mm for f in r.frames()]), m["depth"])
 
 
+def test_recover_refuses_a_folder_still_written_and_an_out_inside_it(tmp_path):
+    """`tracker recover` on the folder of a recorder that still runs took its frames away (the
+    recorder then said they were kept, and 92 of 141 were lost); an --out inside the folder was
+    removed with it. Both are refused in one line, and the folder stays as it was."""
+    import os
+
+    from .util import run_cli
+
+    m = good_members(3)
+    w = RecordingWriter(tmp_path / "r.npz", K)
+    for i in range(3):
+        w.append(m["depth"][i], i / 30.0)
+    (partial,) = [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+    before = sorted((p.name, p.stat().st_size) for p in partial.iterdir())
+    busy = run_cli("recover", str(partial), "--out", "x.npz", cwd=tmp_path)
+    assert busy.returncode == 2 and len(busy.stderr.strip().splitlines()) == 1, busy.stderr
+    assert "still being written by a running recorder" in busy.stderr
+    assert f"pid {os.getpid()}" in busy.stderr
+    os.close(w._lock)   # as a hard kill does: the kernel lets the lock go with the process
+    inside = run_cli("recover", str(partial), "--out", str(partial / "x.npz"), cwd=tmp_path)
+    assert inside.returncode == 2 and len(inside.stderr.strip().splitlines()) == 1, inside.stderr
+    assert "inside the folder" in inside.stderr
+    assert sorted((p.name, p.stat().st_size) for p in partial.iterdir()) == before
+    assert sorted(p.name for p in tmp_path.iterdir()) == [partial.name]
+    ok = run_cli("recover", str(partial), "--out", "x.npz", cwd=tmp_path)
+    assert ok.returncode == 0, ok.stderr
+    with RecordingReader(tmp_path / "x.npz") as r:
+        np.testing.assert_array_equal(np.stack([f.depth_mm for f in r.frames()]), m["depth"][:3])
+    assert not partial.exists()
+
+
+def test_recover_builds_beside_its_out_and_keeps_the_frames_when_that_fails(tmp_path, monkeypatch):
+    """The recording was assembled inside the partial folder, so a folder on a full disk could
+    not be recovered onto another one (three chained tracebacks). Now it is built beside --out;
+    a failure there is one line, exit 1, with the frames kept and nothing left beside --out."""
+    import errno
+    import os
+
+    import tracker.recording as recording
+    from tracker.errors import InputError, TrackerError
+
+    m = good_members(4)
+    w = RecordingWriter(tmp_path / "r.npz", K)
+    for i in range(4):
+        w.append(m["depth"][i], i / 30.0)
+    for fp in (w._depth, w._frames):
+        fp.close()
+    os.close(w._lock)   # a hard kill
+    (partial,) = [p for p in tmp_path.iterdir() if p.name.endswith(".partial")]
+    elsewhere = tmp_path / "other"
+    elsewhere.mkdir()
+    real, parts = recording._write_npz, []
+
+    def full(part, *args):
+        parts.append(part)
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    monkeypatch.setattr(recording, "_write_npz", full)
+    with pytest.raises(TrackerError) as got:
+        recording.recover_partial(partial, elsewhere / "back.npz")
+    assert not isinstance(got.value, InputError)
+    assert "No space left on device" in str(got.value) and str(partial) in str(got.value)
+    assert parts[0].parent == elsewhere and list(elsewhere.iterdir()) == []
+    assert partial.is_dir()
+
+    def spy(part, *args):
+        parts.append(part)
+        return real(part, *args)
+
+    monkeypatch.setattr(recording, "_write_npz", spy)
+    assert recording.recover_partial(partial, elsewhere / "back.npz") == 4
+    assert parts[1].parent == elsewhere and not partial.exists()
+    assert [p.name for p in elsewhere.iterdir()] == ["back.npz"]
+
+
 def test_writer_refuses_what_the_spec_forbids(tmp_path):
     with RecordingWriter(tmp_path / "w.npz", K) as w:
         w.append(np.zeros((48, 64), np.uint16), 1.0)

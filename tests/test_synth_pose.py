@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import pytest
 
@@ -215,9 +217,11 @@ def test_a_recovered_partial_keeps_the_poses(tmp_path):
     w = RecordingWriter(tmp_path / "k.npz", K)
     for i in range(3):
         w.append(np.full((48, 64), 700, np.uint16), i / 30, None, 245.0, _pose(i))
-    # A hard kill: the writer never closes; its partial folder stays behind.
+    # A hard kill: the writer never closes; its partial folder stays behind, and the kernel
+    # lets go of the writer's lock on it.
     for fp in (w._depth, w._pose, w._frames):
         fp.close()
+    os.close(w._lock)
     folder = next(tmp_path.glob(".k.npz.*.partial"))
     assert recover_partial(folder, tmp_path / "r.npz") == 3
     with RecordingReader(tmp_path / "r.npz") as r:

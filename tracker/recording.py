@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import shutil
@@ -590,7 +591,11 @@ class RecordingWriter:
             "format": "tracker partial recording 1", "out": self.path.name,
             "intrinsics": [k.fx, k.fy, k.cx, k.cy], "width": k.width, "height": k.height,
             "table_plane": None if self.table_plane is None else self.table_plane.tolist(),
-            "camera_height_mm": camera_height_mm, "meta": self.meta, "compress": compress}))
+            "camera_height_mm": camera_height_mm, "meta": self.meta, "compress": compress,
+            "pid": os.getpid()}))
+        # Held while this writer lives (the kernel lets it go with the process, even on a hard
+        # kill): `tracker recover` refuses a folder that a running recorder still writes.
+        self._lock = _lock_partial(self._tmp, blocking=True)
         self._depth = open(self._tmp / "depth.raw", "wb")
         self._rgb: IO[bytes] | None = None
         self._has_rgb: bool | None = None
@@ -656,6 +661,7 @@ class RecordingWriter:
                 fp.close()
         if self.n_frames == 0:
             shutil.rmtree(self._tmp, ignore_errors=True)
+            os.close(self._lock)
             return None
         with _signals_wait() as waited:
             if announce is not None:
@@ -670,20 +676,25 @@ class RecordingWriter:
                 # assembly (a full disk). Not bad input: exit status 1 (spec/cli.md).
                 why = exc.strerror if isinstance(exc, OSError) and exc.strerror else (
                     str(exc) or type(exc).__name__)
+                os.close(self._lock)   # the frames are the user's to recover now
                 raise TrackerError(
                     f"{self.path}: could not be written ({why}); its {self.n_frames} frames "
                     f"are kept: tracker recover {self._tmp} --out NEW.npz") from None
             shutil.rmtree(self._tmp, ignore_errors=True)
+            os.close(self._lock)
         self.signals_while_closing = len(waited)
         return self.path
 
     def abort(self) -> None:
         """Throw the partial recording away."""
+        if self._closed:
+            return
         self._closed = True
         for fp in (self._depth, self._rgb, self._pose, self._frames):
             if fp is not None:
                 fp.close()
         shutil.rmtree(self._tmp, ignore_errors=True)
+        os.close(self._lock)
 
     def __enter__(self) -> "RecordingWriter":
         return self
@@ -761,7 +772,27 @@ def _assemble(tmp: Path, out: Path, n_frames: int | None = None) -> int:
     rec = np.frombuffer(records[: n * _FRAME_RECORD.size], dtype="<f8").reshape(n, 2)
     ts, truth = rec[:, 0].astype(np.float64), rec[:, 1].astype(np.float64)
     method = zipfile.ZIP_DEFLATED if hd.get("compress") else zipfile.ZIP_STORED
-    part = tmp / "out.npz"
+    # Built beside the output and moved into place: a reader never sees half a file, and a
+    # recovery onto another disk needs no room on the folder's (full) one.
+    fd, name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".assembling", dir=out.parent)
+    os.close(fd)
+    part = Path(name)
+    try:
+        _write_npz(part, method, k, n, ts, truth, hd, depth_raw, rgb_raw if has_rgb else None,
+                   pose_raw if has_pose else None)
+        os.replace(part, out)
+    except BaseException:
+        part.unlink(missing_ok=True)
+        raise
+    return n
+
+
+def _write_npz(part: Path, method: int, k: "Intrinsics", n: int, ts: np.ndarray,
+               truth: np.ndarray, hd: dict, depth_raw: Path, rgb_raw: Path | None,
+               pose_raw: Path | None) -> None:
+    """The spec members of a partial folder's first `n` frames, written to `part`."""
+    frame_px = k.width * k.height
+    has_rgb, has_pose = rgb_raw is not None, pose_raw is not None
     with zipfile.ZipFile(part, "w", compression=method, allowZip64=True) as zf:
         def small(name: str, arr: np.ndarray) -> None:
             with zf.open(name + ".npy", "w", force_zip64=True) as fp:
@@ -797,8 +828,6 @@ def _assemble(tmp: Path, out: Path, n_frames: int | None = None) -> int:
                 small("truth_camera_from_head",
                       np.frombuffer(fp.read(n * 16 * 8), dtype="<f8").reshape(n, 4, 4).astype(np.float64))
         small("meta", np.array(json.dumps(hd.get("meta") or {})))
-    os.replace(part, out)
-    return n
 
 
 def recover_partial(folder: str | os.PathLike, out: str | os.PathLike) -> int:
@@ -813,8 +842,41 @@ def recover_partial(folder: str | os.PathLike, out: str | os.PathLike) -> int:
         raise RecordingError(f"{out}: a recording's name must end in .npz")
     if out.exists():
         raise RecordingError(f"{out}: exists already; recover into a new name")
-    n = _assemble(tmp, out)
-    shutil.rmtree(tmp, ignore_errors=True)
+    if tmp.resolve() in out.resolve().parents:
+        # The folder goes once the recording is in place: so would a recording inside it.
+        raise RecordingError(f"{out}: inside the folder being recovered; recover beside it")
+    try:
+        lock = _lock_partial(tmp, blocking=False)
+    except BlockingIOError:
+        try:
+            pid = json.loads((tmp / PARTIAL_HEADER).read_text()).get("pid")
+        except (OSError, ValueError, AttributeError):
+            pid = None
+        who = f" (pid {pid})" if isinstance(pid, int) else ""
+        raise RecordingError(f"{tmp}: still being written by a running recorder{who}; stop it "
+                             "and its recording is finished without recover") from None
+    try:
+        try:
+            n = _assemble(tmp, out)
+        except OSError as exc:
+            # Not bad input (spec/cli.md: exit 1), and the frames stay where they are.
+            raise TrackerError(f"{out}: could not be written ({exc.strerror or exc}); the frames "
+                               f"are still in {tmp}") from None
+        shutil.rmtree(tmp, ignore_errors=True)
+    finally:
+        os.close(lock)
     return n
+
+
+def _lock_partial(tmp: Path, blocking: bool) -> int:
+    """An exclusive lock on a partial folder's header (its fd; closing it lets go).
+    Non-blocking: BlockingIOError while another process holds it."""
+    fd = os.open(tmp / PARTIAL_HEADER, os.O_RDONLY)
+    try:
+        fcntl.flock(fd, fcntl.LOCK_EX if blocking else fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BaseException:
+        os.close(fd)
+        raise
+    return fd
 
 
