@@ -9,6 +9,7 @@ import numpy as np
 
 from tracker.recording import RecordingReader
 
+from .test_publish import free_port
 from .util import run_cli, write_rig_recording
 
 
@@ -134,6 +135,7 @@ def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_
     (tmp_path / "d.npz").mkdir()
     (tmp_path / "precious.csv").write_text("precious,data\n")
     (tmp_path / "binary.toml").write_bytes(b"\x93NUMPY\xff\xfe")
+    (tmp_path / "bad.json5").write_text("{bad json5")
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
     src = ("--source", "same.npz", "--fast", "--no-zenoh")
     cases = [
@@ -147,6 +149,11 @@ def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_
         (src + ("--csv", "precious.csv", "--pose-csv", "nodir/p.csv"), "does not exist"),
         (src + ("--csv", "precious.csv", "--capture-seconds", "-1"), "--capture-seconds"),
         (src + ("--rerun-connect", "notaurl"), "--rerun-connect notaurl"),
+        # ... and so does a network output that cannot open (the CSV opened first)
+        (("--source", "same.npz", "--fast", "--csv", "precious.csv", "--zenoh-config", "bad.json5"),
+         "Zenoh config bad.json5"),
+        (("--source", "same.npz", "--fast", "--csv", "precious.csv", "--key", "a//b",
+          "--zenoh-endpoint", f"tcp/127.0.0.1:{free_port()}"), "cannot publish on 'a//b'"),
         (("reference", "--source", "same.npz", "--out", "same.npz"), "is the --source file"),
         (("reference", "--source", "same.npz", "--out", "d.npz"), "is a folder"),
         (("record", "--source", "same.npz", "--out", "same.npz"), "is the --source file"),
@@ -308,3 +315,40 @@ def test_min_nose_option_decides_what_counts_as_a_nose(tmp_path, step_recording)
                    "--min-nose-mm", "40", cwd=tmp_path)
     assert proc.returncode == 0, proc.stderr
     assert {r[3] for r in read_csv(tmp_path / "h.csv")} == {"lost"}
+
+
+def test_an_output_on_a_full_disk_is_a_failure_in_one_line(tmp_path, step_recording):
+    """A CSV on a full disk ended in a traceback from its close: now one line, exit 1 (not bad
+    input). /dev/full is such a disk: every write to it fails with ENOSPC."""
+    proc = run_cli("--source", str(step_recording), "--fast", "--no-zenoh", "--csv", "/dev/full",
+                   cwd=tmp_path)
+    lines = proc.stderr.strip().splitlines()
+    assert proc.returncode == 1, proc.stderr
+    assert "Traceback" not in proc.stderr and lines[-1].startswith("tracker: failure: "), proc.stderr
+    assert "No space left on device" in lines[-1]
+
+
+def test_an_output_folder_that_cannot_be_written_is_refused_before_anything_opens(tmp_path, monkeypatch):
+    """A read-only folder for --debug-csv, --pose-csv or --rerun-save, or for record's, synth's
+    or evaluate's output, was found only once the CSV was emptied or the work done (or in a
+    traceback). access() tells it first, even to root; here a folder it calls read-only."""
+    import os
+    from pathlib import Path
+
+    import pytest
+
+    from tracker import paths
+    from tracker.errors import InputError
+
+    ro = (tmp_path / "ro").resolve()
+    ro.mkdir()
+    (tmp_path / "kept.txt").write_text("x")
+    real = os.access
+    monkeypatch.setattr(paths.os, "access",
+                        lambda p, mode: False if Path(p) in (ro, (tmp_path / "kept.txt").resolve())
+                        else real(p, mode))
+    with pytest.raises(InputError, match=r"--debug-csv .*: folder .* cannot be written"):
+        paths.check_outputs({"--csv": tmp_path / "h.csv", "--debug-csv": ro / "d.csv"})
+    with pytest.raises(InputError, match=r"--out .*kept.txt: cannot be written"):
+        paths.check_outputs({"--out": tmp_path / "kept.txt"})
+    paths.check_outputs({"--csv": tmp_path / "h.csv"})

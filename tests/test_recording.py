@@ -242,6 +242,37 @@ def test_recover_builds_beside_its_out_and_keeps_the_frames_when_that_fails(tmp_
     assert [p.name for p in elsewhere.iterdir()] == ["back.npz"]
 
 
+def test_a_timestamps_header_claiming_a_huge_shape_is_refused_before_it_is_read(tmp_path):
+    """A timestamps member whose header claims 10^12 values asked numpy for 7 TiB (exit 1, a
+    traceback): its shape is judged from the header, in one line and exit 2."""
+    from numpy.lib import format as npformat
+
+    m = good_members(3)
+    path = tmp_path / "huge.npz"
+    with zipfile.ZipFile(path, "w") as zf:
+        for name, arr in m.items():
+            with zf.open(name + ".npy", "w") as fp:
+                if name == "timestamps":
+                    npformat.write_array_header_1_0(
+                        fp, {"descr": "<f8", "fortran_order": False, "shape": (10 ** 12,)})
+                    fp.write(arr.astype("<f8").tobytes())
+                else:
+                    npformat.write_array(fp, arr)
+    with pytest.raises(RecordingError, match=r"timestamps has shape \(1000000000000,\), expected \(3,\)"):
+        RecordingReader(path)
+    proc = run_cli("--source", str(path), "--fast", "--no-zenoh", cwd=tmp_path)
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1, proc.stderr
+
+
+def test_meta_nested_beyond_the_json_decoder_is_kept_as_text(tmp_path):
+    """`meta` is free JSON text (spec): one nested 100000 deep ended in a RecursionError."""
+    m = good_members(2)
+    m["meta"] = np.array("[" * 100000 + "]" * 100000)
+    np.savez(tmp_path / "deep.npz", **m)
+    with RecordingReader(tmp_path / "deep.npz") as r:
+        assert r.header.meta["text"].startswith("[[[") and len(list(r.frames())) == 2
+
+
 def test_writer_refuses_what_the_spec_forbids(tmp_path):
     with RecordingWriter(tmp_path / "w.npz", K) as w:
         w.append(np.zeros((48, 64), np.uint16), 1.0)

@@ -298,3 +298,26 @@ def test_a_second_ctrl_c_while_the_outputs_close_is_said_and_waits(tmp_path):
     assert (tmp_path / "r.rrd").stat().st_size > 0
     rows = csv.read_text().splitlines()[1:]
     assert len(rows) > 8 and all(r.count(",") == 5 for r in rows)
+
+
+@pytest.mark.timeout(120)
+def test_synth_stops_on_sigterm_as_on_ctrl_c_keeping_its_frames(tmp_path):
+    """SIGTERM killed `tracker synth` (exit 143) and left a hidden folder of its frames behind,
+    without a word; now it stops as Ctrl-C does, with the frames rendered so far in the file."""
+    proc = subprocess.Popen([sys.executable, "-m", "tracker", "synth", "--seconds", "60",
+                             "--size", "160x120", "--no-rgb", "--out", "s.npz"], cwd=tmp_path,
+                            env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE)
+    seen = b""
+    while b" frames, " not in seen:   # ready: its progress line says frames are rendered
+        chunk = proc.stderr.read1(4096)
+        assert chunk, seen
+        seen += chunk
+    proc.send_signal(signal.SIGTERM)
+    err = (seen + proc.stderr.read()).decode()
+    proc.wait(timeout=30)
+    assert proc.returncode == 0, err
+    (line,) = [x for x in err.splitlines() if "stopped; wrote the" in x]
+    n = int(line.split("wrote the ")[1].split()[0])
+    with RecordingReader(tmp_path / "s.npz") as r:
+        assert r.header.n_frames == n >= 1 and len(list(r.frames())) == n
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["s.npz"]

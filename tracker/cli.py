@@ -63,6 +63,15 @@ def guarded(prog: str, run: Callable[[], int]) -> int:
         return 0
     except BrokenPipeError:
         return 0
+    except OSError as exc:
+        # The machine, not the input (a full disk under an output, a device gone): a failure,
+        # in one line (spec/cli.md: exit 1).
+        where = f"{exc.filename}: " if exc.filename else ""
+        sys.stderr.write(f"{prog}: failure: {where}{exc.strerror or exc}\n")
+        return 1
+    except MemoryError:
+        sys.stderr.write(f"{prog}: failure: out of memory\n")
+        return 1
 
 
 def command_main(prog: str, module_name: str, argv: Sequence[str]) -> int:

@@ -1,5 +1,5 @@
 """Checks on a command's output paths before anything is opened: no output overwrites an
-input or another output, none is a folder, each one's folder exists."""
+input or another output, none is a folder, each one's folder exists and can be written."""
 
 from __future__ import annotations
 
@@ -33,8 +33,15 @@ def check_outputs(outputs: dict[str, str | os.PathLike | None],
     for name, path in given:
         if path.is_dir():
             raise InputError(f"{name} {path}: is a folder")
-        if not makes_folders and not path.resolve().parent.is_dir():
+        folder = path.resolve().parent
+        if not makes_folders and not folder.is_dir():
             raise InputError(f"{name} {path}: folder {path.parent} does not exist")
+        # (access() says so for a read-only file system even to root, who may write anywhere
+        # else: found here, not once another output has been emptied or the work is done.)
+        if folder.is_dir() and not os.access(folder, os.W_OK | os.X_OK):
+            raise InputError(f"{name} {path}: folder {path.parent} cannot be written")
+        if path.is_file() and not os.access(path, os.W_OK):
+            raise InputError(f"{name} {path}: cannot be written")
     for name, path in given:
         for in_name, src in (inputs or {}).items():
             if src and Path(src).is_file() and _same(path, Path(src)):

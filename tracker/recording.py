@@ -325,9 +325,12 @@ class RecordingReader:
             raise _fail(p, f"member 'depth' has an empty image size {h}x{w}")
         self._check_data_size(depth)
 
-        ts = self._check("timestamps", "f", None, "float64").load()
+        # (The shape from the member's header, before its data: a header that claims 10^12
+        # values asked for 7 TiB.)
+        ts = self._check("timestamps", "f", None, "float64")
         if ts.shape != (n,):
             raise _fail(p, f"timestamps has shape {ts.shape}, expected ({n},) like depth")
+        ts = ts.load()
         if not np.all(np.isfinite(ts)):
             raise _fail(p, "timestamps hold NaN or infinite values")
         if n > 1 and not np.all(np.diff(ts) > 0):
@@ -367,8 +370,9 @@ class RecordingReader:
             text = str(m.load()[()])
             try:
                 meta = json.loads(text) if text.strip() else {}
-            except json.JSONDecodeError:
-                meta = {"text": text}  # free text is allowed; keep it, do not refuse the file
+            except (json.JSONDecodeError, RecursionError):
+                # Free text is allowed (nested beyond the decoder's depth too): kept, not refused.
+                meta = {"text": text}
             header.meta = meta if isinstance(meta, dict) else {"value": meta}
         return header
 
@@ -774,9 +778,7 @@ def _assemble(tmp: Path, out: Path, n_frames: int | None = None) -> int:
     method = zipfile.ZIP_DEFLATED if hd.get("compress") else zipfile.ZIP_STORED
     # Built beside the output and moved into place: a reader never sees half a file, and a
     # recovery onto another disk needs no room on the folder's (full) one.
-    fd, name = tempfile.mkstemp(prefix=f".{out.name}.", suffix=".assembling", dir=out.parent)
-    os.close(fd)
-    part = Path(name)
+    part = _new_file(out.parent, f".{out.name}.", ".assembling")
     try:
         _write_npz(part, method, k, n, ts, truth, hd, depth_raw, rgb_raw if has_rgb else None,
                    pose_raw if has_pose else None)
@@ -785,6 +787,19 @@ def _assemble(tmp: Path, out: Path, n_frames: int | None = None) -> int:
         part.unlink(missing_ok=True)
         raise
     return n
+
+
+def _new_file(folder: Path, prefix: str, suffix: str) -> Path:
+    """A new empty file of a random name in `folder`, with the permissions any new file gets
+    there (mkstemp's are 0600, and the recording would keep them)."""
+    for _ in range(100):
+        path = folder / f"{prefix}{os.urandom(4).hex()}{suffix}"
+        try:
+            os.close(os.open(path, os.O_WRONLY | os.O_CREAT | os.O_EXCL, 0o666))
+            return path
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{folder}: no free name for {prefix}*{suffix}")
 
 
 def _write_npz(part: Path, method: int, k: "Intrinsics", n: int, ts: np.ndarray,

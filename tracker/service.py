@@ -324,9 +324,6 @@ def open_sinks(args: argparse.Namespace, stack: ExitStack, live: bool,
     With a live source each transport gets its own thread; a file played `--fast` calls
     them in turn (both are non-blocking), so no reading is skipped.
     """
-    sinks: list = []
-    if args.csv:
-        sinks.append(stack.enter_context(closing(CsvSink(args.csv, line_buffered=live or not args.fast))))
     network: dict = {}
     if not args.no_zenoh:
         session = stack.enter_context(closing(zenoh_io.open_session(
@@ -337,6 +334,11 @@ def open_sinks(args: argparse.Namespace, stack: ExitStack, live: bool,
     if args.udp:
         from .transport import udp_io
         network["udp"] = udp_io.UdpPublisher([udp_io.parse_hostport(t) for t in args.udp])
+    sinks: list = []
+    # The CSV opens (and so empties an existing file) only once the network has: a bad key,
+    # endpoint or host, or a port in use, used to cost the last run's heights.
+    if args.csv:
+        sinks.append(stack.enter_context(closing(CsvSink(args.csv, line_buffered=live or not args.fast))))
     if network:
         sinks.append(stack.enter_context(closing(FanOut(network, threaded=live, depth=LIVE_MAILBOX))))
     return sinks

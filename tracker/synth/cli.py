@@ -161,7 +161,21 @@ def run(args: argparse.Namespace) -> int:
             sys.stderr.write("\n")
         sys.stderr.flush()
 
-    path = synthesize(args.out, args.seconds, progress=progress, **synth_options(args))
+    done = [0]
+
+    def counted(n: int, total: int) -> None:
+        done[0] = n
+        progress(n, total)
+
+    from ..service import install_sigterm
+    install_sigterm()   # SIGTERM stops as Ctrl-C does: the frames rendered so far are kept
+    try:
+        path = synthesize(args.out, args.seconds, progress=counted, **synth_options(args))
+    except KeyboardInterrupt:   # (SigTerm too)
+        if done[0] and not args.quiet:
+            sys.stderr.write(f"\ntracker synth: stopped; wrote the {done[0]} frames rendered so far "
+                             f"to {args.out}\n")
+        raise
     if not args.quiet:
         sys.stderr.write(f"tracker synth: wrote {path}\n")
     if args.fakenect:
