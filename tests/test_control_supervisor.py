@@ -254,3 +254,36 @@ def test_twin_watchdog_holds_at_its_deadline_judged_early_and_commands_move_it_o
     assert state["hold"] and state["watchdog_t"] - state["last_command_t"] == pytest.approx(0.195)
     assert proc.next_watch_s() is None and not proc.watch()        # held once, not again
     assert proc.counts["watchdog"] == 1
+
+
+def test_a_restarted_tracker_whose_capture_times_go_back_is_followed():
+    """A restarted tracker counts a device's clock from near 0: on the old grid every reading
+    of the new stream only overwrote the last tap, the filtered height froze at 250 mm while
+    the head rose past the safety maximum, and the valves kept inflating without a fault."""
+    s = sup()
+    t = feed(s, 1000.0, 60)                       # 2 s at the set-point, t ~ 1000 s
+    assert s.tick(t).filtered_mm == pytest.approx(SP, abs=0.01)
+    now = t
+    for i in range(90):                           # the new stream: t from 0, rising 20 mm in 3 s
+        now += 1 / 30
+        s.on_reading(SP + 20.0 * i / 89, "ok", now, i / 30)
+    d = s.tick(now)
+    assert s.fir.restarts == 1
+    # The filter's own lag (0.32 s at 6.7 mm/s) is all it is behind by.
+    assert d.filtered_mm == pytest.approx(SP + 20.0 - 0.317 * 20.0 / 3.0, abs=0.3), d.filtered_mm
+    assert d.fault is not None or d.command.hold or d.command.u < 0 or d.filtered_mm > SP
+
+
+def test_resampled_fir_takes_up_a_stream_whose_times_go_back_without_a_jump():
+    f = ResampledFir(MODEL.fir)
+    for i in range(30):
+        f.step_at(250.0, 100.0 + i / 30)
+    out = f.step_at(250.0, 0.0)                   # the new stream's first reading, same height
+    assert out == pytest.approx(250.0) and f.restarts == 1
+    outs = [f.step_at(260.0, i / 30) for i in range(1, 40)]
+    assert outs[-1] == pytest.approx(260.0, abs=1e-6)          # followed to the new height
+    assert abs(outs[0] - 250.0) < 2.0            # from its window: no jump to the new height
+    # A jitter of up to a slot back is not a new stream.
+    f.step_at(260.0, 39 / 30 + 0.01)
+    f.step_at(260.0, 38 / 30)
+    assert f.restarts == 1

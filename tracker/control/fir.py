@@ -98,6 +98,7 @@ class ResampledFir:
         self.taps = self.fir.taps
         self._t0: float | None = None
         self._slot: int | None = None
+        self.restarts = 0   # streams whose capture times went back (`step_at`)
 
     @property
     def group_delay_samples(self) -> float:
@@ -117,6 +118,15 @@ class ResampledFir:
             self._t0, self._slot = t_s, 0
             return self.fir.step(height_mm)
         slot = int(round((t_s - self._t0) * self.sample_rate_hz))
+        if slot < self._slot - 1:
+            # Capture times went back by more than a jitter: a new stream (a restarted
+            # tracker counts a device's clock from near 0). The grid is taken up again at the
+            # next slot, so the filter goes on from its window; on the old grid every reading
+            # of the new stream only overwrote the last tap and the output froze while the
+            # head moved.
+            self.restarts += 1
+            self._t0 = t_s - (self._slot + 1) / self.sample_rate_hz
+            slot = self._slot + 1
         n = slot - self._slot
         if n <= 0:
             st = self.fir.state
