@@ -10,7 +10,7 @@ import numpy as np
 from tracker.recording import RecordingReader
 
 from .test_publish import free_port
-from .util import run_cli, write_rig_recording
+from .util import REPO, run_cli, write_rig_recording
 
 
 def read_csv(path):
@@ -136,6 +136,8 @@ def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_
     (tmp_path / "precious.csv").write_text("precious,data\n")
     (tmp_path / "binary.toml").write_bytes(b"\x93NUMPY\xff\xfe")
     (tmp_path / "bad.json5").write_text("{bad json5")
+    paper = REPO / "tracker" / "control" / "models" / "paper.toml"
+    shutil.copy(paper, tmp_path / "m.toml")
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
     src = ("--source", "same.npz", "--fast", "--no-zenoh")
     cases = [
@@ -169,6 +171,17 @@ def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_
          "not a text file"),
         (("twin", "--lift-mm", "nan"), "--lift-mm"),
         (("twin", "--lift-mm", "-1000"), "--lift-mm"),
+        # the control side's numbers (tracebacks, a watchdog of any length, a CSV emptied)
+        (("twin", "--rate-hz", "inf"), "--rate-hz"),
+        (("twin", "--command-timeout-s", "inf"), "--command-timeout-s"),
+        (("twin", "--lift-mm", "1e6"), "--lift-mm"),
+        (("sysid", "simulate", "--out", "s2.npz", "--seed", "-1"), "seed -1"),
+        (("sysid", "simulate", "--out", "s2.npz", "--warmup-s", "inf"), "--warmup-s"),
+        (("sysid", "simulate", "--out", "s2.npz", "--rest-mm", "nan"), "--rest-mm"),
+        (("sysid", "design", str(paper), "--seconds", "1e9"), "--seconds"),
+        (("loop", "--setpoint-mm", "253.2", "--seconds", "inf", "--csv", "precious.csv"), "--seconds"),
+        (("loop", "--setpoint-mm", "253.2", "--seconds", "2", "--model", "m.toml", "--csv", "m.toml"),
+         "is the --model file"),
     ]
     for args, says in cases:
         proc = run_cli(*args, cwd=tmp_path)

@@ -383,3 +383,46 @@ def test_stale_s_option_sets_when_the_valves_hold(hub):
         sender.stop.set()
         code, err = stop(proc)
     assert code == 0, err
+
+
+@pytest.mark.timeout(120)
+def test_sigterm_ends_with_a_hold_as_ctrl_c_does(hub):
+    """SIGTERM (systemd, `timeout`, `kill`) ended the controller at once (exit 143) with its
+    last command to a UDP valve board an 80 %-open inflate valve: only the board's watchdog shut
+    it. Now it stops as Ctrl-C does: a hold is the last command, exit 0."""
+    from tracker.control.valves import decode_valve
+
+    session, endpoint = hub
+    board = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    board.bind(("127.0.0.1", 0))
+    board.settimeout(0.05)
+    sender = HeightSender(lambda r: height_pub.put_bytes(encode_json(r)))
+    height_pub = JsonPublisher(session, "rt/head/height")
+    sender.height_mm = 250.0
+    sender.start()
+    proc = start(["controller", "--setpoint-mm", "258", "--valve",
+                  f"udp:127.0.0.1:{board.getsockname()[1]}"], endpoint)
+    commands = []
+    try:
+        end = time.monotonic() + 60
+        while not any(not c.hold and c.u > 0 for c in commands):   # ready: it inflates
+            assert proc.poll() is None and time.monotonic() < end, proc.communicate()
+            try:
+                commands.append(decode_valve(board.recv(64)).command)
+            except socket.timeout:
+                pass
+        proc.send_signal(signal.SIGTERM)
+        proc.wait(30)
+        while True:   # what it sent before it ended
+            try:
+                commands.append(decode_valve(board.recv(64)).command)
+            except socket.timeout:
+                break
+    finally:
+        sender.stop.set()
+        if proc.poll() is None:
+            proc.kill()
+        _, err = proc.communicate()
+        board.close()
+    assert proc.returncode == 0, err
+    assert commands[-1].hold, commands[-3:]

@@ -118,6 +118,11 @@ def test_a_pose_stream_that_goes_silent_raises_beam_hold():
     assert not s.beam_hold
     assert not s.watch(t + MODEL.safety.stale_s * 0.5)
     assert s.watch(t + MODEL.safety.stale_s + 0.01) and s.beam_hold
+    # ... and the tick that asks for says it changed, so it is published at once (it was left
+    # to the 1 s repeat); the next tick does not say so again
+    d = s.tick(t + MODEL.safety.stale_s + 0.01)
+    assert d.beam_hold and d.beam_changed
+    assert not s.tick(t + MODEL.safety.stale_s + 0.11).beam_changed
     # without any pose ever, the pose rule is off
     s2 = sup()
     t2 = feed(s2, 0.0, 30)
@@ -183,6 +188,12 @@ def test_commander_lease_one_writer_takeover_after_silence_and_replays():
     assert lease.accept(2, 7, 0.95) == (True, "new") and lease.holder == 2
     assert lease.accept(1, 3, 1.0) == (False, "other")
     assert lease.counts == {"accepted": 4, "refused_commander": 3, "replayed": 2, "takeovers": 2}
+    # the same commander after its lease lapsed goes on with its numbering: an older seq is a
+    # replay (a full-inflate command was applied until the watchdog), a newer one takes it up
+    again = CommanderLease(0.2)
+    assert again.accept(9, 109, 0.0)[0]
+    assert again.accept(9, 50, 0.5) == (False, "replay") and again.counts["replayed"] == 1
+    assert again.accept(9, 110, 0.6) == (True, "ok")
     # seq wraps at 2**32
     wrap = CommanderLease(0.5)
     assert wrap.accept(5, 2**32 - 1, 0.0)[0] and wrap.accept(5, 0, 0.1)[0]

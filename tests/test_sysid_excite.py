@@ -135,9 +135,14 @@ def test_excite_drives_a_udp_board_and_records_zenoh_heights(tmp_path):
     assert r.returncode == 0, r.stderr
     with np.load(tmp_path / "rig.npz") as z:
         t, u, y = z["t"], z["u"], z["y"]
-    # Commands: 40 sent, then a hold; the record keeps those with heights around them.
-    us = np.array([v for _, v in received])
+    # Commands: 40, each sent again every 40 ms until the next (a board's watchdog shut the
+    # valves between commands sent once a step), then a hold; the record keeps those with
+    # heights around them.
+    t_rx = np.array([t for t, _ in received])
+    sent = np.array([v for _, v in received])
+    us = sent[np.r_[True, sent[1:] != sent[:-1]]]
     assert len(us) == 41 and np.isnan(us[-1])
+    assert len(sent) >= 2 * 40 and np.diff(t_rx).max() < 0.1, np.diff(t_rx).max()
     assert 20 <= len(t) <= 40 and np.isfinite(y).all()
     assert np.allclose(np.diff(t), 0.1)
     # The recorded u is a contiguous run of what the board received (float32 on the wire).
@@ -148,3 +153,32 @@ def test_excite_drives_a_udp_board_and_records_zenoh_heights(tmp_path):
     ph = np.array([h for _, h in published])
     assert ph.min() - 0.05 <= y.min() and y.max() <= ph.max() + 0.05
     assert np.ptp(y) > 0.01  # the twin moved under the sawtooth
+
+
+@pytest.mark.timeout(120)
+def test_sigterm_holds_the_valves_and_writes_what_was_recorded(tmp_path):
+    """SIGTERM ended `sysid excite` at once: the valves left as last commanded and nothing
+    written (Ctrl-C wrote the samples so far). Now it ends as Ctrl-C does. And an --out that
+    cannot be written is refused before any valve moves, not after the experiment."""
+    import signal
+
+    env = dict(os.environ, PYTHONPATH=str(Path(__file__).resolve().parents[1]))
+    bad = tracker("sysid", "excite", "--valve", "sim", "--no-realtime", "--seconds", "300",
+                  "--out", "nodir/x.npz", cwd=tmp_path)
+    assert bad.returncode == 2 and len(bad.stderr.strip().splitlines()) == 1, bad.stderr
+    assert "does not exist" in bad.stderr
+    proc = subprocess.Popen([sys.executable, "-m", "tracker", "sysid", "excite", "--valve", "sim",
+                             "--seconds", "20", "--out", "ex.npz"], cwd=tmp_path, env=env,
+                            stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    lines = []
+    for line in proc.stderr:   # ready: the second progress line, 10 s into the experiment
+        lines.append(line)
+        if "10 / 20 s" in line:
+            break
+    proc.send_signal(signal.SIGTERM)
+    err = "".join(lines) + proc.stderr.read()
+    proc.wait(30)
+    assert proc.returncode == 0, err
+    assert "interrupted after" in err and "wrote ex.npz" in err, err
+    with np.load(tmp_path / "ex.npz") as z:
+        assert 50 <= len(z["t"]) <= 200 and np.isfinite(z["y"]).all()

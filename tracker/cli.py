@@ -6,6 +6,7 @@ import argparse
 import importlib
 import logging
 import os
+import signal
 import sys
 from typing import Callable, Sequence
 
@@ -46,6 +47,21 @@ def seed_arg(text: str) -> int:
     if value < 0:
         raise argparse.ArgumentTypeError(f"seed {value} must be >= 0")
     return value
+
+
+class SigTerm(KeyboardInterrupt):
+    """SIGTERM stops like Ctrl-C: every output closed and readable, the valves on hold."""
+
+
+def install_sigterm() -> None:
+    """SIGTERM raises SigTerm (a KeyboardInterrupt) from here: what systemd, `timeout` and
+    `kill` send runs the same shutdown as Ctrl-C (it used to end the process at once)."""
+    def handler(signum, frame):
+        raise SigTerm()
+    try:
+        signal.signal(signal.SIGTERM, handler)
+    except ValueError:
+        pass  # not the main thread (tests driving run() directly)
 
 
 def guarded(prog: str, run: Callable[[], int]) -> int:

@@ -10,6 +10,7 @@ from contextlib import ExitStack, closing
 from typing import Iterator
 
 from .calibration import Calibration, fit_table_plane, frames_for_fit, resolve
+from .cli import SigTerm, install_sigterm  # noqa: F401  (record, reference, synth use them from here too)
 from .errors import InputError
 from .paths import check_outputs
 from .recording import Frame, write_line_from_handler
@@ -83,10 +84,6 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_pose_arguments(parser)
 
 
-class SigTerm(KeyboardInterrupt):
-    """SIGTERM stops like Ctrl-C: every output closed and readable."""
-
-
 class StopAtFrameEnd:
     """Ctrl-C and SIGTERM in the service's frame loop.
 
@@ -146,15 +143,6 @@ def ignore_stop_signals() -> None:
             signal.signal(s, signal.SIG_IGN)
     except ValueError:
         pass   # not the main thread
-
-
-def install_sigterm() -> None:
-    def handler(signum, frame):
-        raise SigTerm()
-    try:
-        signal.signal(signal.SIGTERM, handler)
-    except ValueError:
-        pass  # not the main thread (tests driving run() directly)
 
 
 def check_common(args: argparse.Namespace) -> None:

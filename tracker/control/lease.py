@@ -24,8 +24,8 @@ class CommanderLease:
     commander; `accept` says whether this one is the first refusal of that commander, for
     logging once). A commander silent for `lease_s` loses the lease: the valves go to hold by
     their own watchdog, and the next commander heard takes over (a restarted controller).
-    Within the lease, a command whose seq is not newer than the last accepted one is a
-    replay or a duplicate and is refused too.
+    A command whose seq is not newer than its commander's last accepted one is a replay or
+    a duplicate and is refused too, within the lease and after it lapsed.
     """
 
     lease_s: float = 0.2   # the valve board's watchdog: a live controller re-sends every 40 ms
@@ -44,6 +44,11 @@ class CommanderLease:
         first time for this commander), "other-again", or "replay"."""
         if not self.live(now_s):
             why = "ok" if commander == self.holder else "new"
+            if why == "ok" and not self._newer(seq):
+                # The same commander after a lapse goes on with its own numbering: an older
+                # seq is a replay (one of full inflate was applied until the watchdog).
+                self.counts["replayed"] += 1
+                return False, "replay"
             if why == "new":
                 self.counts["takeovers"] += 1
                 self.refused_by.pop(commander, None)
@@ -55,9 +60,13 @@ class CommanderLease:
             n = self.refused_by.get(commander, 0)
             self.refused_by[commander] = n + 1
             return False, "other" if n == 0 else "other-again"
-        if self.last_seq is not None and not 0 < (seq - self.last_seq) % 2**32 < 2**31:
+        if not self._newer(seq):
             self.counts["replayed"] += 1
             return False, "replay"
         self.last_s, self.last_seq = now_s, seq
         self.counts["accepted"] += 1
         return True, "ok"
+
+    def _newer(self, seq: int) -> bool:
+        """seq after the holder's last accepted one (32-bit serial-number order)."""
+        return self.last_seq is None or 0 < (seq - self.last_seq) % 2**32 < 2**31

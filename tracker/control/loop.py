@@ -212,8 +212,13 @@ def run(args) -> int:
     model = load_model(args.model)
     if args.measure not in MEASURES:
         raise InputError(f"unknown --measure {args.measure!r}: known kinds are {', '.join(MEASURES)}")
-    if not args.seconds > 0:
-        raise InputError("--seconds must be > 0")
+    if not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise InputError(f"--seconds must be a finite number > 0, got {args.seconds}")
+    if args.seconds > 24 * 3600:
+        raise InputError(f"--seconds {args.seconds:g} is longer than a day of virtual time")
+    from ..paths import check_outputs
+    # (The model is read before the CSV opens: the same file for both emptied the model.)
+    check_outputs({"--csv": args.csv}, {"--model": args.model})
     step_at_s = min(5.0, args.seconds / 2) if args.step_at_s is None else args.step_at_s
     if not 0 <= step_at_s < args.seconds:
         raise InputError(f"--step-at-s {step_at_s:g} must lie within the run (0..{args.seconds:g} s)")

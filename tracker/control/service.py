@@ -410,8 +410,12 @@ def build_supervisor(s: ControllerSettings, model) -> Supervisor:
 
 def run(args: argparse.Namespace) -> int:
     from .. import viz
+    from ..cli import install_sigterm
     viz.check_args(args)
     settings = settings_from_args(args)
+    # SIGTERM (systemd, `timeout`, `kill`) ends as Ctrl-C does, with a hold as the last valve
+    # command; it used to end the process at once, the inflate valve left 80 % open.
+    install_sigterm()
     return serve(settings, args if viz.wanted(args) else None)
 
 

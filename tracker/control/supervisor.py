@@ -86,6 +86,8 @@ class Supervisor:
     # A caller that looks for staleness every P seconds sets P here, so that the hold comes no
     # later than stale_s after the last good reading (within (stale_s - P, stale_s]).
     stale_check_period_s: float = 0.0
+    # A beam change `watch` made between ticks, for the tick it asks for to publish.
+    _beam_pending: bool = False
     counts: dict = field(default_factory=lambda: {"readings": 0, "ok": 0, "held": 0, "lost": 0,
                                                   "nan": 0, "setpoint_refused": 0, "faults": 0,
                                                   "poses": 0, "pose_out": 0})
@@ -159,7 +161,9 @@ class Supervisor:
         if self.pose_ok is not None and self.last_pose_s is not None \
                 and now_s - self.last_pose_s > self.safety.stale_s and self.pose_ok:
             self.pose_ok = False     # poses stopped: as good as lost
-            self._judge_beam()
+            # The tick this asks for publishes the change (it judged the beam again, saw no
+            # change and left the message to the 1 s repeat: 0.8 s late).
+            self._beam_pending = self._judge_beam() is not None or self._beam_pending
             return True
         return self.fault is None and self.is_stale(now_s)
 
@@ -180,7 +184,8 @@ class Supervisor:
         else:
             self.fault = None
             cmd = self.controller.step(self.setpoint_mm, filtered_mm)
-        changed = self._judge_beam() is not None
+        changed = self._judge_beam() is not None or self._beam_pending
+        self._beam_pending = False
         return Decision(cmd, self.fault, self.beam_hold, filtered_mm, changed)
 
     def _judge_beam(self) -> bool | None:

@@ -68,14 +68,26 @@ class TwinSettings:
     zenoh: ZenohSettings
 
 
+MAX_COMMAND_TIMEOUT_S = 5.0
+MAX_LIFT_MM = 100.0   # an air bladder under a head: far beyond any set-point's range
+
+
 def settings_from_args(args: argparse.Namespace) -> TwinSettings:
     if not args.rate_hz > 0 or not args.command_timeout_s > 0:
         raise InputError("--rate-hz and --command-timeout-s must be > 0")
-    if args.seconds is not None and not args.seconds > 0:
-        raise InputError("--seconds must be > 0")
+    if not 0.1 <= args.rate_hz <= 1000.0:
+        raise InputError(f"--rate-hz must be within 0.1..1000, got {args.rate_hz:g}")
+    # The watchdog is what shuts the valves when commands stop: one of more than a few
+    # seconds (or infinite) is none.
+    if not args.command_timeout_s <= MAX_COMMAND_TIMEOUT_S:
+        raise InputError(f"--command-timeout-s must be at most {MAX_COMMAND_TIMEOUT_S:g} s, got "
+                         f"{args.command_timeout_s:g}")
+    if args.seconds is not None and not (math.isfinite(args.seconds) and args.seconds > 0):
+        raise InputError("--seconds must be a finite number > 0")
     # The bladder lifts the head from its rest height; it cannot hold it below.
-    if not (math.isfinite(args.lift_mm) and args.lift_mm >= 0):
-        raise InputError(f"--lift-mm must be a height >= 0 mm above rest, got {args.lift_mm}")
+    if not (math.isfinite(args.lift_mm) and 0 <= args.lift_mm <= MAX_LIFT_MM):
+        raise InputError(f"--lift-mm must be a height of 0..{MAX_LIFT_MM:g} mm above rest, "
+                         f"got {args.lift_mm:g}")
     udp = None
     if args.valve_udp is not None:
         from ..transport.udp_io import parse_hostport

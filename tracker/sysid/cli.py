@@ -7,6 +7,7 @@ import math
 import sys
 from pathlib import Path
 
+from ..cli import seed_arg
 from ..errors import InputError
 
 PACKAGED = "the packaged paper.toml (the paper's Table I)"
@@ -42,7 +43,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--warmup-s", type=float, default=300.0,
                    help="seconds of excitation before the record starts (default 300: starts mid-motion)")
     p.add_argument("--rest-mm", type=float, default=None, help="height at u = 0, mm (default: [rest] of the model, else 245.1)")
-    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--seed", type=seed_arg, default=0, help="random seed (default 0)")
     _sawtooth_arguments(p)
 
     p = sub.add_parser("design", help="loop analysis of the paper's and the tuned controller on a model",
@@ -93,6 +94,9 @@ def _sawtooth_spec(args: argparse.Namespace):
                         period_max_s=args.period_max_s, cutoff_hz=args.cutoff_hz)
 
 
+MAX_SIM_S = 100000.0   # a day and more of simulated plant (1e9 s asked numpy for 745 GiB)
+
+
 def _check_positive(name: str, value: float) -> None:
     if not (math.isfinite(value) and value > 0):
         raise InputError(f"{name} must be a positive number, got {value}")
@@ -138,6 +142,12 @@ def run_simulate(args: argparse.Namespace) -> int:
         _check_positive(f"--{name.replace('_s', '')}", getattr(args, name))
     if not (math.isfinite(args.noise_mm) and args.noise_mm >= 0):
         raise InputError(f"--noise-mm must be >= 0, got {args.noise_mm}")
+    if not (math.isfinite(args.warmup_s) and 0 <= args.warmup_s <= MAX_SIM_S):
+        raise InputError(f"--warmup-s must be within 0..{MAX_SIM_S:g} s, got {args.warmup_s}")
+    if args.seconds > MAX_SIM_S:
+        raise InputError(f"--seconds must be at most {MAX_SIM_S:g} s, got {args.seconds:g}")
+    if args.rest_mm is not None and not math.isfinite(args.rest_mm):
+        raise InputError(f"--rest-mm must be a finite height, got {args.rest_mm}")
     plant = load_model(args.model, partial=True).plant
     model = ProcessModel(**{k: getattr(plant, k) for k in MODEL_KEYS})
     rest = args.rest_mm
@@ -157,12 +167,20 @@ def run_design(args: argparse.Namespace) -> int:
     from .design import run_design as design
 
     _check_positive("--seconds", args.seconds)
+    if args.seconds > MAX_SIM_S:
+        raise InputError(f"--seconds must be at most {MAX_SIM_S:g} s, got {args.seconds:g}")
     if not (math.isfinite(args.step_mm) and args.step_mm != 0):
         raise InputError(f"--step-mm must be a non-zero number, got {args.step_mm}")
     return design(args.model, args.report, step_mm=args.step_mm, seconds=args.seconds)
 
 
 def run_excite(args: argparse.Namespace) -> int:
+    from ..cli import install_sigterm
+    from ..paths import check_outputs
     from .excite import run_excite as excite
 
-    return excite(args, _sawtooth_spec(args))
+    out = args.out if str(args.out).endswith(".npz") else f"{args.out}.npz"
+    check_outputs({"--out": out})   # before any valve moves, not after the experiment
+    spec = _sawtooth_spec(args)
+    install_sigterm()   # SIGTERM: the valves on hold and what was recorded written, as on Ctrl-C
+    return excite(args, spec)

@@ -33,6 +33,9 @@ class VirtualClock:
         self.now_s = max(self.now_s, t_s)
 
 
+KEEPALIVE_S = 0.04   # the controller's (tracker/control/service.py)
+
+
 class WallClock:
     """time.monotonic, with sleeps that wake at absolute times (no drift over a long run)."""
 
@@ -153,16 +156,29 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
         out.write(f"sysid excite: {n} commands at {args.dt_s:g} s on valve {args.valve}, heights from "
                   f"{'the in-process twin' if heights == 'twin' else 'Zenoh ' + repr(args.key)}\n")
         k = 0
+        last: list = []
+
+        def wait_until(t_s: float) -> None:
+            # In real time the last command goes out again every KEEPALIVE_S, as the
+            # controller's does: a valve board's watchdog (the twin's: 0.2 s) shut the valves
+            # between commands sent only once a step.
+            while last and args.realtime and t_s - clock() > KEEPALIVE_S:
+                clock.sleep_until(clock() + KEEPALIVE_S)
+                valve.write(last[0])
+            clock.sleep_until(t_s)
+
         try:
             for k in range(n):
-                clock.sleep_until(t0 + k * args.dt_s)
+                wait_until(t0 + k * args.dt_s)
                 t_cmd[k] = clock() - t0
                 if heights == "twin":
                     # The twin's height at the instant the command goes out, as a camera
                     # sampling at the command rate would see it.
                     valve.advance()
                     log.add(clock(), twin.height_mm)
-                valve.write(ValveCommand.from_u(u[k], lo, hi))
+                command = ValveCommand.from_u(u[k], lo, hi)
+                valve.write(command)
+                last[:] = [command]
                 elapsed = k * args.dt_s
                 if elapsed >= next_report:
                     got = log.counts["ok"]
@@ -171,7 +187,7 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
                     out.flush()
                     next_report += report_every_s
             k = n
-            clock.sleep_until(t0 + n * args.dt_s)
+            wait_until(t0 + n * args.dt_s)
         except KeyboardInterrupt:
             out.write(f"sysid excite: interrupted after {k} of {n} commands; writing what was recorded\n")
         finally:
