@@ -53,6 +53,35 @@ def test_a_second_controller_is_refused_and_the_valves_keep_their_commander(hub)
 
 
 @pytest.mark.timeout(120)
+def test_a_second_controller_on_a_udp_board_is_refused(hub):
+    """The check above listened on the twin's command key, so a second controller on a UDP
+    valve board started and both drove it (each with its own set-point, beam-hold and fault).
+    Every controller's state carries its commander id: the second hears it and refuses."""
+    session, endpoint = hub
+    state = Inbox(session, "rt/controller/state")
+    board = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    board.bind(("127.0.0.1", 0))
+    valve = f"udp:127.0.0.1:{board.getsockname()[1]}"
+    height_pub = JsonPublisher(session, "rt/head/height")
+    sender = HeightSender(lambda r: height_pub.put_bytes(encode_json(r)))
+    sender.height_mm = 250.0
+    sender.start()
+    first = start(["controller", "--setpoint-mm", "250", "--valve", valve], endpoint)
+    try:
+        m = state.wait(lambda m: m.get("commander") is not None, "the first controller's state")
+        second = start(["controller", "--setpoint-mm", "260", "--valve", valve], endpoint)
+        out, err = second.communicate(timeout=60)
+        assert second.returncode == 2, err
+        assert "refusing to start a second" in err and m["commander"] in err, err
+        assert first.poll() is None
+    finally:
+        sender.stop.set()
+        code, err1 = stop(first)
+        board.close()
+    assert code == 0, err1
+
+
+@pytest.mark.timeout(120)
 def test_valve_port_under_garbage_and_replays_follows_only_its_commander(hub):
     session, endpoint = hub
     twin_state = Inbox(session, "rt/twin/state")

@@ -193,6 +193,7 @@ class ControllerService:
         self.last_fault_sent_s = -math.inf
         self.last_fault: str | None = "unset"
         self.last_seq: int | None = None
+        self.commander: int | None = None   # this process's commander id, in its state
         self.receivers: list = []
         self.decision = None
         self.rerun = None  # a tracker.viz.RerunLog, when a view was asked for
@@ -312,7 +313,8 @@ class ControllerService:
                 "height_mm": self.sup.last_height_mm, "u": d.command.u, "inflate": d.command.inflate,
                 "deflate": d.command.deflate, "hold": d.command.hold, "fault": d.fault,
                 "beam_hold": d.beam_hold, "valve": self.valve.kind, "rate_hz": self.sup.rate.rate_hz,
-                "counts": dict(self.sup.counts), "drops": self.drops(), "last_seq": self.last_seq})
+                "counts": dict(self.sup.counts), "drops": self.drops(), "last_seq": self.last_seq,
+                "commander": None if self.commander is None else f"{self.commander:016x}"})
             if self.rerun is not None:
                 twin = getattr(self.valve, "twin", None)
                 # On the tracker's clock (the capture time of the last height), so that both
@@ -434,8 +436,17 @@ def serve(s: ControllerSettings, rerun_args: argparse.Namespace | None = None) -
         guard_subs = []
         if isinstance(valve, ZenohSimValve):
             guard_subs = [JsonSubscriber(session, valve.key, guard.on_command),
+                          JsonSubscriber(session, s.keys.state, guard.on_command),
                           JsonSubscriber(session, s.keys.twin_state, guard.on_twin_state)]
+            guard_key = valve.key
+        else:
+            # A UDP board's commands are not on Zenoh, but every controller's state is (with
+            # its commander id): two controllers, each publishing its own beam-hold and fault
+            # for one patient, drove one board.
+            guard_subs = [JsonSubscriber(session, s.keys.state, guard.on_command)]
+            guard_key = f"{valve.kind} {s.valve} (heard on {s.keys.state})"
         service = ControllerService(sup, valve, session, s.keys)
+        service.commander = commander
         service.receivers.extend(guard_subs)
         if rerun_args is not None:
             from .. import viz
@@ -448,8 +459,7 @@ def serve(s: ControllerSettings, rerun_args: argparse.Namespace | None = None) -
             service.receivers.append(rx)
         service.receivers.append(PoseSubscriber(session, s.keys.pose, service.on_pose))
         service.receivers.append(JsonSubscriber(session, s.keys.setpoint, service.on_setpoint))
-        if guard_subs:
-            _wait_for_the_valves(guard, valve.key)
+        _wait_for_the_valves(guard, guard_key)
         log.info("controller %s, set-point %.2f mm, valve %s, commander %016x", sup.controller.name,
                  s.setpoint_mm, valve.kind, commander)
         tick_every = max(1, round(model.dt_s / WATCH_S))
@@ -463,7 +473,7 @@ def serve(s: ControllerSettings, rerun_args: argparse.Namespace | None = None) -
             if k - last_tick >= tick_every or due:
                 service.tick()
                 last_tick = last_write = k
-                if guard_subs and guard.refused(now):
+                if isinstance(valve, ZenohSimValve) and guard.refused(now):
                     raise InputError(f"the valves on {valve.key} follow another controller (commander "
                                      f"{guard.holder:016x}); this one ({commander:016x}) is refused")
             elif k - last_write >= keep_every:
