@@ -172,6 +172,12 @@ def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_
         (("twin", "--lift-mm", "nan"), "--lift-mm"),
         (("twin", "--lift-mm", "-1000"), "--lift-mm"),
         # the control side's numbers (tracebacks, a watchdog of any length, a CSV emptied)
+        (("controller", "--setpoint-mm", "250", "--stale-s", "1e9"), "--stale-s must be at most 5"),
+        (("controller", "--setpoint-mm", "250", "--beam-tolerance-deg", "400"),
+         "--beam-tolerance-deg must be at most 20"),
+        (("controller", "--setpoint-mm", "250", "--beam-tolerance-mm", "100"),
+         "--beam-tolerance-mm must be at most 20"),
+        (("sysid", "simulate", "--out", "d.npz"), "is a folder"),
         (("twin", "--rate-hz", "inf"), "--rate-hz"),
         (("twin", "--command-timeout-s", "inf"), "--command-timeout-s"),
         (("twin", "--lift-mm", "1e6"), "--lift-mm"),

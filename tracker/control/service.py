@@ -109,11 +109,21 @@ class ControllerSettings:
     zenoh: ZenohSettings = ZenohSettings()
 
 
+# The upper bounds of the controller's guards (the clinical tolerances are 2-3 mm and 2 deg).
+SAFETY_LIMITS = {"stale_s": (5.0, "s"), "beam_tolerance_mm": (20.0, "mm"),
+                 "beam_tolerance_deg": (20.0, "deg")}
+
+
 def settings_from_args(args: argparse.Namespace) -> ControllerSettings:
     for name in ("stale_s", "beam_tolerance_mm", "beam_tolerance_deg", "seconds"):
         v = getattr(args, name)
         if v is not None and not (math.isfinite(v) and v > 0):
             raise InputError(f"--{name.replace('_', '-')} must be > 0, got {v:g}")
+        # A stale hold after minutes, or a beam tolerance wider than a head's reach, switches
+        # the guard off while it seems on.
+        top = SAFETY_LIMITS.get(name)
+        if v is not None and top is not None and v > top[0]:
+            raise InputError(f"--{name.replace('_', '-')} must be at most {top[0]:g} {top[1]}, got {v:g}")
     udp = None
     if args.input.startswith("udp:"):
         from ..transport.udp_io import parse_hostport

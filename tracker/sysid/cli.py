@@ -138,6 +138,10 @@ def run_simulate(args: argparse.Namespace) -> int:
     from .model import MODEL_KEYS, ProcessModel
     from .signals import simulate_experiment
 
+    from ..paths import check_outputs
+
+    # (A folder given as --out was written as FOLDER.npz beside it.)
+    check_outputs({"--out": args.out}, makes_folders=True)
     for name in ("seconds", "dt_s"):
         _check_positive(f"--{name.replace('_s', '')}", getattr(args, name))
     if not (math.isfinite(args.noise_mm) and args.noise_mm >= 0):
