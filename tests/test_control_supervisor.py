@@ -278,11 +278,14 @@ def test_a_restarted_tracker_whose_capture_times_go_back_is_followed():
     for i in range(90):                           # the new stream: t from 0, rising 20 mm in 3 s
         now += 1 / 30
         s.on_reading(SP + 20.0 * i / 89, "ok", now, i / 30)
+        if i % 3 == 2:
+            s.tick(now)                           # the 0.1 s control step
     d = s.tick(now)
     assert s.fir.restarts == 1
     # The filter's own lag (0.32 s at 6.7 mm/s) is all it is behind by.
     assert d.filtered_mm == pytest.approx(SP + 20.0 - 0.317 * 20.0 / 3.0, abs=0.3), d.filtered_mm
-    assert d.fault is not None or d.command.hold or d.command.u < 0 or d.filtered_mm > SP
+    # ... so the law lets air out toward the set-point, and the beam is held meanwhile.
+    assert d.command.u < 0 and not d.command.hold and d.beam_hold, d
 
 
 def test_resampled_fir_takes_up_a_stream_whose_times_go_back_without_a_jump():

@@ -9,7 +9,8 @@ import time
 from .errors import InputError
 from .paths import check_outputs
 from .recording import RecordingWriter
-from .service import add_source_arguments, ignore_stop_signals, install_sigterm, source_options
+from .cli import install_sigterm
+from .service import add_source_arguments, ignore_stop_signals, source_options
 from .sources import open_source
 
 

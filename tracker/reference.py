@@ -273,7 +273,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from .paths import check_outputs
-    from .service import check_common, install_sigterm, open_tracker, source_options
+    from .cli import install_sigterm
+    from .service import check_common, open_tracker, source_options
     from .sources import open_source
     check_common(args)
     if not (args.seconds > 0 and math.isfinite(args.seconds)):

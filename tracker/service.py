@@ -10,7 +10,7 @@ from contextlib import ExitStack, closing
 from typing import Iterator
 
 from .calibration import Calibration, fit_table_plane, frames_for_fit, resolve
-from .cli import SigTerm, install_sigterm  # noqa: F401  (record, reference, synth use them from here too)
+from .cli import SigTerm, install_sigterm
 from .errors import InputError
 from .paths import check_outputs
 from .recording import Frame, write_line_from_handler

@@ -7,6 +7,13 @@ import secrets
 from dataclasses import dataclass, field
 
 
+# Between control steps the current command is sent again at least this often (new seq and
+# time), by the controller and by `sysid excite`: the valves' watchdog (0.2 s, the twin's
+# --command-timeout-s) then holds within 0.2 s of a commander's death, and a live one misses
+# four keepalives in a row before it trips.
+KEEPALIVE_S = 0.04
+
+
 def new_commander_id() -> int:
     """A random non-zero 64-bit id for this controller process (0 means "no commander")."""
     while True:

@@ -15,7 +15,7 @@ from ..errors import InputError
 from .command import ValveCommand
 from .fir import ResampledFir
 from .laws import CONTROLLERS, load_controller
-from .lease import new_commander_id
+from .lease import KEEPALIVE_S, new_commander_id
 from .params import load_model
 from .process import (BEAM_HOLD_KEY, CONTROLLER_STATE_KEY, FAULT_KEY, HEIGHT_KEY, POSE_KEY,
                       SETPOINT_KEY, TWIN_ENDPOINT, TWIN_STATE_KEY, VALVE_COMMAND_KEY,
@@ -39,10 +39,6 @@ REPEAT_S = 1.0
 # The main loop's period: staleness is looked at this often between control ticks, so the
 # valves go on hold within stale_s (+ this) of the last good reading, not on the next 0.1 s tick.
 WATCH_S = 0.01
-# Between control steps the current command is sent again at least this often (new seq and
-# time): the valves' watchdog (0.2 s, the twin's --command-timeout-s) then holds within 0.2 s
-# of a controller's death, and a live one misses four keepalives in a row before it trips.
-KEEPALIVE_S = 0.04
 # Before its first command, a controller listens this long on the command key for another one.
 COMMANDER_QUIET_S = 1.0
 # A controller that still hears another commander after this long refuses to run.
@@ -443,18 +439,15 @@ def serve(s: ControllerSettings, rerun_args: argparse.Namespace | None = None) -
     guard = CommanderGuard(commander)
     try:
         valve = open_valve(s.valve, model=model, session=session, commander=commander)
-        guard_subs = []
+        # Every controller's state carries its commander id (a UDP board's commands are not
+        # on Zenoh: two controllers, each with its own beam-hold and fault, drove one board);
+        # the twin's command key and state say more.
+        guard_subs = [JsonSubscriber(session, s.keys.state, guard.on_command)]
+        guard_key = f"{valve.kind} {s.valve} (heard on {s.keys.state})"
         if isinstance(valve, ZenohSimValve):
-            guard_subs = [JsonSubscriber(session, valve.key, guard.on_command),
-                          JsonSubscriber(session, s.keys.state, guard.on_command),
-                          JsonSubscriber(session, s.keys.twin_state, guard.on_twin_state)]
+            guard_subs += [JsonSubscriber(session, valve.key, guard.on_command),
+                           JsonSubscriber(session, s.keys.twin_state, guard.on_twin_state)]
             guard_key = valve.key
-        else:
-            # A UDP board's commands are not on Zenoh, but every controller's state is (with
-            # its commander id): two controllers, each publishing its own beam-hold and fault
-            # for one patient, drove one board.
-            guard_subs = [JsonSubscriber(session, s.keys.state, guard.on_command)]
-            guard_key = f"{valve.kind} {s.valve} (heard on {s.keys.state})"
         service = ControllerService(sup, valve, session, s.keys)
         service.commander = commander
         service.receivers.extend(guard_subs)

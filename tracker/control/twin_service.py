@@ -73,8 +73,8 @@ MAX_LIFT_MM = 100.0   # an air bladder under a head: far beyond any set-point's 
 
 
 def settings_from_args(args: argparse.Namespace) -> TwinSettings:
-    if not args.rate_hz > 0 or not args.command_timeout_s > 0:
-        raise InputError("--rate-hz and --command-timeout-s must be > 0")
+    if not args.command_timeout_s > 0:
+        raise InputError("--command-timeout-s must be > 0")
     if not 0.1 <= args.rate_hz <= 1000.0:
         raise InputError(f"--rate-hz must be within 0.1..1000, got {args.rate_hz:g}")
     # The watchdog is what shuts the valves when commands stop: one of more than a few

@@ -7,7 +7,7 @@ import math
 import sys
 import time
 
-from ..cli import seed_arg
+from ..cli import install_sigterm, seed_arg
 from ..errors import InputError
 from .motion import MOTIONS
 from .rig import FACES, SCENE_KINDS
@@ -167,7 +167,6 @@ def run(args: argparse.Namespace) -> int:
         done[0] = n
         progress(n, total)
 
-    from ..service import install_sigterm
     install_sigterm()   # SIGTERM stops as Ctrl-C does: the frames rendered so far are kept
     try:
         path = synthesize(args.out, args.seconds, progress=counted, **synth_options(args))

@@ -63,10 +63,8 @@ def synthesize(out_path: str | os.PathLike, seconds: float = 10.0, motion: str =
     # Refuse a bad output path before the scene is built, not after.
     if out.suffix != ".npz":
         raise InputError(f"{out}: a recording's name must end in .npz")
-    if not out.parent.exists():
-        raise InputError(f"{out}: folder {out.parent} does not exist")
     from ..paths import check_outputs
-    check_outputs({"--out": out})   # a folder, or one that cannot be written
+    check_outputs({"--out": out})   # a folder, one that does not exist or cannot be written
     rig = KinectRig(camera_height_mm=camera_height_mm, tilt_deg=tilt_deg, pillow=pillow,
                     distractor=distractor, seed=seed, width=width, height=height, **rig_options)
     timing_rng = np.random.default_rng([seed, 1])

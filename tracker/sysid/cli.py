@@ -139,9 +139,11 @@ def run_simulate(args: argparse.Namespace) -> int:
     from .signals import simulate_experiment
 
     from ..paths import check_outputs
+    from .data import npz_name
 
     # (A folder given as --out was written as FOLDER.npz beside it.)
     check_outputs({"--out": args.out}, makes_folders=True)
+    out = npz_name(args.out)
     for name in ("seconds", "dt_s"):
         _check_positive(f"--{name.replace('_s', '')}", getattr(args, name))
     if not (math.isfinite(args.noise_mm) and args.noise_mm >= 0):
@@ -160,7 +162,6 @@ def run_simulate(args: argparse.Namespace) -> int:
     exp = simulate_experiment(model, seconds=args.seconds, dt_s=args.dt_s, noise_mm=args.noise_mm,
                               seed=args.seed, rest_mm=rest, warmup_s=args.warmup_s,
                               spec=_sawtooth_spec(args))
-    out = args.out if str(args.out).endswith(".npz") else f"{args.out}.npz"
     save_npz(out, exp.t_s, exp.u, exp.y_mm, y_true=exp.y_true_mm)
     print(f"wrote {out}: {len(exp.t_s)} samples at {args.dt_s:g} s, u {exp.u.min():.3g}..{exp.u.max():.3g}, "
           f"y {exp.y_mm.min():.4g}..{exp.y_mm.max():.4g} mm", file=sys.stderr)
@@ -181,10 +182,10 @@ def run_design(args: argparse.Namespace) -> int:
 def run_excite(args: argparse.Namespace) -> int:
     from ..cli import install_sigterm
     from ..paths import check_outputs
+    from .data import npz_name
     from .excite import run_excite as excite
 
-    out = args.out if str(args.out).endswith(".npz") else f"{args.out}.npz"
-    check_outputs({"--out": out})   # before any valve moves, not after the experiment
+    check_outputs({"--out": npz_name(args.out)})   # before any valve moves, not after the experiment
     spec = _sawtooth_spec(args)
     install_sigterm()   # SIGTERM: the valves on hold and what was recorded written, as on Ctrl-C
     return excite(args, spec)

@@ -88,6 +88,11 @@ def load_npz(path: str | Path) -> IdData:
     return validate(t_s, u, y, source=str(path))
 
 
+def npz_name(path: str | Path) -> str:
+    """The DATA.npz file an --out names (.npz added when it has none, as np.savez would)."""
+    return str(path) if str(path).endswith(".npz") else f"{path}.npz"
+
+
 def save_npz(path: str | Path, t_s: np.ndarray, u: np.ndarray, y_mm: np.ndarray, **extra: np.ndarray) -> None:
     """Write DATA.npz: t (s), u, y (mm) as float64, plus any extra arrays (e.g. y_true)."""
     arrays = {"t": np.asarray(t_s, np.float64), "u": np.asarray(u, np.float64),

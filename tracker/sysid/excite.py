@@ -12,8 +12,9 @@ from typing import Callable
 
 import numpy as np
 
+from ..control.lease import KEEPALIVE_S
 from ..errors import InputError, TrackerError
-from .data import save_npz
+from .data import npz_name, save_npz
 from .signals import SawtoothSpec, sawtooth_input
 
 # Heights further apart than this (s) are not bridged by interpolation: the record has a hole.
@@ -31,9 +32,6 @@ class VirtualClock:
 
     def sleep_until(self, t_s: float) -> None:
         self.now_s = max(self.now_s, t_s)
-
-
-KEEPALIVE_S = 0.04   # the controller's (tracker/control/service.py)
 
 
 class WallClock:
@@ -218,7 +216,7 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
                   "without a height; they are NaN and `identify` will refuse the file until they are "
                   "cut or filled\n")
     t_grid = np.arange(len(uu)) * args.dt_s
-    path = args.out if str(args.out).endswith(".npz") else f"{args.out}.npz"
+    path = npz_name(args.out)
     save_npz(path, t_grid, uu, y, t_received=t_rx - t0, height_received_mm=h,
              t_command=t_cmd)
     c = log.counts
