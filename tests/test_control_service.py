@@ -350,6 +350,32 @@ def test_fault_and_beam_hold_are_re_sent_while_unchanged_and_the_valves_hold_on_
     assert err.count("fault no-reading") == 1
 
 
+@pytest.mark.timeout(120)
+def test_a_valve_board_that_no_command_reaches_is_a_fault_said_once(hub):
+    """A UDP valve board the commands cannot reach (a broadcast address: every send fails,
+    as with no route to the board) used to be only counted: no fault, no beam-hold, and the
+    law went on as if the valves moved."""
+    session, endpoint = hub
+    fault, state = Inbox(session, "rt/head/fault"), Inbox(session, "rt/controller/state")
+    height_pub = JsonPublisher(session, "rt/head/height")
+    sender = HeightSender(lambda r: height_pub.put_bytes(encode_json(r)))
+    sender.height_mm = 250.0
+    sender.start()
+    proc = start(["controller", "--setpoint-mm", "250", "--valve", "udp:127.255.255.255:9"], endpoint)
+    try:
+        m = fault.wait(lambda m: m["active"] and m["fault"] == "valve", "the valve fault")
+        assert m["valve_error"]
+        state.wait(lambda m: m["hold"] and m["fault"] == "valve" and m["beam_hold"], "the law on hold")
+    finally:
+        sender.stop.set()
+        code, err = stop(proc)
+    assert code == 0, err
+    assert err.count("fault valve") == 1 and "127.255.255.255:9" in err, err
+    # From the fault on (a send has never gone out), the law stays on hold.
+    first = next(i for i, m in enumerate(state.items) if m["fault"] == "valve")
+    assert first <= 4 and all(m["fault"] == "valve" and m["hold"] for m in state.items[first:])
+
+
 @pytest.mark.timeout(60)
 def test_bad_safety_options_exit_2(tmp_path):
     for opt in (("--stale-s", "0"), ("--stale-s", "nan"), ("--beam-tolerance-mm", "-1"),

@@ -49,6 +49,24 @@ def test_no_reading_then_control_then_stale_hold_and_bumpless_resume():
     assert d.fault is None and not d.command.hold
 
 
+def test_valves_that_hear_nothing_hold_the_law_and_raise_a_valve_fault():
+    """Commands that cannot go out (the caller's valve fails every send): the law must not go
+    on integrating against valves that do not move, and the beam is held."""
+    s = sup()
+    t = feed(s, 0.0, 30, h=SP - 5.0)
+    d = s.tick(t)
+    assert d.fault is None and d.command.u > 0          # 5 mm low: it inflates
+    s.valve_failing = True
+    t = feed(s, t + 1 / 30, 3, h=SP - 5.0)
+    d = s.tick(t)
+    assert d.fault == "valve" and d.command.hold and d.beam_hold
+    assert s.counts["faults"] == 1
+    s.valve_failing = False
+    t = feed(s, t + 1 / 30, 3, h=SP - 5.0)
+    d = s.tick(t)
+    assert d.fault is None and not d.command.hold and d.command.u > 0
+
+
 def test_watch_fires_before_the_next_tick_and_the_check_period_keeps_the_hold_within_stale_s():
     s = sup(stale_check_period_s=0.01)
     t = feed(s, 0.0, 30)

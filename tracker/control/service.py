@@ -278,7 +278,8 @@ class ControllerService:
         rate = self.sup.rate.rate_hz
         self.fault_pub.put({"v": 1, "t": time.time(), "fault": self.sup.fault,
                             "active": self.sup.fault is not None, "valves": "hold" if self.sup.fault else "control",
-                            "since_ok_s": since, "rate_hz": rate})
+                            "since_ok_s": since, "rate_hz": rate,
+                            "valve_error": getattr(self.valve, "error", None)})
         self.last_fault_sent_s = self.clock()
         if self.sup.fault != self.last_fault:
             self.fault_log.append((self.clock(), self.sup.fault))
@@ -286,9 +287,16 @@ class ControllerService:
                 log.warning("fault rate: heights arrive at %.1f frames/s, but the FIR and the law are "
                             "designed for %.1f; valves on hold until it is back within 1/3..5/3 of that",
                             rate or math.nan, self.sup.nominal_rate_hz)
+            elif self.sup.fault == "valve":
+                log.warning("fault valve: commands to the valve board %s have failed for %.2f s "
+                            "(%s); control on hold until they go out again",
+                            getattr(self.valve, "target", self.valve.kind), self.sup.safety.stale_s,
+                            getattr(self.valve, "error", None) or "send failed")
             elif self.sup.fault:
                 log.warning("fault %s: no fresh ok height for more than %.2f s; valves on hold",
                             self.sup.fault, self.sup.safety.stale_s)
+            elif self.last_fault == "valve":
+                log.warning("commands reach the valve board again; control resumed")
             elif self.last_fault != "unset":
                 log.warning("readings are back; control resumed")
         self.last_fault = self.sup.fault
@@ -305,6 +313,10 @@ class ControllerService:
         now = self.clock()
         with self.lock:
             self._apply_setpoint()
+            # Commands that have not gone out for stale_s (a UDP board with no route): the
+            # valves hear nothing, so the law must not go on as if they did.
+            since = getattr(self.valve, "failing_since_s", None)
+            self.sup.valve_failing = since is not None and now - since >= self.sup.safety.stale_s
             d = self.sup.tick(now)
             self.decision = d
             self.valve.write(d.command, d.fault is not None)

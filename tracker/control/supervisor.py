@@ -20,7 +20,7 @@ class Decision:
     """What one controller tick decided: the command and the safety flags."""
 
     command: ValveCommand
-    fault: str | None          # None, or why the valves are held ("stale", "no-reading")
+    fault: str | None          # None, or why the valves are held ("stale", "no-reading", "rate", "valve")
     beam_hold: bool
     filtered_mm: float | None
     beam_changed: bool = False
@@ -67,6 +67,9 @@ class Supervisor:
     - rate: the FIR runs on its design rate's time grid (ResampledFir), so a tracker that
       runs slower or jitters keeps the filter's lag; a measured frame rate off the design rate
       by more than half (below 15 Hz at 30 Hz) -> valves hold, fault "rate";
+    - valve: the caller's valve driver has failed to send for stale_s (`valve_failing`) ->
+      the law holds (no integrator winding up against valves that hear nothing), fault
+      "valve"; control resumes with the first tick after commands go out again;
     - beam-hold: |raw height - set-point| > tolerance, a lost reading, a fault, or (when poses
       are published) a pose beyond the translation/rotation tolerance or a lost or silent pose
       -> beam hold on; judged on every reading and every pose as it arrives, not only on ticks.
@@ -86,6 +89,8 @@ class Supervisor:
     # A caller that looks for staleness every P seconds sets P here, so that the hold comes no
     # later than stale_s after the last good reading (within (stale_s - P, stale_s]).
     stale_check_period_s: float = 0.0
+    # Set by the caller: its commands have not reached the valves for stale_s.
+    valve_failing: bool = False
     # A beam change `watch` made between ticks, for the tick it asks for to publish.
     _beam_pending: bool = False
     counts: dict = field(default_factory=lambda: {"readings": 0, "ok": 0, "held": 0, "lost": 0,
@@ -170,7 +175,9 @@ class Supervisor:
     def tick(self, now_s: float) -> Decision:
         """One fixed control step at now_s."""
         filtered_mm = self.fir.output_mm
-        if self.is_stale(now_s) or filtered_mm is None:
+        if self.valve_failing:
+            fault = "valve"
+        elif self.is_stale(now_s) or filtered_mm is None:
             fault = "no-reading" if self.last_ok_s is None else "stale"
         elif self.rate.off(self.nominal_rate_hz):
             fault = "rate"

@@ -195,23 +195,37 @@ class UdpValve:
     """Sends the 44-byte datagram of the module docstring to HOST:PORT; never blocks.
 
     `counts`: sent, dropped (socket buffer full), error (logged once), as UdpSender.
+    `failing_since_s`: the monotonic time of the first of the sends in a row that failed
+    here (no route to the board, a broadcast address: the board hears nothing), else None;
+    `error` says why. (A board that is off but routable fails no send: only its watchdog
+    knows.)
     """
 
     kind = "udp"
 
-    def __init__(self, host: str, port: int, commander: int | None = None):
+    def __init__(self, host: str, port: int, commander: int | None = None,
+                 clock: Callable[[], float] = time.monotonic):
         from ..transport.udp_io import UdpSender
         self.commander = commander if commander is not None else new_commander_id()
+        self.target = f"{host}:{port}"
         self._sender = UdpSender([(host, port)])
+        self._clock = clock
         self.counts = self._sender.counts
         self.sent = 0
         self.last: ValveCommand | None = None
+        self.failing_since_s: float | None = None
+        self.error: str | None = None
 
     def write(self, cmd: ValveCommand, fault: bool = False) -> None:
         self._sender.send(encode_valve(SentCommand(self.commander, self.sent & 0xFFFFFFFF,
                                                    time.time(), cmd, fault)))
         self.sent += 1
         self.last = cmd
+        self.error = self._sender.last_error
+        if self.error is None:
+            self.failing_since_s = None
+        elif self.failing_since_s is None:
+            self.failing_since_s = self._clock()
 
     def close(self) -> None:
         self._sender.close()

@@ -70,9 +70,12 @@ class UdpSender:
             raise
         self.counts = {"sent": 0, "dropped": 0, "error": 0}
         self.target_counts = {t: {"sent": 0, "dropped": 0, "error": 0} for t in self.targets}
+        # Why the last send to any target failed (None after a send that went out to all).
+        self.last_error: str | None = None
 
     def send(self, datagram: bytes) -> None:
         """Send one encoded datagram (a reading's, a pose's HHP1, a valve command) to every target."""
+        failed = None
         for target, sock, sockaddr in self._dest:
             per = self.target_counts[target]
             try:
@@ -81,6 +84,7 @@ class UdpSender:
                 kind = "dropped"
             except OSError as exc:  # e.g. ECONNREFUSED reported from an earlier send, ENETUNREACH
                 kind = "error"
+                failed = exc.strerror or str(exc)
                 if per["error"] == 0:
                     log.warning("UDP %s:%d: send failed (%s); further failures are only counted",
                                 target[0], target[1], exc.strerror or exc)
@@ -88,6 +92,7 @@ class UdpSender:
                 kind = "sent"
             per[kind] += 1
             self.counts[kind] += 1
+        self.last_error = failed
 
     def close(self) -> None:
         for sock in self._sockets.values():
