@@ -138,6 +138,9 @@ def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_
     (tmp_path / "bad.json5").write_text("{bad json5")
     paper = REPO / "tracker" / "control" / "models" / "paper.toml"
     shutil.copy(paper, tmp_path / "m.toml")
+    text = paper.read_text()
+    (tmp_path / "slow.toml").write_text(text.replace("Tp1 = 100.0", "Tp1 = 1e300"))
+    (tmp_path / "fast.toml").write_text(text.replace("Tp2 = 9.7257", "Tp2 = 1e-300"))
     before = {p.name: p.read_bytes() for p in tmp_path.iterdir() if p.is_file()}
     src = ("--source", "same.npz", "--fast", "--no-zenoh")
     cases = [
@@ -185,6 +188,10 @@ def test_no_output_overwrites_an_input_or_another_output_or_an_existing_csv(tmp_
         (("sysid", "simulate", "--out", "s2.npz", "--warmup-s", "inf"), "--warmup-s"),
         (("sysid", "simulate", "--out", "s2.npz", "--rest-mm", "nan"), "--rest-mm"),
         (("sysid", "design", str(paper), "--seconds", "1e9"), "--seconds"),
+        # a model's numbers beyond any plant (a LinAlgError traceback in the design tools)
+        (("sysid", "design", "slow.toml"), "Tp1 = 1e+300 s is beyond"),
+        (("sysid", "design", "fast.toml"), "Tp2 = 1e-300 s is below"),
+        (("loop", "--setpoint-mm", "250", "--seconds", "1", "--model", "slow.toml"), "Tp1"),
         (("loop", "--setpoint-mm", "253.2", "--seconds", "inf", "--csv", "precious.csv"), "--seconds"),
         (("loop", "--setpoint-mm", "253.2", "--seconds", "2", "--model", "m.toml", "--csv", "m.toml"),
          "is the --model file"),

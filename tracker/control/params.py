@@ -98,13 +98,26 @@ def _table(doc: dict, name: str, path: Path) -> dict:
     return node
 
 
-def _num(table: dict, key: str, where: str, positive: bool = False) -> float:
+def _num(table: dict, key: str, where: str, positive: bool = False,
+         limit: float | None = None, unit: str = "") -> float:
     v = table.get(key)
     if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
         raise InputError(f"{where}: {key} must be a finite number, got {v!r}")
     if positive and v <= 0:
         raise InputError(f"{where}: {key} must be > 0, got {v!r}")
+    if positive and limit is not None and v < 1.0 / limit:
+        raise InputError(f"{where}: {key} = {v:g}{unit} is below {1.0 / limit:g}{unit}, which no "
+                         f"head-positioning plant has")
+    if limit is not None and abs(v) > limit:
+        raise InputError(f"{where}: {key} = {v:g}{unit} is beyond {limit:g}{unit}, which no "
+                         f"head-positioning plant has")
     return float(v)
+
+
+# Bounds on the model's numbers: beyond them the twin, the laws and the design tools work
+# with overflowing arithmetic (a Tp1 of 1e300 s ended `sysid design` in a LinAlgError).
+MAX_TIME_S = 1e5          # a time constant or dead time of more than a day (a pole: under 10 us)
+MAX_GAIN = 1e6            # mm of lift per unit of command
 
 
 def read_model_toml(path: str | Path | None = None) -> tuple[Path | str, dict[str, Any]]:
@@ -157,8 +170,9 @@ def load_model(path: str | Path | None = None, *, partial: bool = False) -> Mode
     else:
         rest_mm = _num(_table(doc, "rest", p), "height_mm", f"{p} [rest]")
     plant = PlantParams(
-        Kp=_num(m, "Kp", w), Tz=_num(m, "Tz", w), Tp1=_num(m, "Tp1", w, True),
-        Tp2=_num(m, "Tp2", w, True), Td=_num(m, "Td", w), rest_mm=rest_mm)
+        Kp=_num(m, "Kp", w, limit=MAX_GAIN), Tz=_num(m, "Tz", w, limit=MAX_TIME_S, unit=" s"),
+        Tp1=_num(m, "Tp1", w, True, MAX_TIME_S, " s"), Tp2=_num(m, "Tp2", w, True, MAX_TIME_S, " s"),
+        Td=_num(m, "Td", w, limit=MAX_TIME_S, unit=" s"), rest_mm=rest_mm)
     if plant.Kp == 0 or plant.Td < 0:
         raise InputError(f"{w}: need Kp != 0 and dead time Td >= 0")
     if not partial and abs(plant.Tp1 - plant.Tp2) < 1e-9:
