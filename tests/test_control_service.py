@@ -376,6 +376,34 @@ def test_a_valve_board_that_no_command_reaches_is_a_fault_said_once(hub):
     assert first <= 4 and all(m["fault"] == "valve" and m["hold"] for m in state.items[first:])
 
 
+def _wait_for_mapping(proc, name: str) -> None:
+    """Until the process has `name` (a shared library) mapped: it is then importing."""
+    end = time.monotonic() + WAIT_S
+    while name not in Path(f"/proc/{proc.pid}/maps").read_text():
+        assert proc.poll() is None and time.monotonic() < end, proc.communicate()
+        time.sleep(0.005)
+
+
+@pytest.mark.timeout(120)
+@pytest.mark.parametrize("command", [["-m", "tracker", "controller"], ["-c",
+                         "import sys; from tracker.cli import controller_main; sys.exit(controller_main())"]])
+def test_ctrl_c_while_the_controller_loads_is_a_clean_stop(command):
+    """The controller's imports take 1-4 s; a Ctrl-C then ended in a KeyboardInterrupt
+    traceback (`tracker controller` and the `tracker-controller` script alike). Sent once
+    numpy is loading (its core library mapped), it is now a clean stop: exit 0, no text."""
+    proc = subprocess.Popen([sys.executable, *command, "--setpoint-mm", "250", "--valve", "null"],
+                            cwd=REPO, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    try:
+        _wait_for_mapping(proc, "_multiarray_umath")
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.communicate()
+    assert proc.returncode == 0 and "Traceback" not in err, err
+
+
 @pytest.mark.timeout(60)
 def test_bad_safety_options_exit_2(tmp_path):
     for opt in (("--stale-s", "0"), ("--stale-s", "nan"), ("--beam-tolerance-mm", "-1"),

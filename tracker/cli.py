@@ -94,7 +94,11 @@ def command_main(prog: str, module_name: str, argv: Sequence[str]) -> int:
     """Parse `argv` for the sub-command in `module_name` and run it under `guarded`."""
     # the services' status and fault lines (each logged once) go to stderr as "logger: text"
     logging.basicConfig(level=logging.INFO, format="%(name)s: %(message)s", stream=sys.stderr)
-    module = importlib.import_module(module_name)
+    try:
+        # (The controller's imports take 1-4 s: a Ctrl-C then ended in a traceback.)
+        module = importlib.import_module(module_name)
+    except KeyboardInterrupt:
+        return 0   # stopped before anything opened: nothing to close
     parser = ArgumentParser(prog=prog, description=(module.__doc__ or "").strip())
     module.add_arguments(parser)
     args = parser.parse_args(list(argv))
@@ -116,6 +120,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     # stays the same bit for bit (compared in full precision on ten scene kinds).
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     return command_main("tracker", "tracker.service", argv)
+
+
+def controller_main() -> int:
+    """The `tracker-controller` command (its module loads under the Ctrl-C guard)."""
+    return command_main("tracker-controller", "tracker.control.service", sys.argv[1:])
+
+
+def twin_main() -> int:
+    """The `tracker-twin` command."""
+    return command_main("tracker-twin", "tracker.control.twin_service", sys.argv[1:])
 
 
 def _print_overview() -> None:
