@@ -362,3 +362,21 @@ def test_one_scene_agrees_across_npz_fakenect_and_realsense(scene):
             assert r["status"] == n["status"] and abs(float(r["t"]) - float(n["t"])) < 1e-6
             if n["height_mm"]:
                 assert abs(float(r["height_mm"]) - float(n["height_mm"])) <= tol, name
+
+
+def test_an_output_onto_a_frame_of_the_dump_played_is_refused(tmp_path):
+    """`--csv` (or any output) naming one of the dump's own frames overwrote it: INDEX.txt
+    alone was guarded. Refused before anything opens; the frame stays as it was."""
+    d = write_tiny_dump(tmp_path / "d")
+    frame = sorted(d.glob("d-*.pgm"))[1]
+    before = frame.read_bytes()
+    for opt in ("--csv", "--debug-csv"):
+        proc = run("--source", "d/INDEX.txt", "--fast", "--no-zenoh", opt, f"d/{frame.name}",
+                   cwd=tmp_path)
+        assert proc.returncode == 2
+        assert "is a frame of the --source dump" in one_error_line(proc)
+    assert frame.read_bytes() == before
+    # A new file beside the frames is no frame of the dump.
+    proc = run("--source", "d/INDEX.txt", "--fast", "--no-zenoh", "--csv", "d/heights.csv",
+               cwd=tmp_path)
+    assert "is a frame" not in proc.stderr

@@ -46,7 +46,21 @@ def check_outputs(outputs: dict[str, str | os.PathLike | None],
         for in_name, src in (inputs or {}).items():
             if src and Path(src).is_file() and _same(path, Path(src)):
                 raise InputError(f"{name} {path}: is the {in_name} file; it would be overwritten")
+            if src and _in_dump(path, Path(src)):
+                raise InputError(f"{name} {path}: is a frame of the {in_name} dump; it would be "
+                                 f"overwritten")
     for i, (name, path) in enumerate(given):
         for other, opath in given[:i]:
             if _same(path, opath):
                 raise InputError(f"{name} {path}: is also {other}'s file; give each its own")
+
+
+def _in_dump(path: Path, src: Path) -> bool:
+    """`path` is one of the files that `src`, a fakenect dump's INDEX.txt, names."""
+    if src.name != "INDEX.txt" or not src.is_file() or not path.is_file():
+        return False
+    try:
+        names = {line.strip() for line in src.read_text(errors="replace").splitlines()}
+    except OSError:
+        return False   # the source's own check says why it cannot be read
+    return path.name in names and _same(path, src.parent / path.name)
