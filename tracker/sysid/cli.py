@@ -55,9 +55,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=300.0, help="length of the step simulations, s (default 300)")
 
     p = sub.add_parser("excite", help="run the sawtooth on a valve driver and record heights into DATA.npz",
-                       description="Drives the valve with the paper's excitation while recording the tracker's "
-                                   "heights from Zenoh; writes DATA.npz for `identify`. Ctrl-C stops, shuts the "
-                                   "valves (hold) and writes what was recorded.")
+                       description="Drives the valve with the paper's excitation while recording the heights "
+                                   "(the tracker's from Zenoh, or the twin's with --valve sim); writes "
+                                   "DATA.npz for `identify`. Ctrl-C stops, shuts the valves (hold) and "
+                                   "writes what was recorded.")
     p.add_argument("--valve", required=True, metavar="SPEC",
                    help="valve driver: sim (in-process twin), sim:zenoh[:KEY] (twin process), udp:HOST:PORT (board)")
     p.add_argument("--out", required=True, metavar="DATA.npz")
@@ -66,8 +67,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     p.add_argument("--seconds", type=float, default=880.0, help="experiment length, s (default 880)")
     p.add_argument("--dt", type=float, default=0.1, dest="dt_s", help="command and sample step, s (default 0.1)")
     p.add_argument("--heights", choices=("zenoh", "twin"), default=None,
-                   help="where heights come from: the tracker on Zenoh (default), or the in-process twin "
-                        "(--valve sim only; a dry run without camera or tracker)")
+                   help="where heights come from: the tracker on Zenoh, or the in-process twin "
+                        "(--valve sim only; a dry run without camera or tracker). Default: twin "
+                        "with --valve sim, else zenoh")
     p.add_argument("--key", default="rt/head/height", help="Zenoh key of the heights (default rt/head/height)")
     from ..transport.zenoh_io import add_zenoh_arguments
     add_zenoh_arguments(p, publisher=False)   # the shared --zenoh-config / --zenoh-endpoint pair
