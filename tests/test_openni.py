@@ -569,3 +569,12 @@ def test_jpeg_and_uyvy_colour():
     assert grey.shape == (1, 2, 3)
     assert np.all(np.abs(grey[0, 0].astype(int) - 60) <= 12) and np.all(grey[0, 1] > 190)
     assert np.ptp(grey[0, 0].astype(int)) <= 2         # no colour cast: U and V were read right
+
+
+def test_a_truncated_oni_says_why_it_cannot_be_opened(dummy_oni, tmp_path):
+    """OpenNI2 gives no reason for a truncated file: the line ended in empty brackets."""
+    cut = tmp_path / "cut.oni"
+    cut.write_bytes(dummy_oni.read_bytes()[:dummy_oni.stat().st_size // 3])
+    proc = run_py(tmp_path, GUARDED_OPEN, str(cut))
+    line = one_error_line(proc)
+    assert proc.returncode == 2 and "()" not in line and "truncated" in line, line

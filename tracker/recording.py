@@ -321,8 +321,8 @@ class RecordingReader:
         n, h, w = depth.shape
         if n == 0:
             raise _fail(p, "holds no frames (depth has N = 0)")
-        if h == 0 or w == 0:
-            raise _fail(p, f"member 'depth' has an empty image size {h}x{w}")
+        if h <= 0 or w <= 0:
+            raise _fail(p, f"member 'depth' has shape {depth.shape}: no image (H and W must be > 0)")
         self._check_data_size(depth)
 
         # (The shape from the member's header, before its data: a header that claims 10^12

@@ -325,7 +325,9 @@ class OpenNISource(Source):
         from openni.utils import OpenNIError
         text = _one_line(exc)
         if self.is_file:
-            return DeviceError(f"{self._label}: OpenNI2 cannot open this recording ({text})")
+            # (OpenNI2 gives no reason for a truncated file: the message had empty brackets.)
+            why = text or "no reason given: a truncated or damaged .oni file?"
+            return DeviceError(f"{self._label}: OpenNI2 cannot open this recording ({why})")
         try:
             uris = [_text(u) for u in self._openni2.Device.enumerate_uris()]
         except OpenNIError:
