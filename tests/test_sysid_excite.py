@@ -156,6 +156,43 @@ def test_excite_drives_a_udp_board_and_records_zenoh_heights(tmp_path):
 
 
 @pytest.mark.timeout(120)
+def test_a_valve_board_no_command_reaches_ends_the_experiment_keeping_what_was_recorded(tmp_path):
+    """Every send to the board fails (a broadcast address, as with no route to it): excite went
+    on for the whole experiment and wrote heights that answered no input, exit 0. It now stops
+    after 1 s of failed sends with one failure line, exit 1, and writes what it recorded."""
+    from tracker.transport import zenoh_io
+    from tracker.transport.messages import Reading
+
+    endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    session = zenoh_io.open_session(zenoh_io.make_config(listen=endpoint))
+    pub = zenoh_io.ZenohPublisher(session, "test/sysid/height")
+    stop = threading.Event()
+
+    def camera() -> None:
+        seq = 0
+        while not stop.wait(1 / 30):
+            pub.publish(Reading(seq, time.time(), 250.0, "ok", 450.0))
+            seq += 1
+
+    worker = threading.Thread(target=camera, daemon=True)
+    worker.start()
+    try:
+        r = tracker("sysid", "excite", "--valve", "udp:127.255.255.255:9", "--seconds", "60",
+                    "--zenoh-endpoint", endpoint, "--key", "test/sysid/height",
+                    "--out", "rig.npz", cwd=tmp_path, timeout=60)
+    finally:
+        stop.set()
+        worker.join(timeout=5)
+        pub.close()
+        session.close()
+    assert r.returncode == 1, r.stderr
+    lines = [ln for ln in r.stderr.splitlines() if "failure:" in ln]
+    assert len(lines) == 1 and "127.255.255.255:9 have failed for 1 s" in lines[0], r.stderr
+    with np.load(tmp_path / "rig.npz") as z:
+        assert 1 <= len(z["t"]) <= 15    # the first ~1 s of the 600 commands
+
+
+@pytest.mark.timeout(120)
 def test_sigterm_holds_the_valves_and_writes_what_was_recorded(tmp_path):
     """SIGTERM ended `sysid excite` at once: the valves left as last commanded and nothing
     written (Ctrl-C wrote the samples so far). Now it ends as Ctrl-C does. And an --out that

@@ -19,6 +19,9 @@ from .signals import SawtoothSpec, sawtooth_input
 
 # Heights further apart than this (s) are not bridged by interpolation: the record has a hole.
 MAX_GAP_S = 1.0
+# Commands that have not gone out for this long (a UDP board with no route to it) end the
+# experiment: the heights then answer no input, and identification would fit nothing.
+VALVE_GIVE_UP_S = 1.0
 
 
 class VirtualClock:
@@ -155,6 +158,7 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
                   f"{'the in-process twin' if heights == 'twin' else 'Zenoh ' + repr(args.key)}\n")
         k = 0
         last: list = []
+        unreachable: str | None = None
 
         def wait_until(t_s: float) -> None:
             # In real time the last command goes out again every KEEPALIVE_S, as the
@@ -177,6 +181,14 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
                 command = ValveCommand.from_u(u[k], lo, hi)
                 valve.write(command)
                 last[:] = [command]
+                since = getattr(valve, "failing_since_s", None)
+                if since is not None and time.monotonic() - since >= VALVE_GIVE_UP_S:
+                    unreachable = (f"commands to the valve board {valve.target} have failed for "
+                                   f"{VALVE_GIVE_UP_S:g} s ({valve.error}): stopped after {k + 1} "
+                                   f"of {n} commands")
+                    out.write(f"sysid excite: {unreachable}; writing what was recorded\n")
+                    k += 1
+                    break
                 elapsed = k * args.dt_s
                 if elapsed >= next_report:
                     got = log.counts["ok"]
@@ -184,8 +196,9 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
                               f"{got} heights so far\n")
                     out.flush()
                     next_report += report_every_s
-            k = n
-            wait_until(t0 + n * args.dt_s)
+            else:
+                k = n
+                wait_until(t0 + n * args.dt_s)
         except KeyboardInterrupt:
             out.write(f"sysid excite: interrupted after {k} of {n} commands; writing what was recorded\n")
         finally:
@@ -199,6 +212,8 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
             session.close()
     done = k
     t_rx, h = log.arrays()
+    if unreachable is not None and len(t_rx) == 0:
+        raise TrackerError(f"{unreachable}; no heights came, so nothing was written")
     if len(t_rx) == 0:
         where = "the twin" if heights == "twin" else f"Zenoh key {args.key!r} (is the tracker running and publishing there?)"
         raise TrackerError(f"no heights were received from {where}")
@@ -222,4 +237,6 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
     c = log.counts
     out.write(f"sysid excite: wrote {path}: {len(uu)} samples at {args.dt_s:g} s; heights ok {c.get('ok', 0)}, "
               f"held {c.get('held', 0)}, lost {c.get('lost', 0)}\n")
+    if unreachable is not None:
+        raise TrackerError(f"{unreachable}; {path} holds the {len(uu)} samples before")
     return 0
