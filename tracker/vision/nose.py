@@ -560,6 +560,12 @@ class TipHeightConfig:
     # failed (the height carried over) drifted by 2.5 mm (sigma 0.64 mm against 0.21).
     restart_after: int = 1
     reference_frames: int = 30        # the reference shape follows the face over about this many
+    # The track's tip point in the reference's pose (where the height is read and what the
+    # rotations carry) is the average of the frames' tip fits moved back, over up to this many
+    # frames: a head point, averaged long. Over the last 30 only, it wandered with the fits'
+    # noise (~1.5 px a frame at 0.85 m), and a turning head read that wander as height:
+    # sigma of the six-DoF seated head 0.110 -> 0.102 mm, of the scanned one 0.083 -> 0.078.
+    tip_point_frames: int = 300
     max_tip_dev_mm: float = 3.0       # a frame's tip fit this far from the track's is left out
     # The tip's place in the region is a property of the face: averaged over this many frames
     # of a track, then kept. Averaging on would mix in the Kinect's depth rounding at the
@@ -933,7 +939,7 @@ class TipHeight:
                 k = field.k
                 if fix is not None:
                     # The track's tip in the reference's pose: the average of the frames' tip
-                    # fits moved back by the face's motion (over the last `reference_frames`
+                    # fits moved back by the face's motion (over the last `tip_point_frames`
                     # of them, so that a drift of the motion cannot carry the tip away).
                     px = fix.z_mm * (fix.u - k.cx) / k.fx - cx - tx
                     py = fix.z_mm * (fix.v - k.cy) / k.fy - cy - ty
@@ -941,7 +947,7 @@ class TipHeight:
                     back = (r[0][0] * px + r[1][0] * py + r[2][0] * pz + cx,
                             r[0][1] * px + r[1][1] * py + r[2][1] * pz + cy,
                             r[0][2] * px + r[1][2] * py + r[2][2] * pz + cz)
-                    self._tip_count = min(self._tip_count + 1, c.reference_frames)
+                    self._tip_count = min(self._tip_count + 1, c.tip_point_frames)
                     f = 1.0 / self._tip_count
                     a0, a1, a2 = self._tip_ref
                     self._tip_ref = (a0 + (back[0] - a0) * f, a1 + (back[1] - a1) * f,
