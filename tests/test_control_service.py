@@ -274,6 +274,14 @@ def _pose_scenario(beam, heights, poses, tol_mm, tol_deg):
     beam.wait(lambda m: m["beam_hold"] is True, "beam-hold on a lost pose")
     poses.status = "ok"
     beam.wait(lambda m: m["beam_hold"] is False, "beam-hold off again")
+    # Held poses (the tracker repeating the last measured one, in tolerance) stand for the head
+    # only within --stale-s: they kept the beam on for the tracker's whole lost_after_s.
+    beam.clear()
+    poses.status = "held"
+    m = beam.wait(lambda m: m["beam_hold"] is True, "beam-hold on held poses")
+    assert m["pose_ok"] is False
+    poses.status = "ok"
+    beam.wait(lambda m: m["beam_hold"] is False, "beam-hold off when poses are measured again")
     beam.clear()
     poses.values = None      # the pose stream stops: as good as lost
     beam.wait(lambda m: m["beam_hold"] is True, "beam-hold when poses stop")

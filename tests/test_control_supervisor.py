@@ -148,6 +148,27 @@ def test_a_pose_stream_that_goes_silent_raises_beam_hold():
     assert not s2.beam_hold and s2.pose_ok is None
 
 
+def test_a_held_pose_stands_for_the_head_only_within_stale_s():
+    """After a 30 deg turn in one frame the tracker holds the pose from before the turn (near
+    zero) for its lost_after_s: those held values kept the beam on for 1 s, or for ever with a
+    long --lost-after-s. A held pose now counts as good only within stale_s of the last ok one."""
+    s = sup()
+    t = feed(s, 0.0, 30)
+    s.tick(t)
+    s.on_pose((0.1,) * 6, t, "ok")
+    assert not s.beam_hold
+    stale = MODEL.safety.stale_s
+    assert s.on_pose((0.1,) * 6, t + 0.5 * stale, "held") is None and not s.beam_hold
+    assert s.on_pose((0.1,) * 6, t + stale + 0.01, "held") is True and s.beam_hold
+    assert s.on_pose((0.1,) * 6, t + 1.0, "held") is None and s.beam_hold      # still held
+    assert s.on_pose((0.1,) * 6, t + 1.03, "ok") is False and not s.beam_hold  # measured again
+    # Held poses that stop coming: judged between frames too.
+    s.on_pose((0.1,) * 6, t + 1.06, "held")
+    s.watch(t + 1.03 + 0.5 * stale)
+    assert s.pose_ok and not s.beam_hold
+    assert s.watch(t + 1.03 + stale + 0.01) and s.pose_ok is False and s.beam_hold
+
+
 def test_setpoint_outside_safe_range_refused_and_counted():
     s = sup()
     with pytest.raises(InputError):

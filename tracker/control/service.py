@@ -225,7 +225,7 @@ class ControllerService:
             if before is None:
                 log.info("poses heard: beam-hold also judges the head pose (+-%.2f mm, +-%.2f deg)",
                          self.sup.safety.beam_hold_tolerance_mm, self.sup.safety.beam_hold_tolerance_deg)
-            changed = self.sup.on_pose(values, self.clock())
+            changed = self.sup.on_pose(values, self.clock(), pose.status)
             # The beam message carries the pose verdict: it goes out when that changes too (the
             # first pose after the heights had already lifted the hold changed no flag, and
             # the message said "no pose heard" until the next hold).

@@ -71,8 +71,9 @@ class Supervisor:
       the law holds (no integrator winding up against valves that hear nothing), fault
       "valve"; control resumes with the first tick after commands go out again;
     - beam-hold: |raw height - set-point| > tolerance, a lost reading, a fault, or (when poses
-      are published) a pose beyond the translation/rotation tolerance or a lost or silent pose
-      -> beam hold on; judged on every reading and every pose as it arrives, not only on ticks.
+      are published) a pose beyond the translation/rotation tolerance, a lost pose, or no `ok`
+      pose for stale_s (a silent stream, or one that only holds) -> beam hold on; judged on
+      every reading and every pose as it arrives, not only on ticks.
     """
 
     controller: Controller
@@ -85,6 +86,7 @@ class Supervisor:
     last_height_mm: float | None = None
     pose_ok: bool | None = None         # None: no pose heard yet (the pose rule is off)
     last_pose_s: float | None = None
+    last_pose_ok_s: float | None = None   # when the last `ok` (freshly measured) pose came
     rate: RateCheck = field(default_factory=RateCheck)
     # A caller that looks for staleness every P seconds sets P here, so that the hold comes no
     # later than stale_s after the last good reading (within (stale_s - P, stale_s]).
@@ -138,12 +140,22 @@ class Supervisor:
         self.last_height_mm = height_mm if status != "lost" else None
         return self._judge_beam()
 
-    def on_pose(self, values: tuple | None, now_s: float) -> bool | None:
-        """Feed one pose: (tx, ty, tz mm, roll, pitch, yaw deg), or None when lost; the new
-        beam-hold flag if it changed."""
+    def on_pose(self, values: tuple | None, now_s: float, status: str = "ok") -> bool | None:
+        """Feed one pose: (tx, ty, tz mm, roll, pitch, yaw deg), or None when lost, and its
+        status (ok, held, lost); the new beam-hold flag if it changed.
+
+        A `held` pose repeats the last measured values: it stands for the head only within
+        stale_s of the last `ok` one, as a held height does. (After a 30 deg turn in one
+        frame the tracker holds the pose from before the turn for up to its lost_after_s,
+        1 s by default and unbounded by choice, and those near-zero values kept the beam on.)
+        """
         self.counts["poses"] += 1
         self.last_pose_s = now_s
+        if status == "ok":
+            self.last_pose_ok_s = now_s
         ok = values is not None and all(v is not None and math.isfinite(v) for v in values)
+        if ok and status != "ok":
+            ok = self.last_pose_ok_s is not None and now_s - self.last_pose_ok_s <= self.safety.stale_s
         if ok:
             ok = (max(abs(v) for v in values[:3]) <= self.safety.beam_hold_tolerance_mm
                   and max(abs(v) for v in values[3:]) <= self.safety.beam_hold_tolerance_deg)
@@ -163,9 +175,9 @@ class Supervisor:
     def watch(self, now_s: float) -> bool:
         """Between ticks: True when a fault is due now that the last tick did not see (stale
         heights, a silent pose stream), so the caller should tick at once."""
-        if self.pose_ok is not None and self.last_pose_s is not None \
-                and now_s - self.last_pose_s > self.safety.stale_s and self.pose_ok:
-            self.pose_ok = False     # poses stopped: as good as lost
+        last = self.last_pose_ok_s if self.last_pose_ok_s is not None else self.last_pose_s
+        if self.pose_ok and last is not None and now_s - last > self.safety.stale_s:
+            self.pose_ok = False     # no pose measured for stale_s (silent or held): as good as lost
             # The tick this asks for publishes the change (it judged the beam again, saw no
             # change and left the message to the 1 s repeat: 0.8 s late).
             self._beam_pending = self._judge_beam() is not None or self._beam_pending
