@@ -111,6 +111,38 @@ def test_a_reference_from_another_camera_is_refused(tmp_path, files):
     assert "another camera" in line and "intrinsics" in line
 
 
+def test_the_camera_serial_is_found_where_the_sources_keep_it():
+    assert reference.camera_id({"device": {"name": "D435", "serial": "81432A"}}) == "81432A"
+    assert reference.camera_id({"serial": "X1", "device": {"serial": "Y"}}) == "X1"
+    # OpenNI2's URI names a USB port, not a camera.
+    assert reference.camera_id({"device": {"uri": "1d27/0601@1/5"}}) is None
+    assert reference.camera_id({"device": "synthetic"}) is None and reference.camera_id(None) is None
+
+
+@pytest.mark.timeout(180)
+def test_a_reference_from_a_camera_with_another_serial_is_refused(tmp_path, files):
+    """The serial sits in the source's `device` table (RealSense, and recordings of it); the
+    check read only the top level, so it never fired."""
+    def copy(name, serial):
+        out = tmp_path / name
+        with RecordingReader(files["still"]) as r:
+            hd = r.header
+            with RecordingWriter(out, hd.intrinsics, table_plane=hd.table_plane,
+                                 meta={"device": {"name": "test camera", "serial": serial}}) as w:
+                for f in r.frames():
+                    w.append(f.depth_mm, f.t_s)
+        return out
+    a, b = copy("a.npz", "81432A"), copy("b.npz", "81432B")
+    proc = run_cli("reference", "--source", str(a), "--out", "ref-a.npz", "--seconds", "0.2", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    assert reference.load(tmp_path / "ref-a.npz").camera_id == "81432A"
+    line = one_error_line(run_cli("--source", str(b), "--reference", "ref-a.npz", "--no-zenoh",
+                                  "--fast", cwd=tmp_path))
+    assert "another camera" in line and "81432A" in line and "81432B" in line
+    proc = run_cli("--source", str(a), "--reference", "ref-a.npz", "--no-zenoh", "--fast", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+
+
 @pytest.mark.timeout(120)
 def test_a_reference_taken_under_another_calibration_is_refused(tmp_path, files):
     # The same camera, but the table plane 2 deg off: poses would be in another frame.

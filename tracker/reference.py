@@ -62,12 +62,18 @@ class Reference:
 
 
 def camera_id(meta: dict | None) -> str | None:
-    """The camera's identity in a source's meta: its serial number, else its URI."""
+    """The camera's identity in a source's meta: its serial number (at the top, or in its
+    `device` table, where the RealSense source and recordings of it keep it), else a top-level
+    URI. (OpenNI2's device URI names a USB port, not a camera: not an identity.)"""
     meta = meta or {}
-    for key in ("serial", "device_serial", "uri"):
-        v = meta.get(key)
-        if isinstance(v, str) and v:
-            return v
+    device = meta.get("device")
+    for table, keys in ((meta, ("serial", "device_serial")),
+                        (device if isinstance(device, dict) else {}, ("serial", "device_serial")),
+                        (meta, ("uri",))):
+        for key in keys:
+            v = table.get(key)
+            if isinstance(v, (str, int)) and not isinstance(v, bool) and str(v):
+                return str(v)
     return None
 
 
