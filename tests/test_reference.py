@@ -74,7 +74,15 @@ def test_a_broken_reference_is_refused_with_one_line(tmp_path, files):
         "empty face": _rewrite(files["ref"], tmp_path / "empty.npz",
                                depth_mm=np.zeros((480, 640), np.float32)),
         "shape": _rewrite(files["ref"], tmp_path / "shape.npz", depth_mm=np.zeros((10, 10), np.float32)),
+        # the face in metres (every pose was then lost, with no reason given), or far away
+        "metres": _rewrite(files["ref"], tmp_path / "metres.npz",
+                           depth_mm=np.nan_to_num(reference.load(files["ref"]).surface.depth_mm).astype(np.float32) / 1000),
+        "elsewhere": _rewrite(files["ref"], tmp_path / "elsewhere.npz",
+                              tip_camera_mm=np.array([0.0, 0.0, 900.0])),
     }
+    text = tmp_path / "text.npz"
+    text.write_text("a text file\n")
+    bad["text"] = text
     with zipfile.ZipFile(tmp_path / "npz-of-nothing.npz", "w"):
         pass
     bad["no members"] = tmp_path / "npz-of-nothing.npz"

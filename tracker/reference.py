@@ -174,6 +174,13 @@ def load(path: str | os.PathLike) -> Reference:
     if not p.is_file():
         raise BadReference(f"{p}: no such reference file")
     try:
+        with open(p, "rb") as f:
+            magic = f.read(4)
+    except OSError as exc:
+        raise _broken(p, f"cannot be read ({exc.strerror or exc})") from None
+    if magic not in (b"PK\x03\x04", b"PK\x05\x06"):   # (numpy takes any other file for a pickle)
+        raise _broken(p, "not an .npz file (a reference is one: `tracker reference --out`)")
+    try:
         with np.load(p, allow_pickle=False) as z:
             data = {name: z[name] for name in z.files}
     except (OSError, ValueError, zipfile.BadZipFile, EOFError) as exc:
@@ -220,6 +227,17 @@ def load(path: str | os.PathLike) -> Reference:
         raise _broken(p, "noise_mm must be positive and n_frames at least 1")
     if np.any(depth < 0) or np.count_nonzero(depth > 0) < MIN_FACE_PX:
         raise _broken(p, f"the face surface holds fewer than {MIN_FACE_PX} pixels")
+    # The surface must be where its nose tip is, in mm: a depth in metres (or any other
+    # unit) was taken, and then every pose was lost with no reason given.
+    iu, iv = int(round(fx * tip[0] / tip[2] + cx)), int(round(fy * tip[1] / tip[2] + cy))
+    if not (0 <= iu < w and 0 <= iv < h):
+        raise _broken(p, "the nose tip (tip_camera_mm) lies outside the image")
+    near = depth[max(0, iv - 10):iv + 11, max(0, iu - 10):iu + 11]
+    near = near[near > 0]
+    if near.size == 0 or abs(float(np.median(near)) - tip[2]) > 30.0:
+        seen = f"{float(np.median(near)):.4g} mm" if near.size else "no surface"
+        raise _broken(p, f"the face surface at the nose tip ({seen}) is not at the tip's depth "
+                         f"({tip[2]:.1f} mm): is depth_mm in millimetres, and tip_camera_mm its tip?")
     try:
         meta = json.loads(str(data["meta"]))
         if not isinstance(meta, dict):
