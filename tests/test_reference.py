@@ -119,6 +119,40 @@ def test_a_reference_from_another_camera_is_refused(tmp_path, files):
     assert "another camera" in line and "intrinsics" in line
 
 
+@pytest.mark.timeout(180)
+def test_the_capture_window_starts_with_the_face(tmp_path, files):
+    """A face that came into view late gave a one-frame reference (the window ran from the
+    source's first frame), with no stillness check; too few face frames are now refused."""
+    late = tmp_path / "late.npz"
+    with RecordingReader(files["still"]) as r:
+        hd = r.header
+        frames = list(r.frames())
+    with RecordingWriter(late, hd.intrinsics, table_plane=hd.table_plane) as w:
+        for i in range(24):   # 0.8 s with nothing in view, then the 10 frames of the still head
+            f = frames[max(0, i - 14)]
+            w.append(f.depth_mm if i >= 14 else np.zeros_like(f.depth_mm), i / 30.0)
+    proc = run_cli("reference", "--source", str(late), "--out", "r.npz", "--seconds", "0.2", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    ref = reference.load(tmp_path / "r.npz")
+    assert ref.n_frames >= 5 and ref.t_first_s >= 14 / 30.0 - 1e-9
+    # A source that ends with only two face frames: refused, not taken.
+    short = tmp_path / "short.npz"
+    with RecordingWriter(short, hd.intrinsics, table_plane=hd.table_plane) as w:
+        for i in range(6):
+            w.append(frames[0].depth_mm if i >= 4 else np.zeros_like(frames[0].depth_mm), i / 30.0)
+    line = one_error_line(run_cli("reference", "--source", str(short), "--out", "s.npz",
+                                  "--seconds", "1", cwd=tmp_path))
+    assert "only 2 frames with the face" in line and not (tmp_path / "s.npz").exists()
+    # No face at all for 3 s: said once while waiting (a live camera waits for one), then refused.
+    empty = tmp_path / "empty.npz"
+    with RecordingWriter(empty, hd.intrinsics, table_plane=hd.table_plane) as w:
+        for i in range(90):
+            w.append(np.zeros_like(frames[0].depth_mm), i / 30.0)
+    proc = run_cli("reference", "--source", str(empty), "--out", "e.npz", cwd=tmp_path)
+    assert proc.returncode == 2 and proc.stderr.count("no face in view yet") == 1, proc.stderr
+    assert "no face was found" in proc.stderr.splitlines()[-1]
+
+
 def test_the_camera_serial_is_found_where_the_sources_keep_it():
     assert reference.camera_id({"device": {"name": "D435", "serial": "81432A"}}) == "81432A"
     assert reference.camera_id({"serial": "X1", "device": {"serial": "Y"}}) == "X1"

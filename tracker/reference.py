@@ -77,30 +77,47 @@ def camera_id(meta: dict | None) -> str | None:
     return None
 
 
+MIN_CAPTURE_FRAMES = 3   # the fewest face frames a capture takes (the stillness check needs them)
+
+
 def capture(frames: Iterable[Frame], tracker, seconds: float, source_name: str = "",
-            camera: str | None = None, on_frame=None) -> Reference:
-    """Average the face over the first `seconds` of `frames` (tracked by `tracker`, a
-    HeightTracker: its tip gives the face ROI). Only frames with an `ok` reading count."""
+            camera: str | None = None, on_frame=None, say=None) -> Reference:
+    """Average the face over `seconds` of `frames` from the first one with the face (tracked
+    by `tracker`, a HeightTracker: its tip gives the face ROI). Only frames with an `ok`
+    reading count. `say(text)` is told once when no face has been seen for a while.
+
+    (The window used to start at the source's first frame, face or not: a face that came
+    into view late gave a one-frame reference, with no stillness check.)"""
     depths: list[np.ndarray] = []
     tips: list[tuple[float, float]] = []
     truths: list[np.ndarray] = []
-    t_first = t_last = None
+    t_start = t_first = t_last = None
+    waited = False
     for frame in frames:
-        if t_first is None:
-            t_first = frame.t_s
-        if frame.t_s - t_first >= seconds and depths:
+        if t_start is None:
+            t_start = frame.t_s
+        if t_first is not None and frame.t_s - t_first >= seconds:
             break
         reading = tracker.process(frame)
         if on_frame is not None:
             on_frame(frame, reading)
         if reading.status == "ok" and tracker.debug.tip_uv is not None:
+            if t_first is None:
+                t_first = frame.t_s
             depths.append(frame.depth_mm.copy())
             tips.append(tracker.debug.tip_uv)
             t_last = frame.t_s
             if getattr(frame, "truth_camera_from_head", None) is not None:
                 truths.append(np.asarray(frame.truth_camera_from_head, dtype=np.float64))
+        elif t_first is None and not waited and say is not None and frame.t_s - t_start >= 2.0:
+            waited = True
+            say("no face in view yet: the capture starts when one is (Ctrl-C stops)")
     if not depths:
-        raise InputError("no face was found in the capture window: nothing to take as reference")
+        raise InputError("no face was found in the frames: nothing to take as reference")
+    if len(depths) < MIN_CAPTURE_FRAMES:
+        raise InputError(f"only {len(depths)} frames with the face before the source ended: a "
+                         f"reference needs at least {MIN_CAPTURE_FRAMES} (to check that the head "
+                         "was still)")
     return from_frames(depths, tips, tracker.k, tracker.calibration, source_name, camera,
                        float(t_first), float(t_last), truths if len(truths) == len(depths) else None)
 
@@ -308,10 +325,21 @@ def run(args: argparse.Namespace) -> int:
         raise InputError(f"--out {out}: a reference's name must end in .npz")
     check_outputs({"--out": out}, {"--source": args.source, "--calib": args.calib})
     install_sigterm()
-    with open_source(args.source, **source_options(args)) as source:
-        frames: Iterator[Frame] = iter(source.frames())
-        tracker, frames = open_tracker(args, source, frames)
-        ref = capture(frames, tracker, args.seconds, args.source, camera_id(source.meta))
+
+    def say(text: str) -> None:
+        if not args.quiet:
+            print(f"tracker reference: {text}", file=sys.stderr, flush=True)
+    try:
+        with open_source(args.source, **source_options(args)) as source:
+            frames: Iterator[Frame] = iter(source.frames())
+            tracker, frames = open_tracker(args, source, frames)
+            ref = capture(frames, tracker, args.seconds, args.source, camera_id(source.meta),
+                          say=say)
+    except KeyboardInterrupt:
+        # A clean stop (spec/cli.md), but one that must not pass for a capture.
+        print(f"tracker reference: stopped before the capture was complete: {out} was not written",
+              file=sys.stderr, flush=True)
+        return 0
     save(out, ref)
     if not args.quiet:
         s = ref.surface
