@@ -153,6 +153,19 @@ def test_the_capture_window_starts_with_the_face(tmp_path, files):
     assert "no face was found" in proc.stderr.splitlines()[-1]
 
 
+@pytest.mark.timeout(180)
+def test_a_head_that_slides_during_the_capture_is_refused(tmp_path):
+    """A head sliding 6.9 mm during a 1 s capture kept the face's per-pixel spread within the
+    noise check and was taken as the reference."""
+    proc = run_cli("synth", "--out", "slide.npz", "--seconds", "1.2", "--motion", "slide",
+                   "--quiet", "--no-rgb", cwd=tmp_path)
+    assert proc.returncode == 0, proc.stderr
+    line = one_error_line(run_cli("reference", "--source", "slide.npz", "--out", "r.npz",
+                                  "--seconds", "1", cwd=tmp_path))
+    assert "the head moved" in line and "keep the head still" in line
+    assert not (tmp_path / "r.npz").exists()
+
+
 def test_the_camera_serial_is_found_where_the_sources_keep_it():
     assert reference.camera_id({"device": {"name": "D435", "serial": "81432A"}}) == "81432A"
     assert reference.camera_id({"serial": "X1", "device": {"serial": "Y"}}) == "X1"

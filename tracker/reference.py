@@ -77,7 +77,14 @@ def camera_id(meta: dict | None) -> str | None:
     return None
 
 
-MIN_CAPTURE_FRAMES = 3   # the fewest face frames a capture takes (the stillness check needs them)
+# The fewest face frames a capture takes (the stillness check needs them) when the source also
+# gave frames without the face; a file of one or two frames, each with the face, is taken
+# whole (a single-frame reference, as the relative-rotation check uses).
+MIN_CAPTURE_FRAMES = 3
+# The followed nose tip may move this far between the first and the last third of a capture
+# (a still head's moves 0.1-0.9 mm as its track settles, at 0.7-0.9 m): a head sliding
+# 6.9 mm/s kept the face's per-pixel spread within the noise check and was taken.
+MAX_CAPTURE_MOVE_MM = 2.0
 
 
 def capture(frames: Iterable[Frame], tracker, seconds: float, source_name: str = "",
@@ -90,8 +97,11 @@ def capture(frames: Iterable[Frame], tracker, seconds: float, source_name: str =
     into view late gave a one-frame reference, with no stillness check.)"""
     depths: list[np.ndarray] = []
     tips: list[tuple[float, float]] = []
+    tips_mm: list[tuple[float, float, float]] = []   # the followed tip, camera frame
     truths: list[np.ndarray] = []
     t_start = t_first = t_last = None
+    faceless = 0   # frames without the face
+    k = tracker.k
     waited = False
     for frame in frames:
         if t_start is None:
@@ -106,18 +116,29 @@ def capture(frames: Iterable[Frame], tracker, seconds: float, source_name: str =
                 t_first = frame.t_s
             depths.append(frame.depth_mm.copy())
             tips.append(tracker.debug.tip_uv)
+            u, v = tracker.debug.tip_uv
+            z = reading.z_mm
+            tips_mm.append((z * (u - k.cx) / k.fx, z * (v - k.cy) / k.fy, z))
             t_last = frame.t_s
             if getattr(frame, "truth_camera_from_head", None) is not None:
                 truths.append(np.asarray(frame.truth_camera_from_head, dtype=np.float64))
-        elif t_first is None and not waited and say is not None and frame.t_s - t_start >= 2.0:
-            waited = True
-            say("no face in view yet: the capture starts when one is (Ctrl-C stops)")
+        else:
+            faceless += 1
+            if t_first is None and not waited and say is not None and frame.t_s - t_start >= 2.0:
+                waited = True
+                say("no face in view yet: the capture starts when one is (Ctrl-C stops)")
     if not depths:
         raise InputError("no face was found in the frames: nothing to take as reference")
-    if len(depths) < MIN_CAPTURE_FRAMES:
+    if len(depths) < MIN_CAPTURE_FRAMES and faceless:
         raise InputError(f"only {len(depths)} frames with the face before the source ended: a "
                          f"reference needs at least {MIN_CAPTURE_FRAMES} (to check that the head "
                          "was still)")
+    third = max(1, len(tips_mm) // 3)
+    moved = float(np.linalg.norm(np.mean(tips_mm[:third], 0) - np.mean(tips_mm[-third:], 0)))
+    if moved > MAX_CAPTURE_MOVE_MM:
+        raise InputError(f"cannot take a reference: the head moved {moved:.1f} mm during the "
+                         f"capture (its nose tip, the first third of the frames against the last; "
+                         f"at most {MAX_CAPTURE_MOVE_MM:g}); keep the head still or shorten --seconds")
     return from_frames(depths, tips, tracker.k, tracker.calibration, source_name, camera,
                        float(t_first), float(t_last), truths if len(truths) == len(depths) else None)
 
