@@ -14,7 +14,7 @@ import numpy as np
 from .calibration import Calibration
 from .errors import InputError
 from .recording import Frame, Intrinsics
-from .reference import DEFAULT_SECONDS, Reference, from_frames, load
+from .reference import DEFAULT_SECONDS, Reference, check_tip_still, from_frames, load, tip_mm
 from .transport.fanout import LIVE_MAILBOX, FanOut
 from .transport.messages import Pose, encode_pose_json, encode_pose_udp
 from .vision.pose import PoseConfig, PoseResult, PoseTracker
@@ -175,13 +175,14 @@ class PoseOutput:
     def _capture_step(self, frame: Frame, m) -> None:
         if self._capture_requested.is_set() and self._capturing is None:
             self._capture_requested.clear()
-            self._capturing = {"t0": frame.t_s, "depths": [], "tips": [], "truths": []}
+            self._capturing = {"t0": frame.t_s, "depths": [], "tips": [], "tips_mm": [], "truths": []}
         c = self._capturing
         if c is None:
             return
         if m.status == "ok" and m.tip_uv is not None:
             c["depths"].append(frame.depth_mm.copy())
             c["tips"].append(m.tip_uv)
+            c["tips_mm"].append(tip_mm(self.k, m.tip_uv, m.z_mm))
             c["t1"] = frame.t_s
             if getattr(frame, "truth_camera_from_head", None) is not None:
                 c["truths"].append(np.asarray(frame.truth_camera_from_head))
@@ -192,6 +193,7 @@ class PoseOutput:
             self._log("reference capture: no face in the capture window; the reference is unchanged")
             return
         try:
+            check_tip_still(c["tips_mm"])
             ref = from_frames(c["depths"], c["tips"], self.k, self.calibration, self.source_name,
                               None, c["t0"], c["t1"],
                               c["truths"] if len(c["truths"]) == len(c["depths"]) else None)

@@ -116,9 +116,7 @@ def capture(frames: Iterable[Frame], tracker, seconds: float, source_name: str =
                 t_first = frame.t_s
             depths.append(frame.depth_mm.copy())
             tips.append(tracker.debug.tip_uv)
-            u, v = tracker.debug.tip_uv
-            z = reading.z_mm
-            tips_mm.append((z * (u - k.cx) / k.fx, z * (v - k.cy) / k.fy, z))
+            tips_mm.append(tip_mm(k, tracker.debug.tip_uv, reading.z_mm))
             t_last = frame.t_s
             if getattr(frame, "truth_camera_from_head", None) is not None:
                 truths.append(np.asarray(frame.truth_camera_from_head, dtype=np.float64))
@@ -133,14 +131,27 @@ def capture(frames: Iterable[Frame], tracker, seconds: float, source_name: str =
         raise InputError(f"only {len(depths)} frames with the face before the source ended: a "
                          f"reference needs at least {MIN_CAPTURE_FRAMES} (to check that the head "
                          "was still)")
+    check_tip_still(tips_mm)
+    return from_frames(depths, tips, tracker.k, tracker.calibration, source_name, camera,
+                       float(t_first), float(t_last), truths if len(truths) == len(depths) else None)
+
+
+def tip_mm(k: Intrinsics, uv: tuple[float, float], z_mm: float) -> tuple[float, float, float]:
+    """The camera-frame point (mm) of pixel `uv` at depth `z_mm`."""
+    return (z_mm * (uv[0] - k.cx) / k.fx, z_mm * (uv[1] - k.cy) / k.fy, z_mm)
+
+
+def check_tip_still(tips_mm: list[tuple[float, float, float]]) -> None:
+    """InputError when the followed nose tip moved more than MAX_CAPTURE_MOVE_MM between the
+    first and the last third of a capture's frames."""
+    if len(tips_mm) < 2:
+        return
     third = max(1, len(tips_mm) // 3)
     moved = float(np.linalg.norm(np.mean(tips_mm[:third], 0) - np.mean(tips_mm[-third:], 0)))
     if moved > MAX_CAPTURE_MOVE_MM:
         raise InputError(f"cannot take a reference: the head moved {moved:.1f} mm during the "
                          f"capture (its nose tip, the first third of the frames against the last; "
                          f"at most {MAX_CAPTURE_MOVE_MM:g}); keep the head still or shorten --seconds")
-    return from_frames(depths, tips, tracker.k, tracker.calibration, source_name, camera,
-                       float(t_first), float(t_last), truths if len(truths) == len(depths) else None)
 
 
 def from_frames(depths: list[np.ndarray], tips: list[tuple[float, float]], k: Intrinsics,
