@@ -87,6 +87,13 @@ def test_reference_then_playback_reports_the_pose_in_the_csv(tmp_path, recording
     assert "pose ok / held / lost 40 / 0 / 0 of 40" in ev.stdout, ev.stdout
     sigma = next(line for line in ev.stdout.splitlines() if line.startswith("  sigma"))
     assert all(float(v) < 0.3 for v in sigma.split()[1:]), ev.stdout
+    # A reference window longer than the recording: the pose section was dropped without a
+    # word; now the reason is said (and in --json).
+    ev = run_cli("evaluate", str(recordings["still"]), "--reference-seconds", "100", "--no-plot",
+                 "--json", "e.json", cwd=tmp_path, timeout=150)
+    assert ev.returncode == 0, ev.stderr
+    assert "pose                 not scored: the recording ended within its reference window" in ev.stdout
+    assert "reference window" in json.loads((tmp_path / "e.json").read_text())["pose_unscored"]
 
 
 @pytest.mark.slow

@@ -137,7 +137,8 @@ def evaluate(path: str, args: argparse.Namespace) -> tuple[Evaluation, dict]:
                     float(np.percentile(cpu_a, 99)))
     series = {"t_s": t_a, "measured_mm": m_a, "truth_mm": tr_a, "status": st, "acquired": acq,
               "process_ms": dt_a, "cpu_ms": cpu_a,
-              "tracked": tracked, "pose": poses.figures() if poses is not None else None}
+              "tracked": tracked, "pose": poses.figures() if poses is not None else None,
+              "pose_unscored": poses.unscored() if poses is not None else None}
     return ev, series
 
 
@@ -202,6 +203,9 @@ def run(args: argparse.Namespace) -> int:
     print("\n".join(ev.lines()))
     if series["pose"] is not None:
         print("\n".join(series["pose"].lines()))
+    elif series["pose_unscored"]:
+        # The recording has the truth, so poses were expected: say why there are none.
+        print(f"pose                 not scored: {series['pose_unscored']}")
     if out:
         plot(series, ev, out, Path(args.recording).name)
         print(f"plot                 {out}")
@@ -209,6 +213,8 @@ def run(args: argparse.Namespace) -> int:
         figures = asdict(ev)
         if series["pose"] is not None:
             figures["pose"] = asdict(series["pose"])
+        elif series["pose_unscored"]:
+            figures["pose_unscored"] = series["pose_unscored"]
         try:
             Path(args.json).write_text(json.dumps(figures, indent=2) + "\n")
         except OSError as exc:

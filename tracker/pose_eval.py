@@ -123,6 +123,16 @@ class PoseEvaluation:
         self.reference = ref
         self.tracker = PoseTracker(ref.surface, self.cfg)
 
+    def unscored(self) -> str | None:
+        """Why no pose could be scored (no reference came about), else None."""
+        if self.tracker is not None:
+            return None
+        if not self._cap:
+            return "no frame of the recording had the face, so no reference could be taken"
+        return (f"the recording ended within its reference window (--reference-seconds "
+                f"{self.capture_seconds:g}; {len(self._cap)} face frames): give a shorter one, "
+                "or --reference FILE")
+
     def figures(self) -> PoseFigures | None:
         if self.tracker is None:
             return None
