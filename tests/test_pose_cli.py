@@ -199,6 +199,40 @@ def test_a_sample_on_the_capture_key_takes_a_reference_live(tmp_path, recordings
     assert pose_msgs and min(m["seq"] for m in pose_msgs) >= first_ok
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_a_live_capture_of_a_sliding_head_is_refused(tmp_path):
+    """The live capture on request takes the same stillness checks as `tracker reference`: a
+    head sliding 7.5 mm/s (its nose tip 4 mm further in the last third of the window than in
+    the first) is refused, and the reference stays as it was (none: no pose goes out)."""
+    poses = [HeadPose(slide_mm=0.25 * i) for i in range(75)]
+    rec = write_pose_recording(tmp_path / "slide.npz", poses, seed=8)
+    endpoint = f"tcp/127.0.0.1:{free_port()}"
+    tracker = subprocess.Popen(
+        [sys.executable, "-m", "tracker", "--source", str(rec), "--pose-csv", "pose.csv",
+         "--zenoh-endpoint", endpoint, "--capture-seconds", "0.8"],
+        cwd=tmp_path, env={"PYTHONPATH": str(REPO), "PATH": os.environ.get("PATH", "/usr/bin:/bin")},
+        stderr=subprocess.PIPE, text=True)
+    session = zenoh_io.open_session(zenoh_io.make_config(None, connect=endpoint))
+    heights = []
+    hsub = zenoh_io.JsonSubscriber(session, "rt/head/height", heights.append)
+    pub = zenoh_io.JsonPublisher(session, "rt/head/reference/capture")
+    try:
+        deadline = time.monotonic() + 60
+        while not heights and time.monotonic() < deadline and tracker.poll() is None:
+            time.sleep(0.02)
+        assert heights, "the tracker never published"
+        pub.put({"note": "set-up done"})
+        _, err = tracker.communicate(timeout=120)
+        assert tracker.returncode == 0, err
+    finally:
+        pub.close()
+        hsub.close()
+        session.close()
+    assert err.count("reference capture refused: cannot take a reference: the head moved") == 1, err
+    assert {r["status"] for r in rows(tmp_path / "pose.csv")} == {"lost"}
+
+
 @pytest.mark.timeout(180)
 def test_the_rerun_view_shows_reference_live_face_residuals_and_six_series(tmp_path, recordings):
     from .test_rerun import rrd_rows
