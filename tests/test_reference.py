@@ -70,6 +70,7 @@ def test_a_broken_reference_is_refused_with_one_line(tmp_path, files):
         "truncated": truncated,
         "missing": _rewrite(files["ref"], tmp_path / "missing.npz", depth_mm=None),
         "format": _rewrite(files["ref"], tmp_path / "format.npz", format=np.array("something")),
+        "version as text": _rewrite(files["ref"], tmp_path / "version.npz", format_version=np.array("1")),
         "nan": _rewrite(files["ref"], tmp_path / "nan.npz", tip_camera_mm=np.array([0.0, np.nan, 400.0])),
         "empty face": _rewrite(files["ref"], tmp_path / "empty.npz",
                                depth_mm=np.zeros((480, 640), np.float32)),

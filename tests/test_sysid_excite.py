@@ -79,6 +79,27 @@ def _free_port(kind: int) -> int:
         return s.getsockname()[1]
 
 
+def _excite_with_heights(work, *excite_args: str, cwd: Path) -> subprocess.CompletedProcess:
+    """`tracker sysid excite` with heights on Zenoh key test/sysid/height: `work(pub, stop)`
+    publishes them on a thread (a camera, a board) until `stop` is set."""
+    from tracker.transport import zenoh_io
+
+    endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
+    session = zenoh_io.open_session(zenoh_io.make_config(listen=endpoint))
+    pub = zenoh_io.ZenohPublisher(session, "test/sysid/height")
+    stop = threading.Event()
+    worker = threading.Thread(target=work, args=(pub, stop), daemon=True)
+    worker.start()
+    try:
+        return tracker("sysid", "excite", *excite_args, "--zenoh-endpoint", endpoint,
+                       "--key", "test/sysid/height", cwd=cwd, timeout=60)
+    finally:
+        stop.set()
+        worker.join(timeout=5)
+        pub.close()
+        session.close()
+
+
 @pytest.mark.timeout(120)
 def test_excite_drives_a_udp_board_and_records_zenoh_heights(tmp_path):
     """A stand-in valve board on a loopback UDP socket drives the twin; the twin's height goes
@@ -86,22 +107,17 @@ def test_excite_drives_a_udp_board_and_records_zenoh_heights(tmp_path):
     from tracker.control.params import load_model
     from tracker.control.plant import PlantTwin
     from tracker.control.valves import SimValve, decode_valve
-    from tracker.transport import zenoh_io
     from tracker.transport.messages import Reading
 
     board = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     board.bind(("127.0.0.1", 0))
     board.settimeout(0.01)
     board_port = board.getsockname()[1]
-    endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-    session = zenoh_io.open_session(zenoh_io.make_config(listen=endpoint))
-    pub = zenoh_io.ZenohPublisher(session, "test/sysid/height")
     valve = SimValve(PlantTwin.from_model(load_model()))
     received: list[tuple[float, float]] = []   # (monotonic time, u) per datagram
     published: list[tuple[float, float]] = []  # (monotonic time, height)
-    stop = threading.Event()
 
-    def board_and_camera() -> None:
+    def board_and_camera(pub, stop) -> None:
         seq, next_frame = 0, time.monotonic()
         while not stop.is_set():
             try:
@@ -119,18 +135,12 @@ def test_excite_drives_a_udp_board_and_records_zenoh_heights(tmp_path):
                 seq += 1
                 next_frame += 1 / 30
 
-    worker = threading.Thread(target=board_and_camera, daemon=True)
-    worker.start()
     try:
-        r = tracker("sysid", "excite", "--valve", f"udp:127.0.0.1:{board_port}", "--seconds", "4",
-                    "--zenoh-endpoint", endpoint, "--key", "test/sysid/height", "--u-low", "50",
-                    "--u-high", "200", "--period-min-s", "2", "--period-max-s", "3",
-                    "--out", "rig.npz", cwd=tmp_path, timeout=60)
+        r = _excite_with_heights(board_and_camera, "--valve", f"udp:127.0.0.1:{board_port}",
+                                 "--seconds", "4", "--u-low", "50", "--u-high", "200",
+                                 "--period-min-s", "2", "--period-max-s", "3", "--out", "rig.npz",
+                                 cwd=tmp_path)
     finally:
-        stop.set()
-        worker.join(timeout=5)
-        pub.close()
-        session.close()
         board.close()
     assert r.returncode == 0, r.stderr
     with np.load(tmp_path / "rig.npz") as z:
@@ -160,31 +170,16 @@ def test_a_valve_board_no_command_reaches_ends_the_experiment_keeping_what_was_r
     """Every send to the board fails (a broadcast address, as with no route to it): excite went
     on for the whole experiment and wrote heights that answered no input, exit 0. It now stops
     after 1 s of failed sends with one failure line, exit 1, and writes what it recorded."""
-    from tracker.transport import zenoh_io
     from tracker.transport.messages import Reading
 
-    endpoint = f"tcp/127.0.0.1:{_free_port(socket.SOCK_STREAM)}"
-    session = zenoh_io.open_session(zenoh_io.make_config(listen=endpoint))
-    pub = zenoh_io.ZenohPublisher(session, "test/sysid/height")
-    stop = threading.Event()
-
-    def camera() -> None:
+    def camera(pub, stop) -> None:
         seq = 0
         while not stop.wait(1 / 30):
             pub.publish(Reading(seq, time.time(), 250.0, "ok", 450.0))
             seq += 1
 
-    worker = threading.Thread(target=camera, daemon=True)
-    worker.start()
-    try:
-        r = tracker("sysid", "excite", "--valve", "udp:127.255.255.255:9", "--seconds", "60",
-                    "--zenoh-endpoint", endpoint, "--key", "test/sysid/height",
-                    "--out", "rig.npz", cwd=tmp_path, timeout=60)
-    finally:
-        stop.set()
-        worker.join(timeout=5)
-        pub.close()
-        session.close()
+    r = _excite_with_heights(camera, "--valve", "udp:127.255.255.255:9", "--seconds", "60",
+                             "--out", "rig.npz", cwd=tmp_path)
     assert r.returncode == 1, r.stderr
     lines = [ln for ln in r.stderr.splitlines() if "failure:" in ln]
     assert len(lines) == 1 and "127.255.255.255:9 have failed for 1 s" in lines[0], r.stderr

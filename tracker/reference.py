@@ -244,7 +244,8 @@ def load(path: str | os.PathLike) -> Reference:
         raise _broken(p, f"missing {', '.join(missing)}")
     if str(data["format"]) != FORMAT:
         raise _broken(p, f"format is {str(data['format'])!r}, not {FORMAT!r}")
-    if data["format_version"].shape != () or int(data["format_version"]) != FORMAT_VERSION:
+    if data["format_version"].shape != () or data["format_version"].dtype.kind not in "iu" \
+            or int(data["format_version"]) != FORMAT_VERSION:
         raise _broken(p, f"format_version {data['format_version']!r}, expected {FORMAT_VERSION}")
 
     def arr(name: str, shape: tuple | None, kind: str = "f") -> np.ndarray:
