@@ -153,16 +153,14 @@ def test_poses_reach_a_zenoh_subscriber_and_a_udp_socket(tmp_path, recordings):
                                    [float(row[a]) for a in (*AXES, "rms_mm")], atol=1e-9)
 
 
-@pytest.mark.slow
-@pytest.mark.timeout(180)
-def test_a_sample_on_the_capture_key_takes_a_reference_live(tmp_path, recordings):
-    # 3 s of a head at rest, then lifted 4 mm; no --reference: poses start with the capture.
-    poses = [HeadPose()] * 45 + [HeadPose(lift_mm=4.0)] * 45
-    rec = write_pose_recording(tmp_path / "live.npz", poses, seed=8)
+def _capture_live(tmp_path, rec, capture_seconds: str) -> tuple[str, list, int]:
+    """Play `rec` in real time with --pose-csv and no reference, send one sample on
+    rt/head/reference/capture once the first height is heard, and wait for the end: the
+    tracker's stderr, the poses heard on rt/head/pose, and how many came before the sample."""
     endpoint = f"tcp/127.0.0.1:{free_port()}"
     tracker = subprocess.Popen(
         [sys.executable, "-m", "tracker", "--source", str(rec), "--pose-csv", "pose.csv",
-         "--zenoh-endpoint", endpoint, "--capture-seconds", "0.3"],
+         "--zenoh-endpoint", endpoint, "--capture-seconds", capture_seconds],
         cwd=tmp_path, env={"PYTHONPATH": str(REPO), "PATH": os.environ.get("PATH", "/usr/bin:/bin")},
         stderr=subprocess.PIPE, text=True)
     session = zenoh_io.open_session(zenoh_io.make_config(None, connect=endpoint))
@@ -175,15 +173,29 @@ def test_a_sample_on_the_capture_key_takes_a_reference_live(tmp_path, recordings
         while not heights and time.monotonic() < deadline and tracker.poll() is None:
             time.sleep(0.02)
         assert heights, "the tracker never published"
-        assert not pose_msgs          # no reference yet: no pose goes out
+        before = len(pose_msgs)
         pub.put({"note": "set-up done"})
         _, err = tracker.communicate(timeout=120)
         assert tracker.returncode == 0, err
     finally:
+        if tracker.poll() is None:
+            tracker.kill()
+            tracker.communicate()
         pub.close()
         hsub.close()
         psub.close()
         session.close()
+    return err, pose_msgs, before
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(180)
+def test_a_sample_on_the_capture_key_takes_a_reference_live(tmp_path, recordings):
+    # 3 s of a head at rest, then lifted 4 mm; no --reference: poses start with the capture.
+    poses = [HeadPose()] * 45 + [HeadPose(lift_mm=4.0)] * 45
+    rec = write_pose_recording(tmp_path / "live.npz", poses, seed=8)
+    err, pose_msgs, before = _capture_live(tmp_path, rec, "0.3")
+    assert before == 0          # no reference yet: no pose goes out
     assert err.count("reference captured live") == 1, err
     table = rows(tmp_path / "pose.csv")
     assert len(table) == 90
@@ -207,30 +219,9 @@ def test_a_live_capture_of_a_sliding_head_is_refused(tmp_path):
     the first) is refused, and the reference stays as it was (none: no pose goes out)."""
     poses = [HeadPose(slide_mm=0.25 * i) for i in range(75)]
     rec = write_pose_recording(tmp_path / "slide.npz", poses, seed=8)
-    endpoint = f"tcp/127.0.0.1:{free_port()}"
-    tracker = subprocess.Popen(
-        [sys.executable, "-m", "tracker", "--source", str(rec), "--pose-csv", "pose.csv",
-         "--zenoh-endpoint", endpoint, "--capture-seconds", "0.8"],
-        cwd=tmp_path, env={"PYTHONPATH": str(REPO), "PATH": os.environ.get("PATH", "/usr/bin:/bin")},
-        stderr=subprocess.PIPE, text=True)
-    session = zenoh_io.open_session(zenoh_io.make_config(None, connect=endpoint))
-    heights = []
-    hsub = zenoh_io.JsonSubscriber(session, "rt/head/height", heights.append)
-    pub = zenoh_io.JsonPublisher(session, "rt/head/reference/capture")
-    try:
-        deadline = time.monotonic() + 60
-        while not heights and time.monotonic() < deadline and tracker.poll() is None:
-            time.sleep(0.02)
-        assert heights, "the tracker never published"
-        pub.put({"note": "set-up done"})
-        _, err = tracker.communicate(timeout=120)
-        assert tracker.returncode == 0, err
-    finally:
-        pub.close()
-        hsub.close()
-        session.close()
+    err, pose_msgs, _ = _capture_live(tmp_path, rec, "0.8")
     assert err.count("reference capture refused: cannot take a reference: the head moved") == 1, err
-    assert {r["status"] for r in rows(tmp_path / "pose.csv")} == {"lost"}
+    assert {r["status"] for r in rows(tmp_path / "pose.csv")} == {"lost"} and not pose_msgs
 
 
 @pytest.mark.timeout(180)

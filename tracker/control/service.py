@@ -315,8 +315,8 @@ class ControllerService:
             self._apply_setpoint()
             # Commands that have not gone out for stale_s (a UDP board with no route): the
             # valves hear nothing, so the law must not go on as if they did.
-            since = getattr(self.valve, "failing_since_s", None)
-            self.sup.valve_failing = since is not None and now - since >= self.sup.safety.stale_s
+            failing_for = getattr(self.valve, "failing_for_s", None)
+            self.sup.valve_failing = failing_for is not None and failing_for() >= self.sup.safety.stale_s
             d = self.sup.tick(now)
             self.decision = d
             self.valve.write(d.command, d.fault is not None)

@@ -85,7 +85,6 @@ class Supervisor:
     beam_hold: bool = True
     last_height_mm: float | None = None
     pose_ok: bool | None = None         # None: no pose heard yet (the pose rule is off)
-    last_pose_s: float | None = None
     last_pose_ok_s: float | None = None   # when the last `ok` (freshly measured) pose came
     rate: RateCheck = field(default_factory=RateCheck)
     # A caller that looks for staleness every P seconds sets P here, so that the hold comes no
@@ -150,7 +149,6 @@ class Supervisor:
         1 s by default and unbounded by choice, and those near-zero values kept the beam on.)
         """
         self.counts["poses"] += 1
-        self.last_pose_s = now_s
         if status == "ok":
             self.last_pose_ok_s = now_s
         ok = values is not None and all(v is not None and math.isfinite(v) for v in values)
@@ -175,8 +173,8 @@ class Supervisor:
     def watch(self, now_s: float) -> bool:
         """Between ticks: True when a fault is due now that the last tick did not see (stale
         heights, a silent pose stream), so the caller should tick at once."""
-        last = self.last_pose_ok_s if self.last_pose_ok_s is not None else self.last_pose_s
-        if self.pose_ok and last is not None and now_s - last > self.safety.stale_s:
+        # (pose_ok is only True once an `ok` pose has come.)
+        if self.pose_ok and now_s - self.last_pose_ok_s > self.safety.stale_s:
             self.pose_ok = False     # no pose measured for stale_s (silent or held): as good as lost
             # The tick this asks for publishes the change (it judged the beam again, saw no
             # change and left the message to the 1 s repeat: 0.8 s late).

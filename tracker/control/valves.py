@@ -195,10 +195,9 @@ class UdpValve:
     """Sends the 44-byte datagram of the module docstring to HOST:PORT; never blocks.
 
     `counts`: sent, dropped (socket buffer full), error (logged once), as UdpSender.
-    `failing_since_s`: the monotonic time of the first of the sends in a row that failed
-    here (no route to the board, a broadcast address: the board hears nothing), else None;
-    `error` says why. (A board that is off but routable fails no send: only its watchdog
-    knows.)
+    `failing_for_s()`: how long the sends have failed in a row here (no route to the board,
+    a broadcast address: the board hears nothing), 0 while they go out; `error` says why. (A
+    board that is off but routable fails no send: only its watchdog knows.)
     """
 
     kind = "udp"
@@ -213,7 +212,7 @@ class UdpValve:
         self.counts = self._sender.counts
         self.sent = 0
         self.last: ValveCommand | None = None
-        self.failing_since_s: float | None = None
+        self._failing_since_s: float | None = None
         self.error: str | None = None
 
     def write(self, cmd: ValveCommand, fault: bool = False) -> None:
@@ -223,9 +222,12 @@ class UdpValve:
         self.last = cmd
         self.error = self._sender.last_error
         if self.error is None:
-            self.failing_since_s = None
-        elif self.failing_since_s is None:
-            self.failing_since_s = self._clock()
+            self._failing_since_s = None
+        elif self._failing_since_s is None:
+            self._failing_since_s = self._clock()
+
+    def failing_for_s(self) -> float:
+        return 0.0 if self._failing_since_s is None else self._clock() - self._failing_since_s
 
     def close(self) -> None:
         self._sender.close()

@@ -181,8 +181,8 @@ def run_excite(args: argparse.Namespace, spec: SawtoothSpec, out=sys.stderr) -> 
                 command = ValveCommand.from_u(u[k], lo, hi)
                 valve.write(command)
                 last[:] = [command]
-                since = getattr(valve, "failing_since_s", None)
-                if since is not None and time.monotonic() - since >= VALVE_GIVE_UP_S:
+                failing_for = getattr(valve, "failing_for_s", None)
+                if failing_for is not None and failing_for() >= VALVE_GIVE_UP_S:
                     unreachable = (f"commands to the valve board {valve.target} have failed for "
                                    f"{VALVE_GIVE_UP_S:g} s ({valve.error}): stopped after {k + 1} "
                                    f"of {n} commands")
